@@ -1,0 +1,487 @@
+//! The NLBAC agent: networks, optimizers, multipliers, and one update.
+//!
+//! One update (`NlbacAgent::update`) follows the reference's order exactly:
+//! NODE step (every `node_update_interval` updates), critic targets, critic
+//! step, Lyapunov step, reparameterised samples of both policies, SAC losses
+//! with the just-updated critic, the primary's then the backup's constraint
+//! part (each with its multiplier and penalty updates), the primary then the
+//! backup policy step, both temperature steps, Polyak updates.
+//!
+//! The update takes all of its randomness from the outside (an
+//! [`UpdateInputs`]: the batches and every standard-normal draw), so the same
+//! code serves seeded training and the replay of a recorded update
+//! (`nlbac check-update`).
+
+use candle_core::{DType, Device, Tensor, Var};
+
+use super::config::NlbacConfig;
+use crate::buffer::Batch;
+use crate::constraint::{Constraint, ConstraintBatch, ConstraintKind};
+use crate::error::{NlbacError, Result};
+use crate::lagrange::{AugmentedLagrangian, Penalty};
+use crate::nn::{soft_update, Init, Mlp, Parameterized, TanhGaussianPolicy, TwinQ};
+use crate::ode::NeuralOde;
+use crate::optim::{Adam, AdamConfig};
+use crate::rng::{standard_normal_f32, SeedRng};
+
+/// What the agent needs to know about the task.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AgentSpec {
+    /// Observation width (= state width for NLBAC's NODE).
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// Lower action bound (the policy's tanh range is `[low, high]`).
+    pub action_low: f64,
+    /// Upper action bound.
+    pub action_high: f64,
+    /// Control interval, seconds.
+    pub dt: f64,
+    /// `state = obs * obs_scale` element-wise (car following: 100 for
+    /// positions, 30 for velocities); the NODE runs on the state.
+    pub obs_scale: Vec<f64>,
+    /// Lyapunov-net input width.
+    pub lyapunov_dim: usize,
+}
+
+/// Every standard-normal draw of one update, each `(B, act_dim)`, in the
+/// reference's order.
+#[derive(Clone, Debug)]
+pub struct UpdateNoise {
+    /// `pi_p(s')` for the critic target.
+    pub target: Tensor,
+    /// `pi_p(s)`.
+    pub primary: Tensor,
+    /// `pi_b(s)`.
+    pub backup: Tensor,
+    /// `pi_p(obs(x_j))`, `j = 1..H-1`, in the primary constraint part.
+    pub primary_rollout: Vec<Tensor>,
+    /// `pi_b(obs(x_j))`, `j = 1..H-1`, in the backup constraint part.
+    pub backup_rollout: Vec<Tensor>,
+}
+
+impl UpdateNoise {
+    /// Fresh draws from `rng`, in the order of the fields.
+    pub fn draw(rng: &mut SeedRng, batch: usize, act_dim: usize, rollout_draws: usize) -> Result<Self> {
+        let mut next = || Tensor::from_vec(standard_normal_f32(rng, batch * act_dim), (batch, act_dim), &Device::Cpu);
+        let target = next()?;
+        let primary = next()?;
+        let backup = next()?;
+        let primary_rollout = (0..rollout_draws).map(|_| next()).collect::<candle_core::Result<_>>()?;
+        let backup_rollout = (0..rollout_draws).map(|_| next()).collect::<candle_core::Result<_>>()?;
+        Ok(Self { target, primary, backup, primary_rollout, backup_rollout })
+    }
+}
+
+/// The inputs of one update.
+pub struct UpdateInputs<'a> {
+    /// The primary-memory batch.
+    pub batch: &'a Batch,
+    /// The NODE-memory batch; required when a NODE step is due.
+    pub node_batch: Option<&'a Batch>,
+    /// The noise.
+    pub noise: &'a UpdateNoise,
+}
+
+/// The constraint part of one controller in one update.
+#[derive(Clone, Debug)]
+pub struct ControllerRecord {
+    /// `mean(alpha log pi - min Q)`.
+    pub sac_loss: f32,
+    /// The augmented-Lagrangian part, if any term was active.
+    pub constraint_loss: Option<f32>,
+    /// Hinged expectations `f_i`, in constraint order.
+    pub expectations: Vec<f64>,
+    /// The CLF ratio `rho` (NaN without a CLF, inf when `f_clf = 0`).
+    pub clf_ratio: f64,
+    /// Multipliers after this update.
+    pub multipliers: Vec<f64>,
+    /// Predicted states `[x, x1, ..., x_H]` (detached), for diagnostics.
+    pub predicted_states: Vec<Tensor>,
+    /// Temperature loss.
+    pub alpha_loss: f32,
+}
+
+/// Metrics of one update (returned, never logged by the agent).
+#[derive(Clone, Debug)]
+pub struct UpdateRecord {
+    /// The update counter value this update ran with.
+    pub update: u64,
+    /// NODE MSE before its step, when a NODE step ran.
+    pub node_mse: Option<f32>,
+    /// Critic losses `MSE(Q1, y)`, `MSE(Q2, y)`.
+    pub qf1_loss: f32,
+    /// See `qf1_loss`.
+    pub qf2_loss: f32,
+    /// Lyapunov loss `MSE(L(z), y_L)`.
+    pub lyapunov_loss: f32,
+    /// The primary controller.
+    pub primary: ControllerRecord,
+    /// The backup controller.
+    pub backup: ControllerRecord,
+    /// Temperatures after the update.
+    pub alpha: f32,
+    /// See `alpha`.
+    pub backup_alpha: f32,
+    /// Penalty coefficient after the update.
+    pub penalty: f64,
+}
+
+/// One SAC controller: its policy, optimizer and temperature.
+pub struct Controller {
+    /// The policy network.
+    pub policy: TanhGaussianPolicy,
+    pub(crate) policy_opt: Adam,
+    /// `log alpha` (shape `[1]`).
+    pub log_alpha: Var,
+    pub(crate) alpha_opt: Adam,
+    /// The temperature used by the next update (`initial_alpha` before the first).
+    pub alpha: f32,
+    pub(crate) lagrangian: AugmentedLagrangian,
+    /// Indices into the agent's constraint list that this controller keeps.
+    pub(crate) constraint_ids: Vec<usize>,
+}
+
+/// The NLBAC agent.
+pub struct NlbacAgent {
+    pub(crate) cfg: NlbacConfig,
+    pub(crate) spec: AgentSpec,
+    /// The primary controller (all constraints).
+    pub primary: Controller,
+    /// The backup controller (safety constraints only).
+    pub backup: Controller,
+    /// Twin critics, shared by both controllers.
+    pub critic: TwinQ,
+    pub(crate) critic_target: TwinQ,
+    pub(crate) critic_opt: Adam,
+    /// The Lyapunov network `L(z)`.
+    pub lyapunov: Mlp,
+    pub(crate) lyapunov_target: Mlp,
+    pub(crate) lyapunov_opt: Adam,
+    /// The NODE dynamics model.
+    pub node: NeuralOde,
+    pub(crate) node_opt: Adam,
+    pub(crate) constraints: Vec<Box<dyn Constraint>>,
+    /// The shared penalty coefficient `c`.
+    pub penalty: Penalty,
+    /// The global update counter.
+    pub updates: u64,
+    obs_scale: Tensor,
+}
+
+fn named(prefix: &str, net: &dyn Parameterized) -> Vec<(String, Var)> {
+    net.named_vars().into_iter().map(|(n, v)| (format!("{prefix}.{n}"), v)).collect()
+}
+
+fn finite(value: f32, update: u64, net: &str, loss: &str) -> Result<f32> {
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(NlbacError::NonFinite(format!("update {update}, network `{net}`: loss `{loss}` = {value}")))
+    }
+}
+
+fn scalar(t: &Tensor) -> Result<f32> {
+    Ok(t.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+}
+
+fn mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    Ok((a - b)?.sqr()?.mean_all()?)
+}
+
+impl NlbacAgent {
+    /// A fresh agent; the networks are drawn from `rng` in a fixed order
+    /// (critic, Lyapunov net, primary policy, backup policy, NODE; targets are
+    /// copies). `constraints` is the full list (the primary keeps all, the
+    /// backup only those of kind `Safety`).
+    pub fn new(cfg: NlbacConfig, spec: AgentSpec, constraints: Vec<Box<dyn Constraint>>, rng: &mut SeedRng) -> Result<Self> {
+        cfg.validate()?;
+        if spec.obs_scale.len() != spec.obs_dim {
+            return Err(NlbacError::shape("AgentSpec.obs_scale", spec.obs_dim, spec.obs_scale.len()));
+        }
+        if constraints.is_empty() {
+            return Err(NlbacError::Config("NLBAC needs at least one constraint".into()));
+        }
+        let init = Init::XavierUniform { gain: cfg.init_gain };
+        let (o, a, h) = (spec.obs_dim, spec.act_dim, cfg.hidden);
+        let critic = TwinQ::new(o, a, h, init, rng)?;
+        let critic_target = critic.duplicate()?;
+        let lyap_names = ["linear1", "linear2", "linear3"];
+        let lyapunov = Mlp::new(&lyap_names, &[spec.lyapunov_dim, h, h, 1], init, rng)?;
+        let lyapunov_target = lyapunov.duplicate()?;
+        let policy_p = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
+        let policy_b = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
+        let node = NeuralOde::new(o, a, &cfg.node_hidden, spec.dt, cfg.node_solver, rng)?;
+
+        let all: Vec<usize> = (0..constraints.len()).collect();
+        let safety: Vec<usize> = all.iter().copied().filter(|&i| constraints[i].kind() == ConstraintKind::Safety).collect();
+        let controller = |policy: TanhGaussianPolicy, ids: Vec<usize>, tag: &str| -> Result<Controller> {
+            let log_alpha = Var::from_tensor(&Tensor::zeros(1, DType::F32, &Device::Cpu)?)?;
+            let kinds = ids.iter().map(|&i| constraints[i].kind()).collect();
+            Ok(Controller {
+                policy_opt: Adam::new(named(tag, &policy), AdamConfig::with_lr(cfg.policy_lr)),
+                alpha_opt: Adam::new(vec![(format!("{tag}_log_alpha"), log_alpha.clone())], AdamConfig::with_lr(cfg.alpha_lr)),
+                log_alpha,
+                alpha: cfg.initial_alpha as f32,
+                lagrangian: AugmentedLagrangian::new(kinds, &cfg.lagrangian),
+                constraint_ids: ids,
+                policy,
+            })
+        };
+        let primary = controller(policy_p, all, "policy")?;
+        let backup = controller(policy_b, safety, "backup_policy")?;
+        let scale: Vec<f32> = spec.obs_scale.iter().map(|&s| s as f32).collect();
+        Ok(Self {
+            critic_opt: Adam::new(named("critic", &critic), AdamConfig::with_lr(cfg.critic_lr)),
+            lyapunov_opt: Adam::new(named("lyapunov", &lyapunov), AdamConfig::with_lr(cfg.lyapunov_lr)),
+            node_opt: Adam::new(named("node", &node), AdamConfig::with_lr(cfg.node_lr)),
+            penalty: Penalty(cfg.lagrangian.penalty_init),
+            obs_scale: Tensor::from_vec(scale, (1, spec.obs_dim), &Device::Cpu)?,
+            cfg,
+            spec,
+            primary,
+            backup,
+            critic,
+            critic_target,
+            lyapunov,
+            lyapunov_target,
+            node,
+            constraints,
+            updates: 0,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &NlbacConfig {
+        &self.cfg
+    }
+
+    /// The task description.
+    pub fn spec(&self) -> &AgentSpec {
+        &self.spec
+    }
+
+    /// The constraint list.
+    pub fn constraints(&self) -> &[Box<dyn Constraint>] {
+        &self.constraints
+    }
+
+    /// Whether the next update includes a NODE step.
+    pub fn node_step_due(&self) -> bool {
+        self.updates % self.cfg.node_update_interval == 0
+    }
+
+    /// The number of extra (detached) policy draws per controller in the
+    /// constraint part: the longest constraint horizon minus one.
+    pub fn rollout_draws(&self) -> usize {
+        self.horizon().saturating_sub(1)
+    }
+
+    fn horizon(&self) -> usize {
+        self.constraints.iter().map(|c| c.horizon()).max().unwrap_or(1)
+    }
+
+    /// `state = obs * scale` `(B, n)` (f32, as the reference's float32 multiply).
+    pub fn obs_to_state(&self, obs: &Tensor) -> Result<Tensor> {
+        Ok(obs.broadcast_mul(&self.obs_scale)?)
+    }
+
+    /// `obs = state / scale` `(B, n)` (f32 division, as the reference).
+    pub fn state_to_obs(&self, state: &Tensor) -> Result<Tensor> {
+        Ok(state.broadcast_div(&self.obs_scale)?)
+    }
+
+    /// One NLBAC update. See the module doc for the order of operations.
+    pub fn update(&mut self, inputs: &UpdateInputs) -> Result<UpdateRecord> {
+        let k = self.updates;
+        let b = inputs.batch;
+        let noise = inputs.noise;
+        let gamma = self.cfg.gamma;
+
+        // 1. NODE step.
+        let node_mse = if self.node_step_due() {
+            let nb = inputs.node_batch.ok_or_else(|| {
+                NlbacError::InvalidArgument(format!("update {k} is a NODE step but no NODE batch was given"))
+            })?;
+            let x = self.obs_to_state(&nb.obs)?;
+            let x_next = self.obs_to_state(&nb.next_obs)?;
+            let mse = self
+                .node
+                .train_step(&mut self.node_opt, &x, &nb.action, &nb.t, &x_next)
+                .map_err(|e| context(k, "node", e))?;
+            Some(finite(mse, k, "node", "node_mse")?)
+        } else {
+            None
+        };
+
+        // 2. Targets (no gradient).
+        let next = self.primary.policy.sample(&b.next_obs, &noise.target)?;
+        let q_next = self.critic_target.min_q(&b.next_obs, &next.action)?;
+        let soft_v = (q_next - next.log_prob.affine(self.primary.alpha as f64, 0.0)?)?;
+        let discount = b.mask.affine(gamma, 0.0)?;
+        let y_q = (&b.reward + (&discount * soft_v)?)?.detach();
+        let l_next = self.lyapunov_target.forward(&b.next_lyapunov_input)?;
+        let y_l = (&b.lyapunov_cost + (&discount * l_next)?)?.detach();
+
+        // 3. Critic step, then the Lyapunov step.
+        let (q1, q2) = self.critic.forward(&b.obs, &b.action)?;
+        let qf1 = mse(&q1, &y_q)?;
+        let qf2 = mse(&q2, &y_q)?;
+        let qf1_loss = finite(scalar(&qf1)?, k, "critic", "qf1")?;
+        let qf2_loss = finite(scalar(&qf2)?, k, "critic", "qf2")?;
+        self.critic_opt.step(&(qf1 + qf2)?.backward()?).map_err(|e| context(k, "critic", e))?;
+        let lf = mse(&self.lyapunov.forward(&b.lyapunov_input)?, &y_l)?;
+        let lyapunov_loss = finite(scalar(&lf)?, k, "lyapunov", "lf")?;
+        self.lyapunov_opt.step(&lf.backward()?).map_err(|e| context(k, "lyapunov", e))?;
+
+        // 4. Reparameterised samples and SAC parts with the updated critic.
+        let pi = self.primary.policy.sample(&b.obs, &noise.primary)?;
+        let pi_b = self.backup.policy.sample(&b.obs, &noise.backup)?;
+        let sac_p = self.sac_loss(&b.obs, &pi.action, &pi.log_prob, self.primary.alpha)?;
+        let sac_b = self.sac_loss(&b.obs, &pi_b.action, &pi_b.log_prob, self.backup.alpha)?;
+
+        // 5. Constraint parts: primary, then backup (the penalty grows in each).
+        let x = self.obs_to_state(&b.obs)?;
+        let (cons_p, rec_p) = self.constraint_part(true, b, &x, &pi.action, &noise.primary_rollout)?;
+        let (cons_b, rec_b) = self.constraint_part(false, b, &x, &pi_b.action, &noise.backup_rollout)?;
+
+        // 6. Policy steps.
+        let sac_p_value = finite(scalar(&sac_p)?, k, "policy", "policy_loss_1")?;
+        let sac_b_value = finite(scalar(&sac_b)?, k, "backup_policy", "backup_policy_loss_1")?;
+        let (loss_p, cons_p_value) = with_constraint(sac_p, cons_p, k, "policy")?;
+        let (loss_b, cons_b_value) = with_constraint(sac_b, cons_b, k, "backup_policy")?;
+        self.primary.policy_opt.step(&loss_p.backward()?).map_err(|e| context(k, "policy", e))?;
+        self.backup.policy_opt.step(&loss_b.backward()?).map_err(|e| context(k, "backup_policy", e))?;
+
+        // 7. Temperatures, primary then backup.
+        let target_entropy = self.cfg.target_entropy;
+        let alpha_loss_p = temperature_step(&mut self.primary, &pi.log_prob, target_entropy, k, "log_alpha")?;
+        let alpha_loss_b = temperature_step(&mut self.backup, &pi_b.log_prob, target_entropy, k, "backup_log_alpha")?;
+
+        // 8. Targets.
+        soft_update(&self.critic_target, &self.critic, self.cfg.tau)?;
+        soft_update(&self.lyapunov_target, &self.lyapunov, self.cfg.tau)?;
+        self.updates += 1;
+
+        Ok(UpdateRecord {
+            update: k,
+            node_mse,
+            qf1_loss,
+            qf2_loss,
+            lyapunov_loss,
+            primary: ControllerRecord {
+                sac_loss: sac_p_value,
+                constraint_loss: cons_p_value,
+                alpha_loss: alpha_loss_p,
+                ..rec_p
+            },
+            backup: ControllerRecord {
+                sac_loss: sac_b_value,
+                constraint_loss: cons_b_value,
+                alpha_loss: alpha_loss_b,
+                ..rec_b
+            },
+            alpha: self.primary.alpha,
+            backup_alpha: self.backup.alpha,
+            penalty: self.penalty.0,
+        })
+    }
+
+    fn sac_loss(&self, obs: &Tensor, action: &Tensor, log_prob: &Tensor, alpha: f32) -> Result<Tensor> {
+        let q = self.critic.min_q(obs, action)?;
+        Ok((log_prob.affine(alpha as f64, 0.0)? - q)?.mean_all()?)
+    }
+
+    /// Roll the NODE out from the measured state `x` with the controller's
+    /// policy, evaluate its constraints and assemble its augmented-Lagrangian
+    /// part (updating its multipliers and the shared penalty).
+    fn constraint_part(
+        &mut self,
+        primary: bool,
+        b: &Batch,
+        x: &Tensor,
+        action: &Tensor,
+        rollout_noise: &[Tensor],
+    ) -> Result<(Option<Tensor>, ControllerRecord)> {
+        let k = self.updates;
+        let horizon = self.horizon();
+        if rollout_noise.len() + 1 < horizon {
+            return Err(NlbacError::InvalidArgument(format!(
+                "update {k}: {} rollout noise draws for a horizon of {horizon}",
+                rollout_noise.len()
+            )));
+        }
+        let mut times = vec![b.t.clone(), b.next_t.clone()];
+        while times.len() < horizon {
+            let last = times[times.len() - 1].affine(1.0, self.spec.dt)?;
+            times.push(last);
+        }
+        times.truncate(horizon);
+        let ctrl = if primary { &self.primary } else { &self.backup };
+        let obs_scale = &self.obs_scale;
+        let mut policy = |j: usize, xj: &Tensor| -> Result<Tensor> {
+            let obs = xj.detach().broadcast_div(obs_scale)?;
+            Ok(ctrl.policy.sample(&obs, &rollout_noise[j - 1])?.action.detach())
+        };
+        let (states, actions) = self.node.rollout(x, action, &times, &mut policy)?;
+        let cbatch = ConstraintBatch {
+            states,
+            actions,
+            lyapunov_input: Some(b.lyapunov_input.clone()),
+            lyapunov: Some(&self.lyapunov),
+        };
+        let expectations = ctrl
+            .constraint_ids
+            .iter()
+            .map(|&i| self.constraints[i].expectation(&cbatch))
+            .collect::<Result<Vec<_>>>()?;
+        let predicted_states = cbatch.states.iter().map(|s| s.detach()).collect();
+        let ctrl = if primary { &mut self.primary } else { &mut self.backup };
+        let assembled = ctrl.lagrangian.assemble(&self.cfg.lagrangian, &mut self.penalty, k, &expectations)?;
+        if let Some(bad) = assembled.expectations.iter().position(|f| !f.is_finite()) {
+            let name = self.constraints[ctrl.constraint_ids[bad]].name().to_string();
+            let net = if primary { "policy" } else { "backup_policy" };
+            return Err(NlbacError::NonFinite(format!("update {k}, network `{net}`: constraint `{name}` expectation is not finite")));
+        }
+        let record = ControllerRecord {
+            sac_loss: f32::NAN,
+            constraint_loss: None,
+            expectations: assembled.expectations,
+            clf_ratio: assembled.clf_ratio,
+            multipliers: ctrl.lagrangian.values(),
+            predicted_states,
+            alpha_loss: f32::NAN,
+        };
+        Ok((assembled.loss, record))
+    }
+}
+
+/// Prefix a non-finite error with the update and the network; other errors pass through.
+fn context(update: u64, net: &str, e: NlbacError) -> NlbacError {
+    match e {
+        NlbacError::NonFinite(m) => NlbacError::NonFinite(format!("update {update}, network `{net}`: {m}")),
+        other => other,
+    }
+}
+
+/// `sac + constraint`, checking the constraint part is finite.
+fn with_constraint(sac: Tensor, cons: Option<Tensor>, k: u64, net: &str) -> Result<(Tensor, Option<f32>)> {
+    match cons {
+        None => Ok((sac, None)),
+        Some(c) => {
+            let v = finite(scalar(&c)?, k, net, "constraint_part")?;
+            Ok(((sac + c)?, Some(v)))
+        }
+    }
+}
+
+/// `-mean(log_alpha * (log_pi + H).detach())`, one Adam step, then
+/// `alpha = exp(log_alpha)`. Returns the loss.
+fn temperature_step(ctrl: &mut Controller, log_prob: &Tensor, target_entropy: f64, k: u64, name: &str) -> Result<f32> {
+    let signal = log_prob.detach().affine(1.0, target_entropy)?;
+    let loss = ctrl.log_alpha.as_tensor().broadcast_mul(&signal)?.mean_all()?.neg()?;
+    let value = finite(scalar(&loss)?, k, name, "alpha_loss")?;
+    ctrl.alpha_opt.step(&loss.backward()?).map_err(|e| context(k, name, e))?;
+    ctrl.alpha = ctrl.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0];
+    Ok(value)
+}

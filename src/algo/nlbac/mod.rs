@@ -1,0 +1,19 @@
+//! NLBAC: SAC primary controller under CBF + CLF constraints on NODE-predicted
+//! states (augmented Lagrangian), plus an RL backup controller that keeps only
+//! the CBF constraints and takes over when the two kinds conflict.
+//!
+//! - [`config`]: every hyperparameter, defaults = the authors' reference run.
+//! - [`agent`]: networks, optimizers and one update (randomness from outside).
+//! - [`switch`]: the backup switching rule (a trait; car following's rule).
+//! - [`train`]: the training loop, checkpoints and resumption.
+
+pub mod agent;
+pub mod config;
+mod persist;
+pub mod switch;
+pub mod train;
+
+pub use agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
+pub use config::{BackupSwitchConfig, NlbacConfig, NodeTime};
+pub use switch::{Acting, BackupSwitch, CarFollowingSwitch};
+pub use train::{EpisodeRecord, NlbacTrainer};

@@ -1,0 +1,169 @@
+//! What an NLBAC checkpoint holds, and how it maps onto the agent.
+//!
+//! Tensor names (f32, PyTorch `nn.Linear` layout, the reference's module
+//! names so that a plain PyTorch module loads them):
+//! `policy.*`, `backup_policy.*` (`linear1`, `linear2`, `mean_linear`,
+//! `log_std_linear`), `critic.*`, `critic_target.*` (`linear1..6`, Q1 then
+//! Q2), `lyapunov.*`, `lyapunov_target.*` (`linear1..3`), `node.*`
+//! (`net.0`, `net.2`, `net.4`, `net.6`), `log_alpha`, `backup_log_alpha`
+//! (`[1]`), and every Adam state under `optim.<param>.exp_avg|exp_avg_sq|step`.
+//! Scalars that must survive exactly (counters, multipliers, penalty,
+//! temperatures) go in the metadata `state` as JSON numbers.
+
+use std::collections::BTreeMap;
+
+use candle_core::Tensor;
+use serde_json::{json, Value};
+
+use super::agent::NlbacAgent;
+use crate::checkpoint::Checkpoint;
+use crate::error::{NlbacError, Result};
+use crate::nn::Parameterized;
+
+impl NlbacAgent {
+    fn networks(&self) -> Vec<(&'static str, &dyn Parameterized)> {
+        vec![
+            ("policy", &self.primary.policy as &dyn Parameterized),
+            ("backup_policy", &self.backup.policy),
+            ("critic", &self.critic),
+            ("critic_target", &self.critic_target),
+            ("lyapunov", &self.lyapunov),
+            ("lyapunov_target", &self.lyapunov_target),
+            ("node", &self.node),
+        ]
+    }
+
+    /// A network by its checkpoint prefix (`policy`, `critic_target`, `node`, ...).
+    pub fn network(&self, name: &str) -> Result<&dyn Parameterized> {
+        self.networks()
+            .into_iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, net)| net)
+            .ok_or_else(|| NlbacError::InvalidArgument(format!("NLBAC has no network `{name}`")))
+    }
+
+    /// The optimizer whose parameter names start with `prefix` (`policy`,
+    /// `critic`, `policy_log_alpha`, ...).
+    pub fn optimizer(&mut self, prefix: &str) -> Result<&mut crate::optim::Adam> {
+        let opt = match prefix {
+            "critic" => &mut self.critic_opt,
+            "lyapunov" => &mut self.lyapunov_opt,
+            "node" => &mut self.node_opt,
+            "policy" => &mut self.primary.policy_opt,
+            "backup_policy" => &mut self.backup.policy_opt,
+            "policy_log_alpha" => &mut self.primary.alpha_opt,
+            "backup_policy_log_alpha" => &mut self.backup.alpha_opt,
+            other => return Err(NlbacError::InvalidArgument(format!("NLBAC has no optimizer `{other}`"))),
+        };
+        Ok(opt)
+    }
+
+    /// The learning rate of a network's optimizer. Targets report their
+    /// source's rate (they move by `tau` times the source's step), so weight
+    /// deviations can be expressed in units of one optimizer step.
+    pub fn learning_rate(&self, name: &str) -> Result<f64> {
+        let c = &self.cfg;
+        Ok(match name {
+            "policy" | "backup_policy" => c.policy_lr,
+            "critic" | "critic_target" => c.critic_lr,
+            "lyapunov" | "lyapunov_target" => c.lyapunov_lr,
+            "node" => c.node_lr,
+            other => return Err(NlbacError::InvalidArgument(format!("NLBAC has no network `{other}`"))),
+        })
+    }
+
+    /// Every network, temperature and optimizer state as named tensors.
+    pub fn export_tensors(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::new();
+        for (prefix, net) in self.networks() {
+            out.extend(net.export(prefix));
+        }
+        out.push(("log_alpha".into(), self.primary.log_alpha.as_tensor().clone()));
+        out.push(("backup_log_alpha".into(), self.backup.log_alpha.as_tensor().clone()));
+        for opt in [
+            &self.critic_opt,
+            &self.lyapunov_opt,
+            &self.node_opt,
+            &self.primary.policy_opt,
+            &self.backup.policy_opt,
+            &self.primary.alpha_opt,
+            &self.backup.alpha_opt,
+        ] {
+            out.extend(opt.export("optim")?);
+        }
+        Ok(out)
+    }
+
+    /// The scalar state (exact JSON numbers).
+    pub fn scalar_state(&self) -> Value {
+        json!({
+            "updates": self.updates,
+            "penalty": self.penalty.0,
+            "alpha": self.primary.alpha,
+            "backup_alpha": self.backup.alpha,
+            "multipliers": self.primary.lagrangian.values(),
+            "backup_multipliers": self.backup.lagrangian.values(),
+            "constraints": self.constraints.iter().map(|c| c.name().to_string()).collect::<Vec<_>>(),
+        })
+    }
+
+    /// Load only the networks (enough for acting and evaluation).
+    pub fn import_networks(&self, ck: &Checkpoint) -> Result<()> {
+        for (prefix, net) in self.networks() {
+            let group: BTreeMap<String, Tensor> = ck.group(prefix);
+            net.import(&format!("{}: {prefix}", ck.path.display()), &group)?;
+        }
+        Ok(())
+    }
+
+    /// Restore the complete training state written by [`NlbacAgent::export_tensors`]
+    /// and [`NlbacAgent::scalar_state`].
+    pub fn import_all(&mut self, ck: &Checkpoint) -> Result<()> {
+        self.import_networks(ck)?;
+        let path = ck.path.clone();
+        let lookup = |name: &str, shape: &[usize]| ck.tensor(name, shape);
+        self.primary.log_alpha.set(&lookup("log_alpha", &[1])?)?;
+        self.backup.log_alpha.set(&lookup("backup_log_alpha", &[1])?)?;
+        for opt in [
+            &mut self.critic_opt,
+            &mut self.lyapunov_opt,
+            &mut self.node_opt,
+            &mut self.primary.policy_opt,
+            &mut self.backup.policy_opt,
+            &mut self.primary.alpha_opt,
+            &mut self.backup.alpha_opt,
+        ] {
+            opt.import("optim", &lookup)?;
+        }
+        let state = ck.meta.state.get("agent").ok_or_else(|| NlbacError::checkpoint(&path, "metadata state lacks `agent`"))?;
+        let num = |k: &str| {
+            state.get(k).and_then(Value::as_f64).ok_or_else(|| NlbacError::checkpoint(&path, format!("agent state lacks `{k}`")))
+        };
+        let list = |k: &str| -> Result<Vec<f64>> {
+            state
+                .get(k)
+                .and_then(Value::as_array)
+                .map(|a| a.iter().filter_map(Value::as_f64).collect())
+                .ok_or_else(|| NlbacError::checkpoint(&path, format!("agent state lacks `{k}`")))
+        };
+        let names: Vec<String> = state
+            .get("constraints")
+            .and_then(Value::as_array)
+            .map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect())
+            .unwrap_or_default();
+        let ours: Vec<String> = self.constraints.iter().map(|c| c.name().to_string()).collect();
+        if names != ours {
+            return Err(NlbacError::checkpoint(
+                &path,
+                format!("checkpoint was trained with constraints {names:?}, this agent has {ours:?}"),
+            ));
+        }
+        self.updates = state.get("updates").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "agent state lacks `updates`"))?;
+        self.penalty.0 = num("penalty")?;
+        self.primary.alpha = num("alpha")? as f32;
+        self.backup.alpha = num("backup_alpha")? as f32;
+        self.primary.lagrangian.set_values(&list("multipliers")?)?;
+        self.backup.lagrangian.set_values(&list("backup_multipliers")?)?;
+        Ok(())
+    }
+}

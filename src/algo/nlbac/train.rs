@@ -1,0 +1,401 @@
+//! The NLBAC training loop (Algorithm 2 with the reference's main loop),
+//! checkpoints and exact resumption.
+//!
+//! At each environment step, *before* choosing the action, the agent does
+//! `updates_per_step` updates once the primary memory holds more than
+//! `batch_size` transitions. The first `start_steps` actions are uniform in
+//! the action box (also while the backup acts); afterwards the acting
+//! controller samples stochastically. The primary memory stores a transition
+//! only while the primary acts; the NODE memory stores every transition.
+//! Every bootstrap mask is 1: the only `done` is the time limit.
+//!
+//! Randomness: one [`SeedRng`] per run, seeded by the run seed, draws the
+//! initial weights, env resets, warm-up actions, acting noise, batch indices
+//! and update noise, in that program order. A checkpoint stores its exact
+//! state (seed, stream, word position), both memories go to side files, and
+//! checkpoints are taken at episode boundaries, so a resumed run continues
+//! bit for bit where the interrupted one stopped.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use serde_json::{json, Value};
+
+use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
+use super::config::{NlbacConfig, NodeTime};
+use super::switch::{Acting, BackupSwitch, CarFollowingSwitch};
+use crate::buffer::{ReplayMemory, Transition, TransitionDims};
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::constraint::{car_following_constraints, Constraint};
+use crate::env::{make_env, Env};
+use crate::error::{NlbacError, Result};
+use crate::record::Row;
+use crate::rng::{seeded, standard_normal_f32, SeedRng};
+
+/// The algorithm name written into checkpoints.
+pub const ALGO: &str = "nlbac";
+/// File names inside a run directory.
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+/// Side file of the primary replay memory.
+pub const MEMORY_FILE: &str = "memory.safetensors";
+/// Side file of the NODE memory.
+pub const NODE_MEMORY_FILE: &str = "node_memory.safetensors";
+
+/// Metrics of one training episode (one `progress.csv` row).
+#[derive(Clone, Debug)]
+pub struct EpisodeRecord {
+    /// The CSV row, columns in a fixed order.
+    pub row: Row,
+    /// Cumulative reward.
+    pub reward: f64,
+    /// Sum of per-step safety violations.
+    pub violations: u64,
+}
+
+/// Running means of named update metrics over one episode.
+#[derive(Default)]
+struct Means(BTreeMap<String, (f64, u64)>);
+
+impl Means {
+    fn add(&mut self, name: &str, value: f64) {
+        let e = self.0.entry(name.to_string()).or_insert((0.0, 0));
+        e.0 += value;
+        e.1 += 1;
+    }
+
+    fn get(&self, name: &str) -> f64 {
+        self.0.get(name).map_or(f64::NAN, |(s, n)| s / *n as f64)
+    }
+
+    fn record(&mut self, rec: &UpdateRecord, names: &[String], backup_names: &[String]) {
+        self.add("loss_qf1", rec.qf1_loss as f64);
+        self.add("loss_qf2", rec.qf2_loss as f64);
+        self.add("loss_lyapunov", rec.lyapunov_loss as f64);
+        self.add("loss_policy_sac", rec.primary.sac_loss as f64);
+        self.add("loss_policy_constraint", rec.primary.constraint_loss.unwrap_or(0.0) as f64);
+        self.add("loss_backup_sac", rec.backup.sac_loss as f64);
+        self.add("loss_backup_constraint", rec.backup.constraint_loss.unwrap_or(0.0) as f64);
+        self.add("loss_alpha", rec.primary.alpha_loss as f64);
+        if let Some(m) = rec.node_mse {
+            self.add("loss_node", m as f64);
+        }
+        for (n, f) in names.iter().zip(&rec.primary.expectations) {
+            self.add(&format!("f_{n}"), *f);
+        }
+        for (n, f) in backup_names.iter().zip(&rec.backup.expectations) {
+            self.add(&format!("backup_f_{n}"), *f);
+        }
+    }
+}
+
+/// A training run: agent, environment, memories and the run's RNG.
+pub struct NlbacTrainer {
+    /// The agent.
+    pub agent: NlbacAgent,
+    env: Box<dyn Env>,
+    env_name: String,
+    switch: Box<dyn BackupSwitch>,
+    memory: ReplayMemory,
+    node_memory: ReplayMemory,
+    rng: SeedRng,
+    seed: u64,
+    /// Environment steps so far (all episodes).
+    pub total_steps: u64,
+    /// Completed episodes.
+    pub episode: u64,
+    wall_before: f64,
+    started: Instant,
+}
+
+/// The agent's view of an environment: dims, bounds and the obs -> state scale.
+pub fn agent_spec(env: &dyn Env) -> Result<AgentSpec> {
+    let s = env.spec();
+    let (low, high) = match (s.action_low.first(), s.action_high.first()) {
+        (Some(l), Some(h)) if s.action_low.iter().all(|v| v == l) && s.action_high.iter().all(|v| v == h) => (*l, *h),
+        _ => return Err(NlbacError::InvalidArgument(format!("env `{}`: NLBAC needs one action box for all dims", s.name))),
+    };
+    let obs_scale = env.obs_to_state(&vec![1.0; s.obs_dim]);
+    Ok(AgentSpec {
+        obs_dim: s.obs_dim,
+        act_dim: s.act_dim,
+        action_low: low,
+        action_high: high,
+        dt: s.dt,
+        obs_scale,
+        lyapunov_dim: s.lyapunov_dim,
+    })
+}
+
+/// The default constraints of an environment, from the config's constants.
+pub fn default_constraints(env_name: &str, cfg: &NlbacConfig) -> Result<Vec<Box<dyn Constraint>>> {
+    match env_name {
+        crate::env::car_following::NAME => Ok(car_following_constraints(cfg.cbf_margin, cfg.gamma_b, cfg.clf_beta)),
+        other => Err(NlbacError::InvalidArgument(format!("no default NLBAC constraints for env `{other}`"))),
+    }
+}
+
+fn rng_state(rng: &SeedRng) -> Value {
+    let seed: String = rng.get_seed().iter().map(|b| format!("{b:02x}")).collect();
+    json!({ "seed": seed, "stream": rng.get_stream(), "word_pos": rng.get_word_pos().to_string() })
+}
+
+fn restore_rng(v: &Value, path: &Path) -> Result<SeedRng> {
+    let bad = || NlbacError::checkpoint(path, "metadata state has no valid `rng`");
+    let hex = v.get("seed").and_then(Value::as_str).ok_or_else(bad)?;
+    if hex.len() != 64 {
+        return Err(bad());
+    }
+    let mut seed = [0u8; 32];
+    for (i, b) in seed.iter_mut().enumerate() {
+        *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).map_err(|_| bad())?;
+    }
+    let mut rng = SeedRng::from_seed(seed);
+    rng.set_stream(v.get("stream").and_then(Value::as_u64).ok_or_else(bad)?);
+    let pos: u128 = v.get("word_pos").and_then(Value::as_str).and_then(|s| s.parse().ok()).ok_or_else(bad)?;
+    rng.set_word_pos(pos);
+    Ok(rng)
+}
+
+impl NlbacTrainer {
+    /// A fresh run of `env` with `constraints`, seeded by `seed`.
+    pub fn new(cfg: NlbacConfig, env: Box<dyn Env>, constraints: Vec<Box<dyn Constraint>>, seed: u64) -> Result<Self> {
+        let spec = agent_spec(env.as_ref())?;
+        let mut rng = seeded(seed);
+        let dims = TransitionDims { obs: spec.obs_dim, act: spec.act_dim, lyapunov: spec.lyapunov_dim };
+        let capacity = cfg.replay_capacity;
+        let switch = Box::new(CarFollowingSwitch::new(cfg.backup.clone()));
+        let agent = NlbacAgent::new(cfg, spec, constraints, &mut rng)?;
+        Ok(Self {
+            agent,
+            env_name: env.spec().name.to_string(),
+            env,
+            switch,
+            memory: ReplayMemory::new(dims, capacity),
+            node_memory: ReplayMemory::new(dims, capacity),
+            rng,
+            seed,
+            total_steps: 0,
+            episode: 0,
+            wall_before: 0.0,
+            started: Instant::now(),
+        })
+    }
+
+    /// A fresh run on a named environment with its default constraints.
+    pub fn with_defaults(cfg: NlbacConfig, env_name: &str, seed: u64) -> Result<Self> {
+        let env = make_env(env_name)?;
+        let constraints = default_constraints(env_name, &cfg)?;
+        Self::new(cfg, env, constraints, seed)
+    }
+
+    /// Replace the backup switching rule.
+    pub fn set_switch(&mut self, switch: Box<dyn BackupSwitch>) {
+        self.switch = switch;
+    }
+
+    /// The run seed.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Seconds of training so far, including earlier sessions of a resumed run.
+    pub fn wall_seconds(&self) -> f64 {
+        self.wall_before + self.started.elapsed().as_secs_f64()
+    }
+
+    fn do_update(&mut self) -> Result<UpdateRecord> {
+        let cfg = self.agent.config();
+        let (batch_size, node_cap) = (cfg.batch_size, cfg.node_batch_cap);
+        let idx = self.memory.sample_indices(&mut self.rng, batch_size)?;
+        let batch = self.memory.gather(&idx)?;
+        let node_batch = if self.agent.node_step_due() {
+            let n = self.node_memory.len().min(node_cap);
+            let idx = self.node_memory.sample_indices(&mut self.rng, n)?;
+            Some(self.node_memory.gather(&idx)?)
+        } else {
+            None
+        };
+        let act_dim = self.agent.spec().act_dim;
+        let noise = UpdateNoise::draw(&mut self.rng, batch_size, act_dim, self.agent.rollout_draws())?;
+        self.agent.update(&UpdateInputs { batch: &batch, node_batch: node_batch.as_ref(), noise: &noise })
+    }
+
+    fn choose_action(&mut self, obs: &[f64], acting: Acting) -> Result<Vec<f32>> {
+        let spec = self.agent.spec().clone();
+        if self.total_steps < self.agent.config().start_steps {
+            return Ok((0..spec.act_dim).map(|_| self.rng.random_range(spec.action_low..spec.action_high) as f32).collect());
+        }
+        let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+        let obs_t = Tensor::from_vec(obs32, (1, spec.obs_dim), &Device::Cpu)?;
+        let eps = Tensor::from_vec(standard_normal_f32(&mut self.rng, spec.act_dim), (1, spec.act_dim), &Device::Cpu)?;
+        let policy = match acting {
+            Acting::Primary => &self.agent.primary.policy,
+            Acting::Backup => &self.agent.backup.policy,
+        };
+        let a = policy.sample(&obs_t, &eps)?.action.flatten_all()?.to_vec1::<f32>()?;
+        if let Some(bad) = a.iter().find(|v| !v.is_finite()) {
+            return Err(NlbacError::NonFinite(format!("episode {}: the policy produced action {bad}", self.episode)));
+        }
+        Ok(a)
+    }
+
+    /// Run one training episode; `on_step(step_in_episode, updates_so_far)` is
+    /// called after every environment step (for progress display).
+    pub fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
+        let names: Vec<String> = self.agent.constraints().iter().map(|c| c.name().to_string()).collect();
+        let backup_names: Vec<String> = self.agent.backup.constraint_ids.iter().map(|&i| names[i].clone()).collect();
+        let dt = self.env.spec().dt;
+        let node_time = self.agent.config().node_time;
+        self.switch.reset();
+        let mut obs = self.env.reset(&mut self.rng)?;
+        let (mut reward, mut violations, mut safety_cost, mut lyapunov_cost, mut reached) = (0.0, 0u64, 0.0, 0.0, 0u64);
+        let mut means = Means::default();
+        let mut steps = 0usize;
+        let updates_before = self.agent.updates;
+        let episode_start = Instant::now();
+        loop {
+            if self.memory.len() > self.agent.config().batch_size {
+                for _ in 0..self.agent.config().updates_per_step {
+                    let rec = self.do_update()?;
+                    means.record(&rec, &names, &backup_names);
+                }
+            }
+            let acting = self.switch.acting();
+            let action = self.choose_action(&obs, acting)?;
+            let action64: Vec<f64> = action.iter().map(|&v| v as f64).collect();
+            let step = self.env.step(&action64)?;
+            reward += step.reward;
+            violations += step.violations as u64;
+            safety_cost += step.safety_cost;
+            lyapunov_cost += step.lyapunov_cost;
+            reached += step.reached as u64;
+            let k = steps as f64;
+            let f32v = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let transition = |t: f64| Transition {
+                obs: f32v(&obs),
+                action: action.clone(),
+                reward: step.reward as f32,
+                lyapunov_cost: step.lyapunov_cost as f32,
+                lyapunov_input: f32v(&step.lyapunov_input_before),
+                next_lyapunov_input: f32v(&step.lyapunov_input_after),
+                next_obs: f32v(&step.obs),
+                mask: 1.0,
+                t: (t * dt) as f32,
+                next_t: ((t + 1.0) * dt) as f32,
+            };
+            if acting == Acting::Primary {
+                self.memory.push(&transition(k))?;
+            }
+            let node_k = match node_time {
+                NodeTime::StepStart => k,
+                NodeTime::Reference => k + 1.0,
+            };
+            self.node_memory.push(&transition(node_k))?;
+            self.switch.observe(&step);
+            self.total_steps += 1;
+            steps += 1;
+            on_step(steps, self.agent.updates);
+            obs = step.obs;
+            if step.done || step.terminated {
+                break;
+            }
+        }
+        let episode = self.episode;
+        self.episode += 1;
+        let updates = self.agent.updates - updates_before;
+        let mut row = Row::default();
+        row.push("episode", episode)
+            .push("steps", steps)
+            .push("total_steps", self.total_steps)
+            .push("updates", self.agent.updates)
+            .push("reward", reward)
+            .push("violations", violations)
+            .push("safety_cost", safety_cost)
+            .push("lyapunov_cost", lyapunov_cost)
+            .push("reached", reached)
+            .push("backup_steps", self.switch.backup_steps())
+            .push("alpha", self.agent.primary.alpha)
+            .push("backup_alpha", self.agent.backup.alpha)
+            .push("penalty", self.agent.penalty.0);
+        for (n, v) in names.iter().zip(self.agent.primary.lagrangian.values()) {
+            row.push(format!("lambda_{n}"), v);
+        }
+        for (n, v) in backup_names.iter().zip(self.agent.backup.lagrangian.values()) {
+            row.push(format!("backup_lambda_{n}"), v);
+        }
+        for col in [
+            "loss_qf1",
+            "loss_qf2",
+            "loss_lyapunov",
+            "loss_policy_sac",
+            "loss_policy_constraint",
+            "loss_backup_sac",
+            "loss_backup_constraint",
+            "loss_alpha",
+            "loss_node",
+        ] {
+            row.push(col, means.get(col));
+        }
+        for n in &names {
+            row.push(format!("f_{n}"), means.get(&format!("f_{n}")));
+        }
+        for n in &backup_names {
+            row.push(format!("backup_f_{n}"), means.get(&format!("backup_f_{n}")));
+        }
+        let secs = episode_start.elapsed().as_secs_f64();
+        row.push("updates_per_second", format!("{:.1}", updates as f64 / secs.max(1e-9)));
+        row.push("wall_seconds", format!("{:.3}", self.wall_seconds()));
+        Ok(EpisodeRecord { row, reward, violations })
+    }
+
+    fn meta(&self) -> Result<CheckpointMeta> {
+        let mut meta = CheckpointMeta::new(ALGO, &self.env_name, self.seed);
+        meta.episode = self.episode;
+        meta.step = self.total_steps;
+        meta.config = serde_json::to_value(self.agent.config()).map_err(|e| NlbacError::json("config", e))?;
+        Ok(meta)
+    }
+
+    /// Write the checkpoint and both memory side files into `dir` (each atomically).
+    /// Memories go first, so a checkpoint on disk always has its memories.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let mut meta = self.meta()?;
+        self.memory.save(&dir.join(MEMORY_FILE), &meta)?;
+        self.node_memory.save(&dir.join(NODE_MEMORY_FILE), &meta)?;
+        meta.state = json!({
+            "agent": self.agent.scalar_state(),
+            "total_steps": self.total_steps,
+            "episode": self.episode,
+            "rng": rng_state(&self.rng),
+            "wall_seconds": self.wall_seconds(),
+        });
+        checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
+    }
+
+    /// Continue the run saved in `dir`; `cfg` must equal the saved config.
+    pub fn resume(cfg: NlbacConfig, env: Box<dyn Env>, constraints: Vec<Box<dyn Constraint>>, dir: &Path) -> Result<Self> {
+        let path: PathBuf = dir.join(CHECKPOINT_FILE);
+        let ck = checkpoint::load(&path)?;
+        ck.expect_kind(ALGO, env.spec().name)?;
+        let saved: NlbacConfig = serde_json::from_value(ck.meta.config.clone())
+            .map_err(|e| NlbacError::checkpoint(&path, format!("its config does not parse: {e}")))?;
+        if saved != cfg {
+            return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
+        }
+        let mut run = Self::new(cfg, env, constraints, ck.meta.seed)?;
+        run.agent.import_all(&ck)?;
+        let state = &ck.meta.state;
+        run.rng = restore_rng(state.get("rng").unwrap_or(&Value::Null), &path)?;
+        run.total_steps = state.get("total_steps").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `total_steps`"))?;
+        run.episode = state.get("episode").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `episode`"))?;
+        run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
+        let dims = TransitionDims { obs: run.agent.spec().obs_dim, act: run.agent.spec().act_dim, lyapunov: run.agent.spec().lyapunov_dim };
+        let capacity = run.agent.config().replay_capacity;
+        run.memory = ReplayMemory::load(&dir.join(MEMORY_FILE), dims, capacity)?;
+        run.node_memory = ReplayMemory::load(&dir.join(NODE_MEMORY_FILE), dims, capacity)?;
+        Ok(run)
+    }
+}

@@ -1,0 +1,226 @@
+//! Replay memories.
+//!
+//! [`ReplayMemory`] stores transitions column-wise in preallocated f32
+//! vectors (a ring of fixed capacity) and gathers sampled rows into a
+//! [`Batch`] of tensors in Rust, with no per-row allocation. Sampling is
+//! without replacement, from a caller-owned seeded RNG. A memory saves to and
+//! loads from a safetensors side file, so a resumed run sees exactly the
+//! transitions of the run it continues.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::error::{NlbacError, Result};
+use crate::rng::SeedRng;
+
+/// Widths of the vector fields of a transition.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TransitionDims {
+    /// Observation width.
+    pub obs: usize,
+    /// Action width.
+    pub act: usize,
+    /// Lyapunov-net input width.
+    pub lyapunov: usize,
+}
+
+/// One stored transition (f32, as the networks see it).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Transition {
+    /// Observation before the step `(obs)`.
+    pub obs: Vec<f32>,
+    /// Action applied `(act)`.
+    pub action: Vec<f32>,
+    /// Reward of the step.
+    pub reward: f32,
+    /// Lyapunov stage cost of the step (`|d' - 9.5|` for car following).
+    pub lyapunov_cost: f32,
+    /// Lyapunov-net input before the step `(lyapunov)`.
+    pub lyapunov_input: Vec<f32>,
+    /// Lyapunov-net input after the step `(lyapunov)`.
+    pub next_lyapunov_input: Vec<f32>,
+    /// Observation after the step `(obs)`.
+    pub next_obs: Vec<f32>,
+    /// Bootstrap mask (1 unless the next state is terminal).
+    pub mask: f32,
+    /// Time at the start of the step, seconds.
+    pub t: f32,
+    /// Time at the end of the step, seconds.
+    pub next_t: f32,
+}
+
+/// A sampled batch; every tensor has `B` rows, scalars are `(B, 1)`.
+#[derive(Clone, Debug)]
+pub struct Batch {
+    /// `(B, obs)`
+    pub obs: Tensor,
+    /// `(B, act)`
+    pub action: Tensor,
+    /// `(B, 1)`
+    pub reward: Tensor,
+    /// `(B, 1)`
+    pub lyapunov_cost: Tensor,
+    /// `(B, lyapunov)`
+    pub lyapunov_input: Tensor,
+    /// `(B, lyapunov)`
+    pub next_lyapunov_input: Tensor,
+    /// `(B, obs)`
+    pub next_obs: Tensor,
+    /// `(B, 1)`
+    pub mask: Tensor,
+    /// `(B, 1)` seconds
+    pub t: Tensor,
+    /// `(B, 1)` seconds
+    pub next_t: Tensor,
+}
+
+const FIELDS: [&str; 10] = [
+    "obs", "action", "reward", "lyapunov_cost", "lyapunov_input", "next_lyapunov_input", "next_obs", "mask", "t", "next_t",
+];
+
+/// A fixed-capacity ring of transitions.
+pub struct ReplayMemory {
+    dims: TransitionDims,
+    capacity: usize,
+    columns: Vec<Vec<f32>>,
+    len: usize,
+    position: usize,
+}
+
+impl ReplayMemory {
+    /// An empty memory; storage grows on demand up to `capacity` rows.
+    pub fn new(dims: TransitionDims, capacity: usize) -> Self {
+        Self { dims, capacity, columns: vec![Vec::new(); FIELDS.len()], len: 0, position: 0 }
+    }
+
+    fn widths(&self) -> [usize; 10] {
+        let d = self.dims;
+        [d.obs, d.act, 1, 1, d.lyapunov, d.lyapunov, d.obs, 1, 1, 1]
+    }
+
+    /// Number of stored transitions.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether the memory is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Store a transition, overwriting the oldest once full.
+    pub fn push(&mut self, tr: &Transition) -> Result<()> {
+        let rows: [&[f32]; 10] = [
+            &tr.obs,
+            &tr.action,
+            std::slice::from_ref(&tr.reward),
+            std::slice::from_ref(&tr.lyapunov_cost),
+            &tr.lyapunov_input,
+            &tr.next_lyapunov_input,
+            &tr.next_obs,
+            std::slice::from_ref(&tr.mask),
+            std::slice::from_ref(&tr.t),
+            std::slice::from_ref(&tr.next_t),
+        ];
+        for ((name, row), w) in FIELDS.iter().zip(rows.iter()).zip(self.widths()) {
+            if row.len() != w {
+                return Err(NlbacError::shape(format!("transition.{name}"), w, row.len()));
+            }
+            if row.iter().any(|v| !v.is_finite()) {
+                return Err(NlbacError::NonFinite(format!("transition.{name} = {row:?}")));
+            }
+        }
+        let widths = self.widths();
+        for (k, row) in rows.iter().enumerate() {
+            let col = &mut self.columns[k];
+            if self.len < self.capacity {
+                col.extend_from_slice(row);
+            } else {
+                let w = widths[k];
+                col[self.position * w..(self.position + 1) * w].copy_from_slice(row);
+            }
+        }
+        self.len = (self.len + 1).min(self.capacity);
+        self.position = (self.position + 1) % self.capacity.max(1);
+        Ok(())
+    }
+
+    /// `k` distinct row indices, uniformly without replacement.
+    pub fn sample_indices(&self, rng: &mut SeedRng, k: usize) -> Result<Vec<usize>> {
+        if k > self.len {
+            return Err(NlbacError::InvalidArgument(format!("cannot sample {k} transitions from a memory of {}", self.len)));
+        }
+        Ok(rand::seq::index::sample(rng, self.len, k).into_vec())
+    }
+
+    /// Gather the rows `idx` into a batch of f32 tensors.
+    pub fn gather(&self, idx: &[usize]) -> Result<Batch> {
+        let dev = Device::Cpu;
+        let b = idx.len();
+        let mut tensors = Vec::with_capacity(FIELDS.len());
+        for (col, w) in self.columns.iter().zip(self.widths()) {
+            let mut out = Vec::with_capacity(b * w);
+            for &i in idx {
+                if i >= self.len {
+                    return Err(NlbacError::InvalidArgument(format!("row {i} is beyond the memory length {}", self.len)));
+                }
+                out.extend_from_slice(&col[i * w..(i + 1) * w]);
+            }
+            tensors.push(Tensor::from_vec(out, (b, w), &dev)?);
+        }
+        let mut it = tensors.into_iter();
+        let mut next = || it.next().ok_or_else(|| NlbacError::Numerical("batch field count".into()));
+        Ok(Batch {
+            obs: next()?,
+            action: next()?,
+            reward: next()?,
+            lyapunov_cost: next()?,
+            lyapunov_input: next()?,
+            next_lyapunov_input: next()?,
+            next_obs: next()?,
+            mask: next()?,
+            t: next()?,
+            next_t: next()?,
+        })
+    }
+
+    /// Write the memory to a safetensors side file (atomically).
+    pub fn save(&self, path: &Path, meta: &CheckpointMeta) -> Result<()> {
+        let dev = Device::Cpu;
+        let mut tensors = Vec::new();
+        for ((name, col), w) in FIELDS.iter().zip(&self.columns).zip(self.widths()) {
+            let rows = col.len() / w.max(1);
+            tensors.push((format!("memory.{name}"), Tensor::from_vec(col.clone(), (rows, w), &dev)?));
+        }
+        let mut meta = meta.clone();
+        meta.state = serde_json::json!({ "len": self.len, "position": self.position, "capacity": self.capacity });
+        checkpoint::save(path, &meta, &tensors)
+    }
+
+    /// Read a memory written by [`ReplayMemory::save`]; the widths must match.
+    pub fn load(path: &Path, dims: TransitionDims, capacity: usize) -> Result<Self> {
+        let ck = checkpoint::load(path)?;
+        let state = &ck.meta.state;
+        let get = |k: &str| {
+            state.get(k).and_then(|v| v.as_u64()).map(|v| v as usize).ok_or_else(|| {
+                NlbacError::checkpoint(path, format!("memory side file lacks `{k}` in its state"))
+            })
+        };
+        let (len, position) = (get("len")?, get("position")?);
+        let mut mem = Self::new(dims, capacity);
+        let groups: BTreeMap<String, Tensor> = ck.group("memory");
+        for (k, (name, w)) in FIELDS.iter().zip(mem.widths()).enumerate() {
+            let t = groups.get(*name).ok_or_else(|| NlbacError::checkpoint(path, format!("memory side file lacks `memory.{name}`")))?;
+            if t.dims() != [len, w] {
+                return Err(NlbacError::checkpoint(path, format!("memory.{name} has shape {:?}, expected ({len}, {w})", t.dims())));
+            }
+            mem.columns[k] = t.flatten_all()?.to_vec1::<f32>()?;
+        }
+        mem.len = len;
+        mem.position = position;
+        Ok(mem)
+    }
+}

@@ -1,0 +1,147 @@
+//! `nlbac train`: a resumable training run in an output directory.
+//!
+//! The directory holds `config.json` (the resolved config), `progress.csv`
+//! (one row per episode), `checkpoint.safetensors` (every `checkpoint_every`
+//! episodes and at the end, atomically) and the two memory side files. An
+//! existing directory is refused unless `--resume` (continue from the last
+//! checkpoint; rows logged after it are dropped and re-run) or `--force`
+//! (start over) is given.
+
+use std::path::{Path, PathBuf};
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::algo::nlbac::train::{default_constraints, CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE};
+use crate::algo::nlbac::{NlbacConfig, NlbacTrainer};
+use crate::env::make_env;
+use crate::error::{NlbacError, Result};
+use crate::record::CsvLog;
+use crate::util::write_atomic;
+
+/// The algorithms `nlbac train` knows.
+pub const ALGOS: &[&str] = &["nlbac"];
+
+/// Options of one training run.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    /// Algorithm name (see [`ALGOS`]).
+    pub algo: String,
+    /// Environment name.
+    pub env: String,
+    /// Run seed.
+    pub seed: u64,
+    /// Total episodes of the run (a resumed run stops at the same total).
+    pub episodes: u64,
+    /// Output directory.
+    pub out: PathBuf,
+    /// Optional JSON config (missing fields take the defaults).
+    pub config: Option<PathBuf>,
+    /// Continue from the last checkpoint in `out`.
+    pub resume: bool,
+    /// Overwrite an existing `out`.
+    pub force: bool,
+    /// Checkpoint every this many episodes (and at the end).
+    pub checkpoint_every: u64,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// Load the config named by `path`, or the defaults.
+pub fn load_config(path: Option<&Path>) -> Result<NlbacConfig> {
+    match path {
+        None => Ok(NlbacConfig::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| NlbacError::io(p, e))?;
+            NlbacConfig::from_json(&text, &p.display().to_string())
+        }
+    }
+}
+
+const RUN_FILES: [&str; 5] = ["config.json", "progress.csv", CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE];
+
+/// Run (or continue) a training run; returns the number of episodes done.
+pub fn run_train(opts: &TrainOptions) -> Result<u64> {
+    if !ALGOS.contains(&opts.algo.as_str()) {
+        return Err(NlbacError::InvalidArgument(format!("unknown --algo `{}`; known: {}", opts.algo, ALGOS.join(", "))));
+    }
+    if opts.checkpoint_every == 0 {
+        return Err(NlbacError::InvalidArgument("--checkpoint-every must be at least 1".into()));
+    }
+    let out = &opts.out;
+    let cfg = load_config(opts.config.as_deref())?;
+    let env = make_env(&opts.env)?;
+    let constraints = default_constraints(&opts.env, &cfg)?;
+    let has_run = RUN_FILES.iter().any(|f| out.join(f).exists());
+    let csv_path = out.join("progress.csv");
+    let config_path = out.join("config.json");
+    let config_json = serde_json::to_string_pretty(&cfg).map_err(|e| NlbacError::json("config", e))?;
+
+    let mut trainer = if has_run && opts.resume && out.join(CHECKPOINT_FILE).exists() {
+        let saved = std::fs::read_to_string(&config_path).map_err(|e| NlbacError::io(&config_path, e))?;
+        let saved_cfg = NlbacConfig::from_json(&saved, &config_path.display().to_string())?;
+        if saved_cfg != cfg {
+            return Err(NlbacError::Config(format!(
+                "{} differs from the config given now; resume with the same --config",
+                config_path.display()
+            )));
+        }
+        let t = NlbacTrainer::resume(cfg, env, constraints, out)?;
+        if t.seed() != opts.seed {
+            return Err(NlbacError::Config(format!("{} was trained with seed {}, not {}", out.display(), t.seed(), opts.seed)));
+        }
+        CsvLog::truncate_rows(&csv_path, t.episode as usize)?;
+        t
+    } else {
+        if has_run && !opts.resume && !opts.force {
+            return Err(NlbacError::InvalidArgument(format!(
+                "{} already holds a run; pass --resume to continue it or --force to start over",
+                out.display()
+            )));
+        }
+        std::fs::create_dir_all(out).map_err(|e| NlbacError::io(out, e))?;
+        for f in RUN_FILES {
+            let p = out.join(f);
+            if p.exists() {
+                std::fs::remove_file(&p).map_err(|e| NlbacError::io(&p, e))?;
+            }
+        }
+        write_atomic(&config_path, config_json.as_bytes())?;
+        NlbacTrainer::new(cfg, env, constraints, opts.seed)?
+    };
+
+    if trainer.episode >= opts.episodes {
+        return Ok(trainer.episode);
+    }
+    let mut csv = CsvLog::open(&csv_path)?;
+    let max_steps = make_env(&opts.env)?.spec().max_steps as u64;
+    let bar = if opts.progress {
+        let b = ProgressBar::new(opts.episodes * max_steps);
+        b.set_style(
+            ProgressStyle::with_template("{bar:30} ep {msg} [{elapsed_precise} < {eta_precise}]")
+                .map_err(|e| NlbacError::InvalidArgument(e.to_string()))?,
+        );
+        b.set_position(trainer.episode * max_steps);
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut last = String::new();
+    while trainer.episode < opts.episodes {
+        let ep = trainer.episode;
+        let mut on_step = |step: usize, updates: u64| {
+            if step % 25 == 0 {
+                bar.set_position(ep * max_steps + step as u64);
+                bar.set_message(format!("{}/{} {last} updates {updates}", ep + 1, opts.episodes));
+            }
+        };
+        let rec = trainer.run_episode(&mut on_step)?;
+        csv.append(&rec.row)?;
+        let ups = rec.row.get("updates_per_second").unwrap_or("?");
+        last = format!("| last: reward {:.1}, violations {}, {ups} upd/s", rec.reward, rec.violations);
+        if trainer.episode % opts.checkpoint_every == 0 || trainer.episode == opts.episodes {
+            trainer.save(out)?;
+        }
+    }
+    bar.finish_and_clear();
+    Ok(trainer.episode)
+}

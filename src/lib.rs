@@ -1,0 +1,41 @@
+//! # nlbac
+//!
+//! Stable and safe reinforcement learning with learned dynamics, on Candle.
+//!
+//! The crate implements NLBAC (Neural-ODE-based Lyapunov-Barrier Actor-Critic):
+//! a Soft Actor-Critic controller trained under discrete-time high-order
+//! control-barrier-function (safety) and control-Lyapunov-function (stability)
+//! constraints, evaluated on states predicted by a neural ODE, and solved with
+//! an augmented Lagrangian; plus an RL-trained backup controller that keeps
+//! only the barrier constraints.
+//!
+//! Module map:
+//! - [`env`]: environments (`Env` trait, the exact Simulated Car Following task).
+//! - [`ode`]: vector fields, Butcher-tableau and adaptive solvers, the `NeuralOde`.
+//! - [`nn`]: MLPs, the tanh-Gaussian policy, twin Q, seeded init, fused ReLU.
+//! - [`optim`]: a PyTorch-exact, checkpointable Adam.
+//! - [`rng`]: the seeded generator every random draw comes from.
+//! - [`constraint`]: the `Constraint` trait (`g <= 0` satisfied), high-order CBFs, CLFs.
+//! - [`lagrange`]: multipliers (augmented Lagrangian, gradient ascent).
+//! - [`buffer`]: column-wise replay memories with Rust-side batch gathering.
+//! - [`algo`]: NLBAC (agent, update, switching rule, trainer).
+//! - [`record`]: `progress.csv` rows.
+//! - [`cli`]: the `nlbac` subcommands as library functions.
+//! - [`checkpoint`]: safetensors checkpoints with a metadata header.
+
+pub mod algo;
+pub mod buffer;
+pub mod checkpoint;
+pub mod cli;
+pub mod constraint;
+pub mod env;
+pub mod error;
+pub mod lagrange;
+pub mod nn;
+pub mod ode;
+pub mod optim;
+pub mod record;
+pub mod rng;
+pub mod util;
+
+pub use error::{NlbacError, Result};

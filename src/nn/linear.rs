@@ -1,0 +1,225 @@
+//! Linear layers, MLPs and named parameters.
+//!
+//! A [`Linear`] stores `weight` as `[out, in]` and `bias` as `[out]` (PyTorch's
+//! layout) in f32 `Var`s. Its forward is `y = x W^T + 1 b^T`: the bias enters
+//! through a rank-1 matmul with a column of ones instead of a broadcast add,
+//! so that its gradient is a gemm rather than Candle's slow `sum_keepdim(0)`.
+//!
+//! Every network implements [`Parameterized`]: an ordered list of
+//! `(name, Var)` pairs with PyTorch `state_dict` names (`linear1.weight`,
+//! `net.0.bias`, ...). Checkpoints, optimizers, soft updates and the
+//! golden-record loader all go through that one list.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+
+use super::init::Init;
+use super::ops::relu;
+use crate::error::{NlbacError, Result};
+use crate::rng::SeedRng;
+
+/// Anything with named trainable parameters.
+pub trait Parameterized {
+    /// `(name, var)` pairs in a fixed order, names relative to the network
+    /// (e.g. `linear1.weight`).
+    fn named_vars(&self) -> Vec<(String, Var)>;
+
+    /// The variables alone, in `named_vars` order.
+    fn vars(&self) -> Vec<Var> {
+        self.named_vars().into_iter().map(|(_, v)| v).collect()
+    }
+
+    /// `(prefix.name, tensor)` pairs for a checkpoint.
+    fn export(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        self.named_vars()
+            .into_iter()
+            .map(|(n, v)| (format!("{prefix}.{n}"), v.as_tensor().clone()))
+            .collect()
+    }
+
+    /// Overwrite every parameter from `source`, keyed by relative name; every
+    /// name must be present with the same shape. Values are converted to f32.
+    fn import(&self, what: &str, source: &BTreeMap<String, Tensor>) -> Result<()> {
+        for (name, var) in self.named_vars() {
+            let t = source.get(&name).ok_or_else(|| {
+                NlbacError::InvalidArgument(format!("{what}: missing parameter `{name}`"))
+            })?;
+            if t.dims() != var.dims() {
+                return Err(NlbacError::shape(
+                    format!("{what}.{name}"),
+                    format!("{:?}", var.dims()),
+                    format!("{:?}", t.dims()),
+                ));
+            }
+            var.set(&t.to_dtype(DType::F32)?)?;
+        }
+        Ok(())
+    }
+
+    /// Copy every parameter value of `other` (same architecture) into `self`.
+    fn copy_from(&self, other: &dyn Parameterized) -> Result<()> {
+        let src: BTreeMap<String, Tensor> = other
+            .named_vars()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect();
+        self.import("copy", &src)
+    }
+
+    /// Total number of scalar parameters.
+    fn num_params(&self) -> usize {
+        self.named_vars().iter().map(|(_, v)| v.elem_count()).sum()
+    }
+}
+
+/// Polyak averaging `target <- (1 - tau) target + tau source`, in f32 with the
+/// reference's operation order (`t * (1 - tau) + s * tau`).
+pub fn soft_update(target: &dyn Parameterized, source: &dyn Parameterized, tau: f64) -> Result<()> {
+    let keep = (1.0 - tau) as f32;
+    let take = tau as f32;
+    for ((tn, tv), (sn, sv)) in target.named_vars().into_iter().zip(source.named_vars()) {
+        if tn != sn || tv.dims() != sv.dims() {
+            return Err(NlbacError::InvalidArgument(format!(
+                "soft_update: target `{tn}` {:?} does not match source `{sn}` {:?}",
+                tv.dims(),
+                sv.dims()
+            )));
+        }
+        let t = tv.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        let s = sv.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        let mixed: Vec<f32> = t.iter().zip(&s).map(|(a, b)| a * keep + b * take).collect();
+        tv.set(&Tensor::from_vec(mixed, tv.shape(), tv.device())?)?;
+    }
+    Ok(())
+}
+
+/// A fully connected layer `y = x W^T + b`, `x: (B, in) -> y: (B, out)`.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    name: String,
+    weight: Var,
+    bias: Var,
+}
+
+impl Linear {
+    /// A fresh layer named `name` (e.g. `linear1`), drawn with `init` from `rng`.
+    pub fn new(name: &str, fan_in: usize, fan_out: usize, init: Init, rng: &mut SeedRng) -> Result<Self> {
+        let (w, b) = init.draw(rng, fan_in, fan_out);
+        let dev = Device::Cpu;
+        Ok(Self {
+            name: name.to_string(),
+            weight: Var::from_tensor(&Tensor::from_vec(w, (fan_out, fan_in), &dev)?)?,
+            bias: Var::from_tensor(&Tensor::from_vec(b, fan_out, &dev)?)?,
+        })
+    }
+
+    /// A deep copy with its own parameter storage (a `clone` shares it).
+    pub fn duplicate(&self) -> Result<Self> {
+        Ok(Self {
+            name: self.name.clone(),
+            weight: Var::from_tensor(&self.weight.as_tensor().copy()?)?,
+            bias: Var::from_tensor(&self.bias.as_tensor().copy()?)?,
+        })
+    }
+
+    /// Input width.
+    pub fn fan_in(&self) -> usize {
+        self.weight.dims()[1]
+    }
+
+    /// Output width.
+    pub fn fan_out(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    /// Weight `[out, in]`.
+    pub fn weight(&self) -> &Tensor {
+        self.weight.as_tensor()
+    }
+
+    /// Bias `[out]`.
+    pub fn bias(&self) -> &Tensor {
+        self.bias.as_tensor()
+    }
+
+    /// `x: (B, in) -> (B, out)`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let batch = x.dim(0)?;
+        let ones = Tensor::ones((batch, 1), x.dtype(), x.device())?;
+        let bias_rows = ones.matmul(&self.bias.as_tensor().unsqueeze(0)?)?;
+        Ok((x.matmul(&self.weight.as_tensor().t()?)? + bias_rows)?)
+    }
+}
+
+impl Parameterized for Linear {
+    fn named_vars(&self) -> Vec<(String, Var)> {
+        vec![
+            (format!("{}.weight", self.name), self.weight.clone()),
+            (format!("{}.bias", self.name), self.bias.clone()),
+        ]
+    }
+}
+
+/// A ReLU multilayer perceptron: ReLU after every layer but the last.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// `dims = [in, h1, ..., out]`, one name per layer (`dims.len() - 1` names).
+    pub fn new(names: &[&str], dims: &[usize], init: Init, rng: &mut SeedRng) -> Result<Self> {
+        if dims.len() < 2 || names.len() != dims.len() - 1 {
+            return Err(NlbacError::InvalidArgument(format!(
+                "Mlp: {} layer names for dims {:?} (need {})",
+                names.len(),
+                dims,
+                dims.len().saturating_sub(1)
+            )));
+        }
+        let layers = names
+            .iter()
+            .zip(dims.windows(2))
+            .map(|(n, w)| Linear::new(n, w[0], w[1], init, rng))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { layers })
+    }
+
+    /// A deep copy with its own parameter storage (a `clone` shares it).
+    pub fn duplicate(&self) -> Result<Self> {
+        Ok(Self { layers: self.layers.iter().map(Linear::duplicate).collect::<Result<_>>()? })
+    }
+
+    /// The layers in order.
+    pub fn layers(&self) -> &[Linear] {
+        &self.layers
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.layers[0].fan_in()
+    }
+
+    /// `x: (B, in) -> (B, out)`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.rank() != 2 || x.dim(1)? != self.in_dim() {
+            return Err(NlbacError::shape("Mlp input", format!("(B, {})", self.in_dim()), format!("{:?}", x.dims())));
+        }
+        let last = self.layers.len() - 1;
+        let mut h = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i < last {
+                h = relu(&h)?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+impl Parameterized for Mlp {
+    fn named_vars(&self) -> Vec<(String, Var)> {
+        self.layers.iter().flat_map(|l| l.named_vars()).collect()
+    }
+}

@@ -1,0 +1,20 @@
+//! Neural-network building blocks on Candle.
+//!
+//! - [`Linear`], [`Mlp`]: ReLU MLPs in PyTorch's `nn.Linear` layout.
+//! - [`TanhGaussianPolicy`]: SAC's squashed Gaussian actor.
+//! - [`TwinQ`]: clipped double-Q critics.
+//! - [`Parameterized`], [`soft_update`]: the named-parameter list every
+//!   network exposes, used by checkpoints, optimizers and target updates.
+//! - [`Init`]: seeded Xavier-uniform and PyTorch-default initialisation.
+//! - [`ops`]: fused ReLU and the constraint hinge.
+
+pub mod critic;
+pub mod init;
+pub mod linear;
+pub mod ops;
+pub mod policy;
+
+pub use critic::TwinQ;
+pub use init::Init;
+pub use linear::{soft_update, Linear, Mlp, Parameterized};
+pub use policy::{PolicySample, TanhGaussianPolicy};

@@ -1,0 +1,98 @@
+//! Fused element-wise operations with PyTorch's gradient conventions.
+//!
+//! [`relu`] is a single-pass forward and a single-pass backward (the stock
+//! Candle ReLU backward makes several passes over memory). Its gradient at
+//! exactly 0 is 0, as in PyTorch (Candle's stock ReLU uses 1 there).
+//!
+//! [`hinge`] is the ReLU used for constraint expectations: it is written as a
+//! *selection* (`where(g > 0, g, 0)`), so its backward sends exactly zero
+//! gradient where `g <= 0` even if the incoming gradient is NaN. This is the
+//! semantics of the reference's `torch.where` hinge.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+
+fn relu_slice<T: Copy + PartialOrd + Default>(src: &[T]) -> Vec<T> {
+    let zero = T::default();
+    src.iter().map(|&v| if v > zero { v } else { zero }).collect()
+}
+
+fn masked_slice<T: Copy + PartialOrd + Default>(out: &[T], grad: &[T]) -> Vec<T> {
+    let zero = T::default();
+    out.iter()
+        .zip(grad)
+        .map(|(&o, &g)| if o > zero { g } else { zero })
+        .collect()
+}
+
+fn contiguous<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> candle_core::Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op}: input must be contiguous"),
+    }
+}
+
+/// Forward: `max(x, 0)`; backward: `grad * (out > 0)` in one pass.
+struct Relu;
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "nlbac-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(relu_slice(contiguous(v, l, "relu")?)),
+            CpuStorage::F64(v) => CpuStorage::F64(relu_slice(contiguous(v, l, "relu")?)),
+            _ => candle_core::bail!("relu: only f32 and f64 are supported"),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let res = res.detach().contiguous()?;
+        let grad = grad_res.contiguous()?;
+        Ok(Some(res.apply_op2_no_bwd(&grad, &MaskByPositive)?))
+    }
+}
+
+/// `(out, grad) -> grad where out > 0 else 0`: a selection, never a product.
+struct MaskByPositive;
+
+impl CustomOp2 for MaskByPositive {
+    fn name(&self) -> &'static str {
+        "nlbac-mask-by-positive"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("mask-by-positive: shapes differ {:?} vs {:?}", l1.shape(), l2.shape());
+        }
+        let out = match (s1, s2) {
+            (CpuStorage::F32(o), CpuStorage::F32(g)) => {
+                CpuStorage::F32(masked_slice(contiguous(o, l1, "mask")?, contiguous(g, l2, "mask")?))
+            }
+            (CpuStorage::F64(o), CpuStorage::F64(g)) => {
+                CpuStorage::F64(masked_slice(contiguous(o, l1, "mask")?, contiguous(g, l2, "mask")?))
+            }
+            _ => candle_core::bail!("mask-by-positive: dtypes must both be f32 or f64"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// ReLU with a fused one-pass backward and PyTorch's gradient 0 at 0.
+pub fn relu(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op1(Relu)
+}
+
+/// Constraint hinge `where(g > 0, g, 0)`. Same values as [`relu`]; the backward
+/// is a selection, so a NaN cotangent cannot leak into entries with `g <= 0`.
+pub fn hinge(g: &Tensor) -> candle_core::Result<Tensor> {
+    relu(g)
+}

@@ -1,0 +1,5 @@
+//! Optimizers: a checkpointable [`Adam`].
+
+pub mod adam;
+
+pub use adam::{Adam, AdamConfig};

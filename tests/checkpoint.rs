@@ -1,0 +1,772 @@
+//! Tests of `nlbac::checkpoint`: round trips, atomic writes, rejection of bad
+//! files (never a panic), and interoperability with Python's `safetensors`.
+
+use std::collections::{BTreeSet, HashMap};
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::{DType, Device, Tensor};
+use nlbac::checkpoint::{self, Checkpoint, CheckpointMeta, FORMAT_VERSION};
+use nlbac::NlbacError;
+use serde_json::json;
+
+// ---------------------------------------------------------------------------
+// Helpers
+// ---------------------------------------------------------------------------
+
+/// A fresh, empty directory for one test.
+fn test_dir(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join("checkpoint-tests")
+        .join(name);
+    let _ = fs::remove_dir_all(&dir);
+    fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn dir_entries(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+/// Small deterministic xorshift generator (no RNG crate needed here).
+struct XorShift(u64);
+impl XorShift {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn bytes(&mut self, n: usize) -> Vec<u8> {
+        (0..n).map(|_| (self.next() >> 24) as u8).collect()
+    }
+}
+
+/// Doubles that the default serde_json parser does not read back exactly.
+const TRICKY_F64: [f64; 6] = [
+    1.0715660391465826e-75,
+    -1.81996730402717e-179,
+    -1.603964615428183e143,
+    0.1,
+    5e-324,
+    1.7976931348623157e308,
+];
+
+fn sample_meta() -> CheckpointMeta {
+    let mut rng = XorShift(0x2545_F491_4F6C_DD1D);
+    let random_f64: Vec<f64> = std::iter::from_fn(|| Some(f64::from_bits(rng.next())))
+        .filter(|x| x.is_finite())
+        .take(500)
+        .collect();
+    CheckpointMeta {
+        algo: "nlbac".into(),
+        env: "car_following".into(),
+        seed: 12_345_678_901_234_567_890,
+        episode: 17,
+        step: 4_321,
+        config: json!({
+            "algo": "nlbac",
+            "lr_policy": 3e-4,
+            "gamma": 0.99,
+            "hidden": [256, 256],
+            "name": "run \"α\" \u{1F600}",
+            "nested": {"penalty": 1.5, "enabled": true, "none": null},
+        }),
+        state: json!({
+            "updates": 98_765u64,
+            "lambda_cbf": TRICKY_F64,
+            "lambda_clf": -0.0,
+            "u64_max": u64::MAX,
+            "i64_min": i64::MIN,
+            "rng": {"seed": [1, 2, 3, 255], "word_pos": 123_456_789u64},
+            "random_f64": random_f64,
+        }),
+    }
+}
+
+fn f32_tensor(values: &[f32], shape: &[usize]) -> Tensor {
+    Tensor::from_slice(values, shape, &Device::Cpu).unwrap()
+}
+
+/// Three groups and several dtypes, including awkward float values.
+fn sample_tensors() -> Vec<(String, Tensor)> {
+    let w: Vec<f32> = vec![
+        0.5,
+        -0.0,
+        f32::MIN_POSITIVE / 4.0, // subnormal
+        f32::MAX,
+        -1.25e-7,
+        1.0 / 3.0,
+        7.0,
+        -8.5,
+        f32::EPSILON,
+        f32::MIN,
+        0.1,
+        -2.0,
+    ];
+    vec![
+        ("policy.linear1.weight".into(), f32_tensor(&w, &[4, 3])),
+        (
+            "policy.linear1.bias".into(),
+            f32_tensor(&[0.1, 0.2, 0.3, -0.4], &[4]),
+        ),
+        (
+            "critic.linear1.weight".into(),
+            f32_tensor(&[1.5; 6], &[2, 3]),
+        ),
+        (
+            "critic.log_alpha".into(),
+            Tensor::from_slice(&[TRICKY_F64[0], -0.0, 5e-324], &[3], &Device::Cpu).unwrap(),
+        ),
+        (
+            "optim.policy.linear1.weight.exp_avg".into(),
+            f32_tensor(&[1e-30; 12], &[4, 3]),
+        ),
+        (
+            "optim.step".into(),
+            Tensor::from_slice(&[i64::MIN, -1, 0, i64::MAX], &[4], &Device::Cpu).unwrap(),
+        ),
+        (
+            "rng.words".into(),
+            Tensor::from_slice(&[0u32, 1, u32::MAX], &[3], &Device::Cpu).unwrap(),
+        ),
+        ("scalar".into(), Tensor::new(2.5f32, &Device::Cpu).unwrap()),
+        (
+            "empty".into(),
+            Tensor::zeros((0, 3), DType::F32, &Device::Cpu).unwrap(),
+        ),
+    ]
+}
+
+/// Raw element bits of a tensor (row-major), widened to u64.
+fn bits(t: &Tensor) -> Vec<u64> {
+    let flat = t.flatten_all().unwrap();
+    match t.dtype() {
+        DType::F32 => flat
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|x| u64::from(x.to_bits()))
+            .collect(),
+        DType::F64 => flat
+            .to_vec1::<f64>()
+            .unwrap()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect(),
+        DType::I64 => flat
+            .to_vec1::<i64>()
+            .unwrap()
+            .iter()
+            .map(|&x| x as u64)
+            .collect(),
+        DType::U32 => flat
+            .to_vec1::<u32>()
+            .unwrap()
+            .iter()
+            .map(|&x| u64::from(x))
+            .collect(),
+        other => panic!("unexpected dtype {other:?}"),
+    }
+}
+
+/// Save the sample checkpoint into `dir` and return its path.
+fn save_sample(dir: &Path) -> PathBuf {
+    let path = dir.join("ckpt.safetensors");
+    checkpoint::save(&path, &sample_meta(), &sample_tensors()).unwrap();
+    path
+}
+
+/// `load` (and `read_metadata_only`) must fail on `path`; returns load's message.
+fn load_err(path: &Path) -> String {
+    let err = match checkpoint::load(path) {
+        Ok(_) => panic!("loading {} should fail", path.display()),
+        Err(e) => e,
+    };
+    assert!(
+        checkpoint::read_metadata_only(path).is_err(),
+        "read_metadata_only should fail too"
+    );
+    let msg = err.to_string();
+    assert!(
+        msg.contains(&path.display().to_string()),
+        "error should name the path: {msg}"
+    );
+    msg
+}
+
+/// Re-serialize `src` through the safetensors crate directly, with the
+/// metadata map changed by `edit` (`None` -> no `__metadata__` at all).
+fn rewrite_metadata(
+    src: &Path,
+    dst: &Path,
+    edit: impl FnOnce(&mut HashMap<String, String>) -> bool,
+) {
+    let bytes = fs::read(src).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut map = header.metadata().clone().unwrap();
+    let keep = edit(&mut map);
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+    let out = safetensors::serialize(tensors.iter(), if keep { Some(map) } else { None }).unwrap();
+    fs::write(dst, out).unwrap();
+}
+
+fn assert_contains(msg: &str, needles: &[&str]) {
+    for n in needles {
+        assert!(msg.contains(n), "expected {n:?} in error message: {msg}");
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Round trip
+// ---------------------------------------------------------------------------
+
+#[test]
+fn round_trip_is_bit_exact() {
+    let dir = test_dir("round_trip");
+    let path = save_sample(&dir);
+    let ckpt = checkpoint::load(&path).unwrap();
+
+    assert_eq!(ckpt.path, path);
+    assert_eq!(ckpt.meta, sample_meta());
+    assert_eq!(ckpt.crate_version, env!("CARGO_PKG_VERSION"));
+
+    let saved = sample_tensors();
+    let names: BTreeSet<&str> = ckpt.names().collect();
+    let expected: BTreeSet<&str> = saved.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, expected);
+    assert_eq!(ckpt.len(), saved.len());
+    for (name, t) in &saved {
+        let got = ckpt.tensor(name, t.dims()).unwrap();
+        assert_eq!(got.dtype(), t.dtype(), "{name}");
+        assert_eq!(got.dims(), t.dims(), "{name}");
+        assert_eq!(bits(&got), bits(t), "{name}");
+    }
+    ckpt.expect_kind("nlbac", "car_following").unwrap();
+
+    // read_metadata_only agrees with load.
+    assert_eq!(
+        checkpoint::read_metadata_only(&path).unwrap(),
+        sample_meta()
+    );
+}
+
+#[test]
+fn state_floats_round_trip_bit_for_bit() {
+    let dir = test_dir("state_floats");
+    let path = save_sample(&dir);
+    let ckpt = checkpoint::load(&path).unwrap();
+    let expect = sample_meta().state;
+    for key in ["lambda_cbf", "random_f64"] {
+        let a = expect[key].as_array().unwrap();
+        let b = ckpt.meta.state[key].as_array().unwrap();
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert_eq!(x.to_bits(), y.to_bits(), "{key}: {x:e} read back as {y:e}");
+        }
+    }
+    let z = ckpt.meta.state["lambda_clf"].as_f64().unwrap();
+    assert!(z == 0.0 && z.is_sign_negative(), "-0.0 must keep its sign");
+    assert_eq!(ckpt.meta.state["u64_max"].as_u64(), Some(u64::MAX));
+    assert_eq!(ckpt.meta.state["i64_min"].as_i64(), Some(i64::MIN));
+    assert_eq!(ckpt.meta.seed, 12_345_678_901_234_567_890);
+}
+
+#[test]
+fn groups_strip_their_prefix() {
+    let dir = test_dir("groups");
+    let ckpt = checkpoint::load(&save_sample(&dir)).unwrap();
+
+    let policy = ckpt.group("policy");
+    let keys: Vec<&str> = policy.keys().map(String::as_str).collect();
+    assert_eq!(keys, ["linear1.bias", "linear1.weight"]);
+    assert_eq!(policy["linear1.weight"].dims(), [4, 3]);
+    let dotted: Vec<String> = ckpt.group("policy.").into_keys().collect();
+    assert_eq!(dotted, keys, "trailing dot is ignored");
+
+    let optim: Vec<String> = ckpt.group("optim").into_keys().collect();
+    assert_eq!(optim, ["policy.linear1.weight.exp_avg", "step"]);
+    let nested: Vec<String> = ckpt.group("optim.policy").into_keys().collect();
+    assert_eq!(nested, ["linear1.weight.exp_avg"]);
+
+    assert!(
+        ckpt.group("poli").is_empty(),
+        "prefix must match a whole segment"
+    );
+    assert!(ckpt.group("nonexistent").is_empty());
+    assert_eq!(ckpt.group("").len(), ckpt.len());
+}
+
+#[test]
+fn tensors_with_no_data_and_null_metadata_round_trip() {
+    let dir = test_dir("minimal");
+    let path = dir.join("m.safetensors");
+    let meta = CheckpointMeta::new("sac", "pendulum", 0);
+    checkpoint::save(&path, &meta, &[]).unwrap();
+    let ckpt = checkpoint::load(&path).unwrap();
+    assert_eq!(ckpt.meta, meta);
+    assert!(ckpt.is_empty());
+    let msg = ckpt.tensor("policy.w", &[1]).unwrap_err().to_string();
+    assert_contains(&msg, &["policy.w", "no tensors"]);
+}
+
+// ---------------------------------------------------------------------------
+// Atomic writes and refused saves
+// ---------------------------------------------------------------------------
+
+#[test]
+fn save_is_atomic_and_leaves_no_temporary_file() {
+    let dir = test_dir("atomic");
+    let path = save_sample(&dir);
+    assert_eq!(dir_entries(&dir), ["ckpt.safetensors"]);
+
+    // Overwriting works and replaces the content.
+    let mut meta = sample_meta();
+    meta.step = 99;
+    let new = vec![("policy.w".to_string(), f32_tensor(&[1.0, 2.0], &[2]))];
+    checkpoint::save(&path, &meta, &new).unwrap();
+    assert_eq!(dir_entries(&dir), ["ckpt.safetensors"]);
+    let ckpt = checkpoint::load(&path).unwrap();
+    assert_eq!(ckpt.meta.step, 99);
+    assert_eq!(ckpt.names().collect::<Vec<_>>(), ["policy.w"]);
+}
+
+#[test]
+fn non_finite_tensor_is_refused_and_existing_file_kept() {
+    let dir = test_dir("nan");
+    let path = save_sample(&dir);
+    let before = fs::read(&path).unwrap();
+
+    for (bad_name, bad) in [
+        (
+            "policy.linear1.bias",
+            f32_tensor(&[0.0, f32::NAN, 1.0, f32::NAN], &[4]),
+        ),
+        (
+            "critic.log_alpha",
+            Tensor::from_slice(&[1.0f64, f64::INFINITY], &[2], &Device::Cpu).unwrap(),
+        ),
+        ("policy.neg_inf", f32_tensor(&[f32::NEG_INFINITY], &[1])),
+    ] {
+        let mut tensors = sample_tensors();
+        tensors.retain(|(n, _)| n != bad_name);
+        tensors.push((bad_name.to_string(), bad));
+        let err = checkpoint::save(&path, &sample_meta(), &tensors).unwrap_err();
+        assert!(matches!(err, NlbacError::NonFinite(_)), "{err}");
+        assert_contains(&err.to_string(), &[bad_name, "non-finite"]);
+        assert_eq!(
+            fs::read(&path).unwrap(),
+            before,
+            "existing checkpoint changed"
+        );
+        assert_eq!(dir_entries(&dir), ["ckpt.safetensors"], "leftover files");
+    }
+}
+
+#[test]
+fn bad_names_and_missing_parent_are_refused() {
+    let dir = test_dir("bad_names");
+    let path = dir.join("c.safetensors");
+    let meta = sample_meta();
+    let t = || f32_tensor(&[1.0], &[1]);
+
+    let dup = vec![("policy.w".to_string(), t()), ("policy.w".to_string(), t())];
+    let msg = checkpoint::save(&path, &meta, &dup)
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["duplicate", "policy.w"]);
+
+    for bad in ["", "__metadata__", "policy..w", ".w", "w.", "a\nb"] {
+        let r = checkpoint::save(&path, &meta, &[(bad.to_string(), t())]);
+        assert!(r.is_err(), "name {bad:?} should be refused");
+    }
+    assert!(dir_entries(&dir).is_empty(), "nothing may be written");
+
+    let missing = dir.join("no_such_dir").join("c.safetensors");
+    let msg = checkpoint::save(&missing, &meta, &[("w".into(), t())])
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["no_such_dir", "does not exist"]);
+    assert!(
+        !dir.join("no_such_dir").exists(),
+        "parent must not be created"
+    );
+
+    let msg = checkpoint::save(&dir, &meta, &[("w".into(), t())])
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["directory"]);
+}
+
+// ---------------------------------------------------------------------------
+// Bad files: always an Err naming the problem, never a panic
+// ---------------------------------------------------------------------------
+
+#[test]
+fn missing_file() {
+    let dir = test_dir("missing");
+    let path = dir.join("nope.safetensors");
+    let msg = load_err(&path);
+    assert!(
+        matches!(checkpoint::load(&path), Err(NlbacError::Io { .. })),
+        "{msg}"
+    );
+    assert_contains(&msg, &["nope.safetensors"]);
+}
+
+#[test]
+fn empty_file() {
+    let dir = test_dir("empty");
+    let path = dir.join("empty.safetensors");
+    fs::write(&path, b"").unwrap();
+    assert_contains(&load_err(&path), &["empty"]);
+}
+
+#[test]
+fn truncated_file() {
+    let dir = test_dir("truncated");
+    let good = fs::read(save_sample(&dir)).unwrap();
+    let path = dir.join("half.safetensors");
+    fs::write(&path, &good[..good.len() / 2]).unwrap();
+    assert_contains(&load_err(&path), &["truncated"]);
+
+    // Header intact, only the last tensor byte missing.
+    fs::write(&path, &good[..good.len() - 1]).unwrap();
+    assert_contains(&load_err(&path), &["truncated"]);
+
+    // Only 5 bytes.
+    fs::write(&path, &good[..5]).unwrap();
+    assert_contains(&load_err(&path), &["5 bytes"]);
+
+    // Trailing garbage after a valid file.
+    let mut longer = good.clone();
+    longer.extend_from_slice(b"junk");
+    fs::write(&path, &longer).unwrap();
+    assert_contains(&load_err(&path), &["trailing"]);
+}
+
+#[test]
+fn corrupt_header() {
+    let dir = test_dir("corrupt_header");
+    let good = fs::read(save_sample(&dir)).unwrap();
+    let path = dir.join("corrupt.safetensors");
+
+    let mut ascii = good.clone();
+    ascii[8..40].copy_from_slice(b"#not json at all, just garbage!!");
+    fs::write(&path, &ascii).unwrap();
+    assert_contains(&load_err(&path), &["corrupt header"]);
+
+    let mut binary = good.clone();
+    let mut rng = XorShift(7);
+    binary[8..40].copy_from_slice(&rng.bytes(32));
+    binary[8] = 0xFF; // never valid UTF-8
+    fs::write(&path, &binary).unwrap();
+    assert_contains(&load_err(&path), &["corrupt header", "UTF-8"]);
+}
+
+#[test]
+fn random_garbage() {
+    let dir = test_dir("garbage");
+    let path = dir.join("garbage.safetensors");
+    let mut rng = XorShift(42);
+    fs::write(&path, rng.bytes(4096)).unwrap();
+    assert_contains(&load_err(&path), &["not a safetensors file"]);
+
+    // Garbage with a plausible length prefix.
+    let mut g = 100u64.to_le_bytes().to_vec();
+    g.extend(rng.bytes(300));
+    fs::write(&path, &g).unwrap();
+    assert_contains(&load_err(&path), &["corrupt header"]);
+
+    // A text file.
+    fs::write(&path, "hello, this is not a checkpoint\n").unwrap();
+    load_err(&path);
+}
+
+#[test]
+fn every_truncation_and_byte_corruption_is_handled_without_panic() {
+    let dir = test_dir("fuzz");
+    let path = dir.join("small.safetensors");
+    let tensors = vec![
+        ("policy.w".to_string(), f32_tensor(&[1.0, 2.0, 3.0], &[3])),
+        ("critic.b".to_string(), f32_tensor(&[4.0], &[1])),
+    ];
+    checkpoint::save(&path, &CheckpointMeta::new("a", "e", 1), &tensors).unwrap();
+    let good = fs::read(&path).unwrap();
+    let probe = dir.join("probe.safetensors");
+
+    for len in 0..good.len() {
+        fs::write(&probe, &good[..len]).unwrap();
+        load_err(&probe);
+    }
+    let mut rng = XorShift(99);
+    for i in 0..good.len() {
+        let mut b = good.clone();
+        b[i] ^= 1 << (rng.next() % 8);
+        fs::write(&probe, &b).unwrap();
+        // May succeed (e.g. a flipped tensor bit); must not panic.
+        let _ = checkpoint::load(&probe);
+        let _ = checkpoint::read_metadata_only(&probe);
+    }
+}
+
+#[test]
+fn wrong_format_version() {
+    let dir = test_dir("version");
+    let good = save_sample(&dir);
+    let path = dir.join("v99.safetensors");
+    rewrite_metadata(&good, &path, |m| {
+        m.insert("format_version".into(), "99".into());
+        true
+    });
+    let msg = load_err(&path);
+    assert_contains(
+        &msg,
+        &[&format!(
+            "format version 99, this build reads {FORMAT_VERSION}"
+        )],
+    );
+
+    rewrite_metadata(&good, &path, |m| {
+        m.insert("format_version".into(), "one".into());
+        true
+    });
+    assert_contains(&load_err(&path), &["format_version", "\"one\""]);
+}
+
+#[test]
+fn plain_safetensors_file_is_not_a_checkpoint() {
+    let dir = test_dir("plain");
+    let good = save_sample(&dir);
+    let path = dir.join("plain.safetensors");
+    rewrite_metadata(&good, &path, |_| false);
+    assert_contains(&load_err(&path), &["not an nlbac checkpoint"]);
+
+    // Metadata present but from another tool.
+    rewrite_metadata(&good, &path, |m| {
+        m.clear();
+        m.insert("format".into(), "pt".into());
+        true
+    });
+    assert_contains(&load_err(&path), &["not an nlbac checkpoint", "\"pt\""]);
+
+    // candle's own writer (no metadata).
+    let t = f32_tensor(&[1.0, 2.0], &[2]);
+    t.save_safetensors("w", &path).unwrap();
+    assert_contains(&load_err(&path), &["not an nlbac checkpoint"]);
+}
+
+#[test]
+fn missing_or_malformed_metadata_fields() {
+    let dir = test_dir("fields");
+    let good = save_sample(&dir);
+    let path = dir.join("f.safetensors");
+
+    for key in [
+        "algo",
+        "env",
+        "seed",
+        "episode",
+        "step",
+        "config",
+        "state",
+        "crate_version",
+    ] {
+        rewrite_metadata(&good, &path, |m| {
+            m.remove(key);
+            true
+        });
+        assert_contains(&load_err(&path), &[&format!("`{key}`")]);
+    }
+
+    rewrite_metadata(&good, &path, |m| {
+        m.insert("seed".into(), "-3".into());
+        true
+    });
+    assert_contains(&load_err(&path), &["seed", "-3"]);
+
+    rewrite_metadata(&good, &path, |m| {
+        m.insert("config".into(), "{\"lr\": 0.1,".into());
+        true
+    });
+    assert_contains(&load_err(&path), &["config", "not valid JSON"]);
+
+    rewrite_metadata(&good, &path, |m| {
+        m.insert("state".into(), "NaN".into());
+        true
+    });
+    assert_contains(&load_err(&path), &["state", "not valid JSON"]);
+}
+
+// ---------------------------------------------------------------------------
+// Accessor errors
+// ---------------------------------------------------------------------------
+
+fn loaded_sample(test: &str) -> Checkpoint {
+    let dir = test_dir(test);
+    checkpoint::load(&save_sample(&dir)).unwrap()
+}
+
+#[test]
+fn expect_kind_names_both_sides() {
+    let ckpt = loaded_sample("kind");
+    let msg = ckpt
+        .expect_kind("sac", "car_following")
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["\"nlbac\"", "\"sac\"", "algo"]);
+
+    let msg = ckpt
+        .expect_kind("nlbac", "pendulum")
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["\"car_following\"", "\"pendulum\"", "env"]);
+
+    let msg = ckpt
+        .expect_kind("cpo", "quadrotor")
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["nlbac", "cpo", "car_following", "quadrotor"]);
+}
+
+#[test]
+fn missing_tensor_lists_similar_names() {
+    let ckpt = loaded_sample("missing_tensor");
+    let msg = ckpt
+        .tensor("policy.linear1.wieght", &[4, 3])
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["policy.linear1.wieght", "policy.linear1.weight"]);
+
+    let msg = ckpt
+        .tensor("zzzzzzzzzzzzzzzzzzzzzzzzzz", &[1])
+        .unwrap_err()
+        .to_string();
+    assert_contains(&msg, &["zzzzzzzzzzzzzzzzzzzzzzzzzz", "names include"]);
+    assert!(ckpt.get("policy.linear1.wieght").is_none());
+}
+
+#[test]
+fn wrong_shape_names_expected_and_got() {
+    let ckpt = loaded_sample("wrong_shape");
+    let err = ckpt.tensor("policy.linear1.weight", &[3, 4]).unwrap_err();
+    assert!(matches!(err, NlbacError::Shape { .. }), "{err}");
+    assert_contains(
+        &err.to_string(),
+        &["policy.linear1.weight", "expected [3, 4]", "got [4, 3]"],
+    );
+    assert!(ckpt.tensor("policy.linear1.bias", &[4, 1]).is_err());
+    assert!(ckpt.tensor("scalar", &[]).is_ok());
+    assert!(ckpt.tensor("scalar", &[1]).is_err());
+}
+
+// ---------------------------------------------------------------------------
+// Python interoperability
+// ---------------------------------------------------------------------------
+
+fn python_has_safetensors() -> bool {
+    Command::new("python3")
+        .args(["-c", "import safetensors, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
+}
+
+#[test]
+fn python_safetensors_reads_the_checkpoint() {
+    if !python_has_safetensors() {
+        eprintln!(
+            "note: skipping Python interop check: `python3 -c \"import safetensors, numpy\"` \
+             failed (pip install safetensors numpy to run it)"
+        );
+        return;
+    }
+    let dir = test_dir("python");
+    let path = save_sample(&dir);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_checkpoint.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(&path)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "check_checkpoint.py failed ({}):\nstdout: {stdout}\nstderr: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["problems"], json!([]));
+
+    // Names, shapes, dtypes and values (bits of the first few elements).
+    let py = report["tensors"].as_object().unwrap();
+    let saved = sample_tensors();
+    let py_names: BTreeSet<&str> = py.keys().map(String::as_str).collect();
+    let names: BTreeSet<&str> = saved.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(py_names, names);
+    for (name, t) in &saved {
+        let entry = &py[name.as_str()];
+        let shape: Vec<usize> = serde_json::from_value(entry["shape"].clone()).unwrap();
+        assert_eq!(shape, t.dims(), "{name}");
+        let dtype = match t.dtype() {
+            DType::F32 => "float32",
+            DType::F64 => "float64",
+            DType::I64 => "int64",
+            DType::U32 => "uint32",
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(entry["dtype"], dtype, "{name}");
+        let py_bits: Vec<u64> = entry["head_bits"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|b| u64::from_str_radix(b.as_str().unwrap(), 16).unwrap())
+            .collect();
+        let ours: Vec<u64> = bits(t).into_iter().take(8).collect();
+        assert_eq!(py_bits, ours, "{name}");
+    }
+    let head = &py["policy.linear1.bias"]["head"];
+    assert_eq!(head[3].as_f64(), Some(f64::from(-0.4f32)));
+    assert_eq!(py["optim.step"]["head"][0].as_i64(), Some(i64::MIN));
+
+    // Metadata keys and values.
+    let meta = report["metadata"].as_object().unwrap();
+    let keys: BTreeSet<&str> = meta.keys().map(String::as_str).collect();
+    let expected_keys: BTreeSet<&str> = [
+        "format",
+        "format_version",
+        "crate_version",
+        "algo",
+        "env",
+        "seed",
+        "episode",
+        "step",
+        "config",
+        "state",
+    ]
+    .into_iter()
+    .collect();
+    assert_eq!(keys, expected_keys);
+    assert_eq!(meta["format"], "nlbac-checkpoint");
+    assert_eq!(meta["format_version"], FORMAT_VERSION.to_string());
+    assert_eq!(meta["crate_version"], env!("CARGO_PKG_VERSION"));
+    assert_eq!(meta["algo"], "nlbac");
+    assert_eq!(meta["env"], "car_following");
+    assert_eq!(meta["seed"], "12345678901234567890");
+    assert_eq!(meta["episode"], "17");
+    assert_eq!(meta["step"], "4321");
+    // Python's JSON reading of `config` agrees with ours (its floats are short).
+    assert_eq!(report["parsed"]["config"], sample_meta().config);
+    assert_eq!(
+        report["parsed"]["state"]["u64_max"].as_u64(),
+        Some(u64::MAX)
+    );
+}
