@@ -1,1 +1,122 @@
-fn main() {}
+//! Micro-benchmarks of the hot paths: an NLBAC update at batch 256 / hidden
+//! 256 (critic, Lyapunov net, both policies through two NODE steps, targets;
+//! no NODE training step), a NODE training step on 32768 samples (forward,
+//! backward, Adam), a policy sample at batch 1 (the acting path), replay
+//! sampling and one environment step.
+//!
+//! `RAYON_NUM_THREADS=1 cargo run --release --example bench -- [--reps N] [--only NAME]`
+//! prints the median and the interquartile range of each, in milliseconds.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use nlbac::algo::nlbac::train::{agent_spec, default_constraints};
+use nlbac::algo::nlbac::{NlbacAgent, NlbacConfig, UpdateInputs, UpdateNoise};
+use nlbac::buffer::{ReplayMemory, Transition, TransitionDims};
+use nlbac::env::{make_env, Env};
+use nlbac::rng::{seeded, standard_normal_f32, SeedRng};
+use rand::Rng;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn quartiles(mut v: Vec<f64>) -> (f64, f64, f64) {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    (q(0.5), q(0.25), q(0.75))
+}
+
+fn time<F: FnMut() -> nlbac::Result<()>>(name: &str, reps: usize, mut f: F) -> nlbac::Result<()> {
+    f()?; // warm-up
+    let mut t = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let s = Instant::now();
+        f()?;
+        t.push(s.elapsed().as_secs_f64() * 1e3);
+    }
+    let (med, q1, q3) = quartiles(t);
+    println!("{name:<42} median {med:9.3} ms   IQR [{q1:.3}, {q3:.3}]   (n = {reps})");
+    Ok(())
+}
+
+/// A memory filled with `n` transitions of a random-action rollout.
+fn filled_memory(env: &mut dyn Env, n: usize, rng: &mut SeedRng) -> nlbac::Result<ReplayMemory> {
+    let s = env.spec().clone();
+    let mut mem = ReplayMemory::new(TransitionDims { obs: s.obs_dim, act: s.act_dim, lyapunov: s.lyapunov_dim }, n);
+    let mut obs = env.reset(rng)?;
+    for k in 0..n {
+        let u = rng.random_range(-3.0..3.0f32);
+        let step = env.step(&[u as f64])?;
+        let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+        mem.push(&Transition {
+            obs: f(&obs),
+            action: vec![u],
+            reward: step.reward as f32,
+            lyapunov_cost: step.lyapunov_cost as f32,
+            lyapunov_input: f(&step.lyapunov_input_before),
+            next_lyapunov_input: f(&step.lyapunov_input_after),
+            next_obs: f(&step.obs),
+            mask: 1.0,
+            t: ((k % 300) as f64 * s.dt) as f32,
+            next_t: ((k % 300 + 1) as f64 * s.dt) as f32,
+        })?;
+        obs = if step.done { env.reset(rng)? } else { step.obs };
+    }
+    Ok(mem)
+}
+
+fn main() -> nlbac::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let arg = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let reps: usize = arg("--reps").and_then(|s| s.parse().ok()).unwrap_or(30);
+    let only = arg("--only");
+    let run = |name: &str| only.as_deref().is_none_or(|o| name.contains(o));
+
+    let mut env = make_env("car-following")?;
+    let cfg = NlbacConfig::default();
+    let mut rng = seeded(0);
+    let spec = agent_spec(env.as_ref())?;
+    let mut agent = NlbacAgent::new(cfg.clone(), spec, default_constraints("car-following", &cfg)?, &mut rng)?;
+    let memory = filled_memory(env.as_mut(), 32768, &mut rng)?;
+    let batch = memory.gather(&memory.sample_indices(&mut rng, 256)?)?;
+    let node_batch = memory.gather(&memory.sample_indices(&mut rng, 32768)?)?;
+    println!("RAYON_NUM_THREADS={}", std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into()));
+
+    if run("update") {
+        time("nlbac update (batch 256, no NODE step)", reps, || {
+            if agent.node_step_due() {
+                agent.updates += 1;
+            }
+            let noise = UpdateNoise::draw(&mut rng, 256, 1, agent.rollout_draws())?;
+            agent.update(&UpdateInputs { batch: &batch, node_batch: None, noise: &noise }).map(|_| ())
+        })?;
+    }
+    if run("node") {
+        time("NODE training step (32768 samples)", reps.min(20), || agent.node_step(&node_batch).map(|_| ()))?;
+    }
+    if run("policy") {
+        let obs = Tensor::from_vec(vec![0.3f32; 10], (1, 10), &Device::Cpu)?;
+        time("policy sample, batch 1 (acting)", reps * 10, || {
+            let eps = Tensor::from_vec(standard_normal_f32(&mut rng, 1), (1, 1), &Device::Cpu)?;
+            agent.primary.policy.sample(&obs, &eps).map(|_| ())
+        })?;
+    }
+    if run("sample") {
+        time("replay sample + gather (256 of 32768)", reps * 10, || {
+            let idx = memory.sample_indices(&mut rng, 256)?;
+            memory.gather(&idx).map(|_| ())
+        })?;
+    }
+    if run("env") {
+        env.reset(&mut rng)?;
+        time("env step (x1000)", reps, || {
+            for _ in 0..1000 {
+                if env.step(&[0.1])?.done {
+                    env.reset(&mut rng)?;
+                }
+            }
+            Ok(())
+        })?;
+    }
+    Ok(())
+}

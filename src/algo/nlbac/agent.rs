@@ -291,6 +291,16 @@ impl NlbacAgent {
         Ok(state.broadcast_div(&self.obs_scale)?)
     }
 
+    /// One full-batch Adam step of the NODE on `nb` (observations are mapped
+    /// to states); returns the MSE before the step.
+    pub fn node_step(&mut self, nb: &Batch) -> Result<f32> {
+        let k = self.updates;
+        let x = self.obs_to_state(&nb.obs)?;
+        let x_next = self.obs_to_state(&nb.next_obs)?;
+        let mse = self.node.train_step(&mut self.node_opt, &x, &nb.action, &nb.t, &x_next).map_err(|e| context(k, "node", e))?;
+        finite(mse, k, "node", "node_mse")
+    }
+
     /// One NLBAC update. See the module doc for the order of operations.
     pub fn update(&mut self, inputs: &UpdateInputs) -> Result<UpdateRecord> {
         let k = self.updates;
@@ -303,13 +313,7 @@ impl NlbacAgent {
             let nb = inputs.node_batch.ok_or_else(|| {
                 NlbacError::InvalidArgument(format!("update {k} is a NODE step but no NODE batch was given"))
             })?;
-            let x = self.obs_to_state(&nb.obs)?;
-            let x_next = self.obs_to_state(&nb.next_obs)?;
-            let mse = self
-                .node
-                .train_step(&mut self.node_opt, &x, &nb.action, &nb.t, &x_next)
-                .map_err(|e| context(k, "node", e))?;
-            Some(finite(mse, k, "node", "node_mse")?)
+            Some(self.node_step(nb)?)
         } else {
             None
         };
