@@ -1,1 +1,297 @@
-fn main() {}
+//! Reproduce the paper's Fig. 1: per-episode reward and safety violations on
+//! Simulated Car Following, mean +- std over seeds.
+//!
+//! ```text
+//! cargo run --release --example reproduce_fig1                 # short: 2 seeds x 25 episodes
+//! cargo run --release --example reproduce_fig1 -- --full       # 10 seeds x 200 episodes
+//! cargo run --release --example reproduce_fig1 -- --reference-check   # seeds 0-2 x 60 episodes vs the authors' curves
+//! cargo run --release --example reproduce_fig1 -- --plot-only  # redraw from experiments/results/ alone
+//! ```
+//! Other flags: `--seeds N`, `--episodes N`, `--methods nlbac,...`,
+//! `--jobs J` (parallel processes, default: the number of cores),
+//! `--shard K/N` (run only every N-th job starting at the K-th, 1-based, for
+//! job arrays), `--results DIR` (default `experiments/results`), `--figure STEM`
+//! (default `paper/fig1`).
+//!
+//! Every (method, seed) is an independent single-threaded child process
+//! (`RAYON_NUM_THREADS=1`) writing `DIR/<method>/s<seed>/`; complete runs are
+//! skipped and partial ones resumed from their last checkpoint. Each run
+//! directory gets a `run.json` with the command, the commit and its wall time.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::Instant;
+
+use nlbac::cli::train::{run_train, TrainOptions};
+use plotters::style::RGBColor;
+use nlbac::report::{method_color, plot_reward_violations, read_csv_columns, window_means, Series};
+use nlbac::{NlbacError, Result};
+use serde_json::json;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+struct Args {
+    seeds: Vec<u64>,
+    episodes: u64,
+    methods: Vec<String>,
+    jobs: usize,
+    shard: (usize, usize),
+    plot_only: bool,
+    reference_check: bool,
+    results: PathBuf,
+    figure: PathBuf,
+}
+
+fn parse_args(argv: &[String]) -> Result<Args> {
+    let bad = |m: String| NlbacError::InvalidArgument(m);
+    let value = |flag: &str| -> Result<Option<String>> {
+        match argv.iter().position(|a| a == flag) {
+            None => Ok(None),
+            Some(i) => argv.get(i + 1).cloned().map(Some).ok_or_else(|| bad(format!("{flag} needs a value"))),
+        }
+    };
+    let known = [
+        "--full", "--plot-only", "--reference-check", "--seeds", "--episodes", "--methods", "--jobs", "--shard", "--results", "--figure",
+    ];
+    let mut i = 0;
+    while i < argv.len() {
+        let a = argv[i].as_str();
+        if !known.contains(&a) {
+            return Err(bad(format!("unknown argument `{a}`; known: {}", known.join(" "))));
+        }
+        i += if matches!(a, "--full" | "--plot-only" | "--reference-check") { 1 } else { 2 };
+    }
+    let has = |f: &str| argv.iter().any(|a| a == f);
+    let reference_check = has("--reference-check");
+    let (mut n_seeds, mut episodes) = if has("--full") { (10, 200) } else if reference_check { (3, 60) } else { (2, 25) };
+    if let Some(v) = value("--seeds")? {
+        n_seeds = v.parse().map_err(|_| bad(format!("--seeds `{v}` is not a count")))?;
+    }
+    if let Some(v) = value("--episodes")? {
+        episodes = v.parse().map_err(|_| bad(format!("--episodes `{v}` is not a count")))?;
+    }
+    let methods = value("--methods")?.unwrap_or_else(|| "nlbac".into()).split(',').map(str::to_string).collect();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let jobs = match value("--jobs")? {
+        Some(v) => v.parse().map_err(|_| bad(format!("--jobs `{v}` is not a count")))?,
+        None => cores,
+    };
+    let shard = match value("--shard")? {
+        None => (1, 1),
+        Some(v) => {
+            let (k, n) = v.split_once('/').ok_or_else(|| bad(format!("--shard `{v}` is not K/N")))?;
+            let k: usize = k.parse().map_err(|_| bad(format!("--shard `{v}` is not K/N")))?;
+            let n: usize = n.parse().map_err(|_| bad(format!("--shard `{v}` is not K/N")))?;
+            if n == 0 || k == 0 || k > n {
+                return Err(bad(format!("--shard {v}: need 1 <= K <= N")));
+            }
+            (k, n)
+        }
+    };
+    let default_figure = if reference_check { "paper/reference_check" } else { "paper/fig1" };
+    Ok(Args {
+        seeds: (0..n_seeds).collect(),
+        episodes,
+        methods,
+        jobs: jobs.max(1),
+        shard,
+        plot_only: has("--plot-only"),
+        reference_check,
+        results: PathBuf::from(value("--results")?.unwrap_or_else(|| "experiments/results".into())),
+        figure: PathBuf::from(value("--figure")?.unwrap_or_else(|| default_figure.into())),
+    })
+}
+
+/// `git rev-parse HEAD`, with `-dirty` when the work tree has changes.
+fn commit() -> String {
+    let out = |args: &[&str]| Command::new("git").args(args).output().ok().filter(|o| o.status.success());
+    let head = out(&["rev-parse", "--short", "HEAD"]).map_or("unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    let dirty = out(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|o| !o.stdout.is_empty());
+    if dirty { format!("{head}-dirty") } else { head }
+}
+
+fn run_dir(results: &Path, method: &str, seed: u64) -> PathBuf {
+    results.join(method).join(format!("s{seed}"))
+}
+
+fn completed_episodes(dir: &Path) -> usize {
+    read_csv_columns(&dir.join("progress.csv")).ok().and_then(|c| c.get("episode").map(Vec::len)).unwrap_or(0)
+}
+
+/// The child process: one (method, seed) run, resumable.
+fn worker(argv: &[String]) -> Result<()> {
+    let get = |f: &str| argv.iter().position(|a| a == f).and_then(|i| argv.get(i + 1)).cloned().unwrap_or_default();
+    let out = PathBuf::from(get("--out"));
+    let seed: u64 = get("--seed").parse().map_err(|_| NlbacError::InvalidArgument("worker --seed".into()))?;
+    let episodes: u64 = get("--episodes").parse().map_err(|_| NlbacError::InvalidArgument("worker --episodes".into()))?;
+    let started = Instant::now();
+    let opts = TrainOptions {
+        algo: get("--method"),
+        env: "car-following".into(),
+        seed,
+        episodes,
+        out: out.clone(),
+        config: None,
+        resume: true,
+        force: false,
+        checkpoint_every: 10,
+        progress: false,
+    };
+    run_train(&opts)?;
+    let wall = read_csv_columns(&out.join("progress.csv"))?.get("wall_seconds").and_then(|v| v.last().copied()).unwrap_or(f64::NAN);
+    let info = json!({
+        "command": format!("nlbac train --algo {} --env car-following --seed {seed} --episodes {episodes} --out {} --resume", opts.algo, out.display()),
+        "launched_by": "cargo run --release --example reproduce_fig1",
+        "commit": commit(),
+        "episodes": episodes,
+        "wall_seconds_total": wall,
+        "wall_seconds_this_session": started.elapsed().as_secs_f64(),
+        "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
+    });
+    let text = serde_json::to_string_pretty(&info).map_err(|e| NlbacError::json("run.json", e))?;
+    nlbac::util::write_atomic(&out.join("run.json"), text.as_bytes())
+}
+
+fn spawn(method: &str, seed: u64, episodes: u64, dir: &Path) -> Result<Child> {
+    let exe = std::env::current_exe().map_err(|e| NlbacError::io("current_exe", e))?;
+    Command::new(exe)
+        .args(["--worker", "--method", method, "--seed", &seed.to_string(), "--episodes", &episodes.to_string()])
+        .arg("--out")
+        .arg(dir)
+        .env("RAYON_NUM_THREADS", "1")
+        .spawn()
+        .map_err(|e| NlbacError::io("spawn worker", e))
+}
+
+fn train_all(args: &Args) -> Result<()> {
+    let jobs: Vec<(String, u64)> = args
+        .methods
+        .iter()
+        .flat_map(|m| args.seeds.iter().map(move |s| (m.clone(), *s)))
+        .enumerate()
+        .filter(|(i, _)| i % args.shard.1 == args.shard.0 - 1)
+        .map(|(_, j)| j)
+        .collect();
+    let started = Instant::now();
+    let mut pending: Vec<(String, u64)> = Vec::new();
+    for (m, s) in jobs {
+        let dir = run_dir(&args.results, &m, s);
+        let done = completed_episodes(&dir);
+        if done as u64 >= args.episodes && dir.join("run.json").exists() {
+            println!("{m} seed {s}: complete ({done} episodes), skipped");
+        } else {
+            println!("{m} seed {s}: {} ({done} of {} episodes logged)", if done > 0 { "resuming" } else { "starting" }, args.episodes);
+            pending.push((m, s));
+        }
+    }
+    let mut running: Vec<(String, u64, Child)> = Vec::new();
+    let mut failures = Vec::new();
+    while !pending.is_empty() || !running.is_empty() {
+        while running.len() < args.jobs && !pending.is_empty() {
+            let (m, s) = pending.remove(0);
+            let dir = run_dir(&args.results, &m, s);
+            std::fs::create_dir_all(&dir).map_err(|e| NlbacError::io(&dir, e))?;
+            running.push((m.clone(), s, spawn(&m, s, args.episodes, &dir)?));
+        }
+        let (m, s, mut child) = running.remove(0);
+        let status = child.wait().map_err(|e| NlbacError::io("wait worker", e))?;
+        if status.success() {
+            println!("{m} seed {s}: finished ({:.0} s into the job)", started.elapsed().as_secs_f64());
+        } else {
+            failures.push(format!("{m} seed {s}: {status}"));
+        }
+    }
+    println!("training wall time of the whole job: {:.1} s ({} parallel processes)", started.elapsed().as_secs_f64(), args.jobs);
+    if failures.is_empty() {
+        Ok(())
+    } else {
+        Err(NlbacError::InvalidArgument(format!("runs failed: {}", failures.join("; "))))
+    }
+}
+
+fn load_series(args: &Args, method: &str) -> Result<Series> {
+    let (mut reward, mut violations) = (Vec::new(), Vec::new());
+    for &s in &args.seeds {
+        let path = run_dir(&args.results, method, s).join("progress.csv");
+        if !path.exists() {
+            continue;
+        }
+        let cols = read_csv_columns(&path)?;
+        let take = |name: &str| -> Vec<f64> { cols.get(name).map(|v| v.iter().take(args.episodes as usize).copied().collect()).unwrap_or_default() };
+        reward.push(take("reward"));
+        violations.push(take("violations"));
+    }
+    Ok(Series { label: format!("{} ({} seeds)", method.to_uppercase(), reward.len()), color: method_color(method), reward, violations })
+}
+
+fn reference_series(dir: &Path) -> Result<Series> {
+    let (mut reward, mut violations) = (Vec::new(), Vec::new());
+    for s in 0..3 {
+        let cols = read_csv_columns(&dir.join(format!("seed{s}.csv")))?;
+        reward.push(cols.get("reward").cloned().unwrap_or_default());
+        violations.push(cols.get("violations").cloned().unwrap_or_default());
+    }
+    Ok(Series { label: "authors' PyTorch code (3 seeds)".into(), color: RGBColor(90, 90, 90), reward, violations })
+}
+
+
+/// Window-mean table of ours vs the reference, per seed and window of 10.
+fn reference_table(ours: &Series, theirs: &Series) -> String {
+    let mut md = String::from("| seed | source | 0-9 | 10-19 | 20-29 | 30-39 | 40-49 | 50-59 |\n|---|---|---|---|---|---|---|---|\n");
+    for s in 0..3 {
+        for (name, src) in [("ours", ours), ("reference", theirs)] {
+            let (Some(r), Some(v)) = (src.reward.get(s), src.violations.get(s)) else { continue };
+            let cells: Vec<String> = window_means(r, 10)
+                .iter()
+                .zip(window_means(v, 10))
+                .map(|(a, b)| format!("{a:.1} / {b:.1}"))
+                .collect();
+            md.push_str(&format!("| {s} | {name} | {} |\n", cells.join(" | ")));
+        }
+    }
+    md
+}
+
+fn main() -> std::process::ExitCode {
+    let argv: Vec<String> = std::env::args().skip(1).collect();
+    let result = if argv.first().map(String::as_str) == Some("--worker") { worker(&argv) } else { orchestrate(&argv) };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn orchestrate(argv: &[String]) -> Result<()> {
+    let args = parse_args(argv)?;
+    if !args.plot_only {
+        train_all(&args)?;
+    }
+    let mut series = args.methods.iter().map(|m| load_series(&args, m)).collect::<Result<Vec<_>>>()?;
+    let command = format!("cargo run --release --example reproduce_fig1 -- {}", argv.join(" "));
+    let title;
+    let mut extra = serde_json::Value::Null;
+    if args.reference_check {
+        let reference = reference_series(Path::new("../shared/spec/reference_curves"))?;
+        let table = reference_table(&series[0], &reference);
+        println!("{table}");
+        let md_path = args.figure.with_extension("md");
+        let md = format!("# NLBAC vs the authors' code, windows of 10 episodes (reward / violations)\n\nMade by `{command}` at commit {}.\n\n{table}", commit());
+        nlbac::util::write_atomic(&md_path, md.as_bytes())?;
+        extra = json!({ "table": md_path.display().to_string() });
+        series.push(reference);
+        title = "NLBAC (ours, Rust) vs the authors' PyTorch code, Simulated Car Following".to_string();
+    } else {
+        title = format!("Simulated Car Following: mean +- std over {} seeds", args.seeds.len());
+    }
+    plot_reward_violations(&args.figure, &title, &series, args.episodes as usize)?;
+    let meta = json!({ "command": command, "commit": commit(), "seeds": args.seeds, "episodes": args.episodes,
+                       "methods": args.methods, "results": args.results.display().to_string(), "extra": extra });
+    let text = serde_json::to_string_pretty(&meta).map_err(|e| NlbacError::json("figure meta", e))?;
+    nlbac::util::write_atomic(&args.figure.with_extension("json"), text.as_bytes())?;
+    println!("figure: {}.png / .svg", args.figure.display());
+    Ok(())
+}

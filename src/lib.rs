@@ -20,6 +20,7 @@
 //! - [`buffer`]: column-wise replay memories with Rust-side batch gathering.
 //! - [`algo`]: NLBAC (agent, update, switching rule, trainer).
 //! - [`record`]: `progress.csv` rows.
+//! - [`report`]: reading runs back, seed aggregation, the two-panel figures.
 //! - [`cli`]: the `nlbac` subcommands as library functions.
 //! - [`checkpoint`]: safetensors checkpoints with a metadata header.
 
@@ -35,6 +36,7 @@ pub mod nn;
 pub mod ode;
 pub mod optim;
 pub mod record;
+pub mod report;
 pub mod rng;
 pub mod util;
 

@@ -532,21 +532,31 @@ fn policy_log_std_is_clamped() {
     let (_, ls) = pol.forward(&obs).unwrap();
     assert_eq!(flat(&ls), vec![-20.0; 4]);
 
-    // With log_std clamped at -20 the sample is the mean (std = 2e-9) and the
-    // log-prob uses log_std = -20: logp = sum(-0.5 e^2 + 20 - 0.5 ln 2pi - ln(3(1-y^2)+1e-6)).
-    let eps = tensor(&[0.3, -1.2, 0.7, 2.0], &[2, 2]);
-    let s = pol.sample(&obs, &eps).unwrap();
+    // With log_std clamped at 2 the log-prob must use log_std = 2 (std = e^2):
+    // logp = sum(-0.5 e^2 - 2 - 0.5 ln 2pi - ln(3(1-y^2)+1e-6)), y = tanh(mean + e^2 eps).
+    // (At the lower clamp std = 2e-9 and x - mean cancels catastrophically in
+    // f32, in PyTorch as here, so that end is only checked through forward.)
+    with_log_std_bias(&pol, 1000.0);
+    // Choose eps so that x = mean + std eps lands at moderate values (|x| < 1.2),
+    // away from tanh saturation where f32 and f64 corrections differ.
     let (mean, _) = pol.forward(&obs).unwrap();
     let mean = flat(&mean);
+    let targets = [0.3f32, -0.5, 0.8, -1.1];
+    let e_vals: Vec<f32> = (0..4).map(|k| (targets[k] - mean[k]) / 2.0f32.exp()).collect();
+    let eps = tensor(&e_vals, &[2, 2]);
+    let s = pol.sample(&obs, &eps).unwrap();
     let e = flat(&eps);
     let lp = flat(&s.log_prob);
+    let act = flat(&s.action);
     let ln2pi = (2.0 * std::f64::consts::PI).ln();
+    let std = 2.0f64.exp();
     for r in 0..2 {
         let mut want = 0.0;
         for j in 0..2 {
             let k = r * 2 + j;
-            let y = (mean[k] as f64).tanh();
-            want += -0.5 * (e[k] as f64).powi(2) + 20.0 - 0.5 * ln2pi - (3.0 * (1.0 - y * y) + 1e-6).ln();
+            let y = (mean[k] as f64 + std * e[k] as f64).tanh();
+            assert_close(act[k] as f64, 3.0 * y, 1e-5, "clamped action");
+            want += -0.5 * (e[k] as f64).powi(2) - 2.0 - 0.5 * ln2pi - (3.0 * (1.0 - y * y) + 1e-6).ln();
         }
         assert_close(lp[r] as f64, want, 1e-4, "clamped log-prob");
     }

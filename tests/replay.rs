@@ -1,5 +1,6 @@
 //! `nlbac::env::replay`: golden reproduction through the JSON-lines output,
-//! input validation messages, and the exact JSON number parser.
+//! input validation messages, and `parse_json` (serde_json: exact rounding,
+//! located error messages).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -42,10 +43,7 @@ fn replay_text(text: &str) -> Result<Vec<Value>, String> {
     match run_replay("car-following", &file.0, &mut out) {
         Ok(n) => {
             let s = String::from_utf8(out).unwrap();
-            let lines: Vec<Value> = s
-                .lines()
-                .map(|l| parse_json(l, "line").unwrap())
-                .collect();
+            let lines: Vec<Value> = s.lines().map(|l| parse_json(l, "line").unwrap()).collect();
             assert_eq!(lines.len(), n);
             assert!(s.is_empty() || s.ends_with('\n'));
             Ok(lines)
@@ -216,24 +214,40 @@ fn malformed_inputs_name_the_problem() {
         "{err}"
     );
 
-    // Syntax errors: line and column.
-    assert_err_contains("{\"initial_state\": [1, 2,,]}", &["line 1 column 25"]);
+    // Syntax errors: serde_json's message with line and column, and the path
+    // of the value being read.
+    assert_err_contains(
+        "{\"initial_state\": [1, 2,,]}",
+        &["initial_state[2]", "expected value", "line 1 column 25"],
+    );
     assert_err_contains(
         "{\n  \"actions\": [[1.0],]\n}",
-        &["line 2", "expected a JSON value"],
+        &["actions", "trailing comma", "line 2 column 21"],
     );
-    assert_err_contains("", &["line 1 column 1"]);
+    assert_err_contains("", &["EOF", "line 1 column 0", "the input is empty"]);
+    assert_err_contains(" \n ", &["EOF", "line 2 column 1", "the input is empty"]);
     assert_err_contains(
         &format!(r#"{{"initial_state": {STATE}, "actions": []}} x"#),
-        &["trailing"],
+        &["trailing characters", "line 1 column 70"],
     );
+    // serde_json would keep the last of duplicate keys; parse_json refuses them.
     assert_err_contains(
         r#"{"actions": [], "actions": []}"#,
-        &["duplicate", "actions"],
+        &["duplicate key \"actions\"", "line 1 column 25"],
     );
     assert_err_contains(
-        r#"{"actions": [NaN]}"#,
-        &["expected a JSON value", "actions[0]"],
+        r#"{"actions": [[NaN]]}"#,
+        &[
+            "actions[0][0]",
+            "expected value",
+            "line 1 column 15",
+            "\"NaN\"",
+            "non-finite",
+        ],
+    );
+    assert_err_contains(
+        &format!(r#"{{"initial_state": {STATE}, "t0": -Infinity, "actions": []}}"#),
+        &["t0", "\"-Infinity\"", "non-finite", "line 1 column 62"],
     );
 
     // Schema errors.
@@ -284,18 +298,28 @@ fn malformed_inputs_name_the_problem() {
         &["t0", "finite"],
     );
 
-    // Numbers outside the f64 range would parse to infinity: rejected, located.
+    // Numbers outside the f64 range would parse to infinity: rejected, located
+    // (path, line and column) and quoted.
     assert_err_contains(
         &format!(r#"{{"initial_state": {STATE}, "actions": [[0.0], [1e400]]}}"#),
-        &["non-finite", "actions[1][0]", "1e400"],
+        &[
+            "non-finite number 1e400",
+            "actions[1][0]",
+            "f64 range",
+            "line 1 column 79",
+        ],
     );
     assert_err_contains(
         r#"{"initial_state": [1,2,3,4,5,6,7,8,9,-1e999], "actions": []}"#,
-        &["non-finite", "initial_state[9]"],
+        &[
+            "non-finite number -1e999",
+            "initial_state[9]",
+            "line 1 column 43",
+        ],
     );
     assert_err_contains(
-        &format!(r#"{{"initial_state": {STATE}, "t0": 1e309, "actions": []}}"#),
-        &["non-finite", "t0"],
+        &format!("{{\"initial_state\": {STATE},\n \"t0\": 1e309,\n \"actions\": []}}"),
+        &["non-finite number 1e309", ": t0:", "line 2 column 12"],
     );
 
     // A finite but huge action overflows the reward: refused rather than printed as null.
@@ -328,9 +352,7 @@ fn json_parser_rounds_correctly() {
         assert_eq!(x.to_bits(), want.to_bits(), "{c}");
     }
     assert_eq!(
-        parse_json("18446744073709551615", "c")
-            .unwrap()
-            .as_u64(),
+        parse_json("18446744073709551615", "c").unwrap().as_u64(),
         Some(u64::MAX)
     );
     assert_eq!(parse_json("-42", "c").unwrap().as_i64(), Some(-42));
@@ -341,59 +363,59 @@ fn json_parser_rounds_correctly() {
     let theirs: Value = serde_json::from_str(doc).unwrap();
     assert_eq!(ours, theirs);
 
-    for bad in [
-        "01",
-        "1.",
-        ".5",
-        "-",
-        "1e",
-        "+1",
-        "[1,]",
-        "{\"a\":1,}",
-        "\"\\x\"",
-        "\"\\ud800\"",
-        "\"a\nb\"",
-        "tru",
-        "[1 2]",
-        "{1: 2}",
-        "\"abc",
+    // Invalid JSON: serde_json's own message, with "line L column C". (No
+    // case needed removing; `"a<newline>b"` is reported at line 2 column 0
+    // because serde_json counts the raw newline before rejecting it.)
+    for (bad, want) in [
+        ("01", "invalid number at line 1 column 2"),
+        ("1.", "EOF while parsing a value at line 1 column 2"),
+        (".5", "expected value at line 1 column 1"),
+        ("-", "EOF while parsing a value at line 1 column 1"),
+        ("1e", "EOF while parsing a value at line 1 column 2"),
+        ("+1", "expected value at line 1 column 1"),
+        ("[1,]", "trailing comma at line 1 column 4"),
+        ("{\"a\":1,}", "trailing comma at line 1 column 8"),
+        ("\"\\x\"", "invalid escape at line 1 column 3"),
+        (
+            "\"\\ud800\"",
+            "unexpected end of hex escape at line 1 column 8",
+        ),
+        (
+            "\"a\nb\"",
+            "control character (\\u0000-\\u001F) found while parsing a string at line 2 column 0",
+        ),
+        ("tru", "EOF while parsing a value at line 1 column 3"),
+        ("[1 2]", "expected `,` or `]` at line 1 column 4"),
+        ("{1: 2}", "key must be a string at line 1 column 2"),
+        ("\"abc", "EOF while parsing a string at line 1 column 4"),
     ] {
         let err = parse_json(bad, "bad").unwrap_err().to_string();
-        assert!(err.contains("line 1"), "{bad}: {err}");
+        assert_eq!(err, format!("invalid JSON in bad: {want}"), "{bad}");
     }
+    // Errors inside nested values name their path.
+    let err = parse_json(r#"{"a": [0, {"b c": [1, 2,]}]}"#, "doc")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.starts_with(r#"invalid JSON in doc: a[1]["b c"]: trailing comma at line 1 column 25"#),
+        "{err}"
+    );
+    let err = parse_json(r#"{"a": {"b": 1, "b": 2}}"#, "doc")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("doc: a: duplicate key \"b\""), "{err}");
+    // A leading byte-order mark is skipped.
+    assert_eq!(
+        parse_json("\u{feff}[1]", "bom").unwrap(),
+        serde_json::json!([1])
+    );
     let deep = "[".repeat(1000) + &"]".repeat(1000);
     let err = parse_json(&deep, "deep").unwrap_err().to_string();
-    assert!(err.contains("recursion limit"), "{err}");
-}
-
-#[test]
-fn zz_probe() {
-    let st = STATE;
-    let inputs: Vec<String> = vec![
-        "{\"initial_state\": [1, 2,,]}".into(),
-        "{\n  \"actions\": [[1.0],]\n}".into(),
-        "".into(),
-        format!(r#"{{"initial_state": {st}, "actions": []}} x"#),
-        r#"{"actions": [], "actions": []}"#.into(),
-        r#"{"actions": [NaN]}"#.into(),
-        format!(r#"{{"initial_state": {st}, "actions": [[0.0], [1e400]]}}"#),
-        r#"{"initial_state": [1,2,3,4,5,6,7,8,9,-1e999], "actions": []}"#.into(),
-        format!(r#"{{"initial_state": {st}, "t0": 1e309, "actions": []}}"#),
-    ];
-    for i in inputs { eprintln!("PROBE {i:?} => {}", err_of(&i)); }
-    for bad in ["01","1.",".5","-","1e","+1","[1,]","{\"a\":1,}","\"\\x\"","\"\\ud800\"","\"a\nb\"","tru","[1 2]","{1: 2}","\"abc"] {
-        eprintln!("BAD {bad:?} => {:?}", parse_json(bad, "bad").map_err(|e| e.to_string()));
-    }
-    let deep = "[".repeat(1000) + &"]".repeat(1000);
-    eprintln!("DEEP {:?}", parse_json(&deep, "deep").map_err(|e| e.to_string()));
-    let deep = "[".repeat(127) + &"]".repeat(127);
-    eprintln!("DEEP127 {:?}", parse_json(&deep, "deep").map_err(|e| e.to_string()).is_ok());
-    let deep = "[".repeat(128) + &"]".repeat(128);
-    eprintln!("DEEP128 {:?}", parse_json(&deep, "deep").map_err(|e| e.to_string()).is_ok());
-    for c in ["0.1","0.882026172983832","26.077640523459678","2.2250738585072014e-308","4.9e-324","1.7976931348623157e308","-0.0","123456789012345678901234567890","9007199254740993","5.99999999999996","1E2","-3.0e-5"] {
-        let v = parse_json(&format!("[{c}]"), "case").unwrap();
-        let x = v[0].as_f64();
-        let want: f64 = c.parse().unwrap();
-        eprintln!("CASE {c} {:?} {:?} {}", x, v[0], x.map(|x| x.to_bits()==want.to_bits()).unwrap_or(false));
-    }
+    assert!(
+        err.contains("recursion limit exceeded at line 1 column 128"),
+        "{err}"
+    );
+    assert!(err.contains("[0][0]... (127 levels deep): "), "{err}");
+    let ok = "[".repeat(127) + &"]".repeat(127);
+    assert!(parse_json(&ok, "deep").is_ok());
 }

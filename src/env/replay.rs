@@ -23,10 +23,11 @@
 //! golden file's numbers).
 //!
 //! Malformed input gives an [`NlbacError`] naming the problem: the unreadable
-//! file, the line and column of a syntax error, the missing or unknown key,
-//! the wrong length (`initial_state`, `actions[i]`), or the location of a
-//! `null` or a number outside the `f64` range (e.g. `1e400`, which would
-//! otherwise become infinity).
+//! file, the line, column and path (e.g. `actions[3][0]`) of a syntax error,
+//! a duplicate, missing or unknown key, the wrong length (`initial_state`,
+//! `actions[i]`), or the location of a `null`, a `NaN`/`Infinity` literal or
+//! a number outside the `f64` range (e.g. `1e400`, which would otherwise
+//! become infinity: reported as a non-finite number).
 
 use std::io::Write;
 use std::path::Path;
@@ -373,8 +374,11 @@ impl PathTracker {
         if error_path.is_some() {
             return;
         }
+        // Very deep paths (up to serde_json's recursion limit of 128) are cut.
+        const SHOWN: usize = 16;
+        let path = self.path.borrow();
         let mut s = String::new();
-        for segment in self.path.borrow().iter() {
+        for segment in path.iter().take(SHOWN) {
             match segment {
                 PathSegment::Index(i) => s.push_str(&format!("[{i}]")),
                 PathSegment::Key(k)
@@ -388,6 +392,9 @@ impl PathTracker {
                 }
                 PathSegment::Key(k) => s.push_str(&format!("[{k:?}]")),
             }
+        }
+        if path.len() > SHOWN {
+            s.push_str(&format!("... ({} levels deep)", path.len()));
         }
         *error_path = Some(s);
     }

@@ -1,0 +1,554 @@
+//! Library-level tests of `nlbac train` / `eval` / `act` (`nlbac::cli`):
+//! determinism, exact resumption, run-directory guards, config validation,
+//! non-finite detection, checkpoint contents and evaluation.
+//!
+//! Every run uses a tiny config (hidden 16, batch 32) so that an episode
+//! (300 env steps) takes well under a few seconds in release.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use nlbac::checkpoint;
+use nlbac::cli::eval::{act, evaluate, load_agent};
+use nlbac::cli::train::{load_config, run_train, TrainOptions};
+use nlbac::NlbacError;
+use serde_json::Value;
+
+/// The tiny config of these tests.
+const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "start_steps": 60, "node_batch_cap": 256, "updates_per_step": 1}"#;
+
+/// Columns whose values depend on wall-clock time.
+const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
+
+/// A fresh directory under the system temp dir, removed on drop.
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(test: &str) -> Self {
+        let path = std::env::temp_dir().join(format!("nlbac_training_{}_{test}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&path);
+        std::fs::create_dir_all(&path).unwrap();
+        TempDir(path)
+    }
+
+    fn path(&self) -> &Path {
+        &self.0
+    }
+
+    /// Write `text` to `name` inside the directory; returns its path.
+    fn file(&self, name: &str, text: &str) -> PathBuf {
+        let p = self.0.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn opts(out: &Path, config: &Path, seed: u64, episodes: u64, checkpoint_every: u64) -> TrainOptions {
+    TrainOptions {
+        algo: "nlbac".into(),
+        env: "car-following".into(),
+        seed,
+        episodes,
+        out: out.to_path_buf(),
+        config: Some(config.to_path_buf()),
+        resume: false,
+        force: false,
+        checkpoint_every,
+        progress: false,
+    }
+}
+
+/// `(header, rows)` of a CSV file without quoting.
+fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().expect("empty CSV").split(',').map(str::to_string).collect();
+    let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r.len(), header.len(), "row {i} of {} has {} fields, header {}", path.display(), r.len(), header.len());
+    }
+    (header, rows)
+}
+
+/// Every row as `column -> value`, without the timing columns.
+fn non_timing(path: &Path) -> Vec<BTreeMap<String, String>> {
+    let (header, rows) = read_csv(path);
+    rows.iter()
+        .map(|r| {
+            header
+                .iter()
+                .zip(r)
+                .filter(|(h, _)| !TIMING.contains(&h.as_str()))
+                .map(|(h, v)| (h.clone(), v.clone()))
+                .collect()
+        })
+        .collect()
+}
+
+fn column(path: &Path, name: &str) -> Vec<String> {
+    let (header, rows) = read_csv(path);
+    let i = header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {header:?}"));
+    rows.iter().map(|r| r[i].clone()).collect()
+}
+
+/// The exact bytes of a tensor (little-endian, by dtype).
+fn tensor_bytes(t: &Tensor) -> Vec<u8> {
+    let flat = t.flatten_all().unwrap();
+    match t.dtype() {
+        DType::F32 => flat.to_vec1::<f32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::F64 => flat.to_vec1::<f64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::I64 => flat.to_vec1::<i64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::U32 => flat.to_vec1::<u32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::U8 => flat.to_vec1::<u8>().unwrap(),
+        other => panic!("unexpected dtype {other:?}"),
+    }
+}
+
+/// name -> (dtype, shape, bytes) of every tensor of a checkpoint.
+fn checkpoint_bits(path: &Path) -> BTreeMap<String, (DType, Vec<usize>, Vec<u8>)> {
+    let ck = checkpoint::load(path).unwrap_or_else(|e| panic!("load {}: {e}", path.display()));
+    ck.names()
+        .map(|n| {
+            let t = ck.get(n).unwrap();
+            (n.to_string(), (t.dtype(), t.dims().to_vec(), tensor_bytes(t)))
+        })
+        .collect()
+}
+
+fn assert_same_checkpoints(a: &Path, b: &Path) {
+    let (ta, tb) = (checkpoint_bits(a), checkpoint_bits(b));
+    let na: Vec<&String> = ta.keys().collect();
+    let nb: Vec<&String> = tb.keys().collect();
+    assert_eq!(na, nb, "tensor names differ");
+    for (name, va) in &ta {
+        let vb = &tb[name];
+        assert_eq!(va.0, vb.0, "dtype of {name}");
+        assert_eq!(va.1, vb.1, "shape of {name}");
+        assert!(va.2 == vb.2, "tensor {name} differs bit for bit");
+    }
+    let (ca, cb) = (checkpoint::load(a).unwrap(), checkpoint::load(b).unwrap());
+    assert_eq!(ca.meta.episode, cb.meta.episode);
+    assert_eq!(ca.meta.step, cb.meta.step);
+    assert_eq!(ca.meta.seed, cb.meta.seed);
+    assert_eq!(ca.meta.config, cb.meta.config);
+    assert_eq!(ca.meta.state["agent"], cb.meta.state["agent"], "agent scalar state");
+    assert_eq!(ca.meta.state["rng"], cb.meta.state["rng"], "rng state");
+    assert_eq!(ca.meta.state["total_steps"], cb.meta.state["total_steps"]);
+}
+
+/// Copy the plain files of `from` into a new directory `to`.
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+/// Train a tiny 1-episode run into `dir/run`; returns the checkpoint path.
+fn tiny_checkpoint(dir: &TempDir) -> PathBuf {
+    let cfg = dir.file("tiny.json", TINY);
+    let out = dir.path().join("run");
+    assert_eq!(run_train(&opts(&out, &cfg, 3, 1, 1)).unwrap(), 1);
+    out.join("checkpoint.safetensors")
+}
+
+// ---------------------------------------------------------------------------
+// 1. Determinism
+// ---------------------------------------------------------------------------
+
+#[test]
+fn same_seed_same_progress_other_seed_other_rewards() {
+    let dir = TempDir::new("determinism");
+    let cfg = dir.file("tiny.json", TINY);
+    let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    assert_eq!(run_train(&opts(&a, &cfg, 7, 3, 10)).unwrap(), 3);
+    assert_eq!(run_train(&opts(&b, &cfg, 7, 3, 10)).unwrap(), 3);
+    assert_eq!(run_train(&opts(&c, &cfg, 8, 3, 10)).unwrap(), 3);
+
+    let (header, rows) = read_csv(&a.join("progress.csv"));
+    assert_eq!(rows.len(), 3);
+    for col in [
+        "episode",
+        "steps",
+        "reward",
+        "violations",
+        "safety_cost",
+        "reached",
+        "backup_steps",
+        "alpha",
+        "wall_seconds",
+        "updates_per_second",
+    ] {
+        assert!(header.iter().any(|h| h == col), "header lacks {col}: {header:?}");
+    }
+    assert!(header.iter().any(|h| h.starts_with("lambda_")), "no lambda_* column: {header:?}");
+    assert!(header.iter().any(|h| h.starts_with("loss_")), "no loss_* column: {header:?}");
+    assert_eq!(column(&a.join("progress.csv"), "episode"), ["0", "1", "2"]);
+    assert_eq!(column(&a.join("progress.csv"), "steps"), ["300", "300", "300"]);
+
+    let (ra, rb) = (non_timing(&a.join("progress.csv")), non_timing(&b.join("progress.csv")));
+    assert_eq!(ra, rb, "same seed and config gave different progress.csv");
+    // Some update happened and its losses are logged as finite numbers.
+    let last = &ra[2];
+    let qf1: f64 = last["loss_qf1"].parse().unwrap();
+    assert!(qf1.is_finite(), "loss_qf1 of episode 2 is {qf1}");
+
+    let rew_a = column(&a.join("progress.csv"), "reward");
+    let rew_c = column(&c.join("progress.csv"), "reward");
+    assert_ne!(rew_a, rew_c, "seeds 7 and 8 gave the same rewards");
+}
+
+// ---------------------------------------------------------------------------
+// 2. Resume equals uninterrupted
+// ---------------------------------------------------------------------------
+
+#[test]
+fn resume_is_bit_identical_to_an_uninterrupted_run() {
+    let dir = TempDir::new("resume");
+    let cfg = dir.file("tiny.json", TINY);
+    let (a, b, k) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("killed"));
+
+    // A: 4 episodes straight.
+    assert_eq!(run_train(&opts(&a, &cfg, 11, 4, 2)).unwrap(), 4);
+
+    // B: 2 episodes, then resume to 4.
+    assert_eq!(run_train(&opts(&b, &cfg, 11, 2, 2)).unwrap(), 2);
+    assert_eq!(read_csv(&b.join("progress.csv")).1.len(), 2);
+    copy_dir(&b, &k);
+    let mut resume = opts(&b, &cfg, 11, 4, 2);
+    resume.resume = true;
+    assert_eq!(run_train(&resume).unwrap(), 4);
+
+    let csv_a = non_timing(&a.join("progress.csv"));
+    assert_eq!(csv_a.len(), 4);
+    assert_eq!(csv_a, non_timing(&b.join("progress.csv")), "resumed progress.csv differs");
+    assert_same_checkpoints(&a.join("checkpoint.safetensors"), &b.join("checkpoint.safetensors"));
+
+    // B': a run killed after episode 3 was logged but before its checkpoint
+    // (progress.csv has 3 rows, the checkpoint is at episode 2), then resumed to 4.
+    // Built from a copy of B's directory at episode 2 plus a bogus third row:
+    // the resume must drop that row and re-run episode 2 (0-based).
+    let csv_k = k.join("progress.csv");
+    let mut text = std::fs::read_to_string(&csv_k).unwrap();
+    let (header, rows_a) = read_csv(&a.join("progress.csv"));
+    let reward_col = header.iter().position(|h| h == "reward").unwrap();
+    let mut bogus = rows_a[2].clone();
+    bogus[reward_col] = "12345".into();
+    text.push_str(&bogus.join(","));
+    text.push('\n');
+    std::fs::write(&csv_k, text).unwrap();
+    assert_eq!(read_csv(&csv_k).1.len(), 3);
+    assert_eq!(checkpoint::load(&k.join("checkpoint.safetensors")).unwrap().meta.episode, 2);
+    let mut fin = opts(&k, &cfg, 11, 4, 2);
+    fin.resume = true;
+    assert_eq!(run_train(&fin).unwrap(), 4);
+    assert_eq!(csv_a, non_timing(&csv_k), "resume after a kill: progress.csv differs");
+    assert_same_checkpoints(&a.join("checkpoint.safetensors"), &k.join("checkpoint.safetensors"));
+}
+
+// ---------------------------------------------------------------------------
+// 3./4. Run-directory guards
+// ---------------------------------------------------------------------------
+
+#[test]
+fn existing_run_needs_resume_or_force() {
+    let dir = TempDir::new("guards");
+    let cfg = dir.file("tiny.json", TINY);
+    let out = dir.path().join("run");
+    assert_eq!(run_train(&opts(&out, &cfg, 1, 1, 1)).unwrap(), 1);
+
+    let err = run_train(&opts(&out, &cfg, 1, 2, 1)).unwrap_err().to_string();
+    assert!(err.contains("--resume") && err.contains("--force"), "{err}");
+    assert_eq!(read_csv(&out.join("progress.csv")).1.len(), 1, "a refused run must not touch the directory");
+
+    let mut force = opts(&out, &cfg, 1, 1, 1);
+    force.force = true;
+    assert_eq!(run_train(&force).unwrap(), 1);
+    let (_, rows) = read_csv(&out.join("progress.csv"));
+    assert_eq!(rows.len(), 1, "--force must start over");
+    assert_eq!(checkpoint::load(&out.join("checkpoint.safetensors")).unwrap().meta.episode, 1);
+}
+
+#[test]
+fn resume_with_another_config_or_seed_is_refused() {
+    let dir = TempDir::new("resume_mismatch");
+    let cfg = dir.file("tiny.json", TINY);
+    let other = dir.file("other.json", &TINY.replace("\"hidden\": 16", "\"hidden\": 8"));
+    let out = dir.path().join("run");
+    assert_eq!(run_train(&opts(&out, &cfg, 5, 1, 1)).unwrap(), 1);
+
+    let mut o = opts(&out, &other, 5, 2, 1);
+    o.resume = true;
+    let err = run_train(&o).unwrap_err();
+    assert!(matches!(err, NlbacError::Config(_)), "{err:?}");
+    assert!(err.to_string().contains("config"), "{err}");
+
+    let mut s = opts(&out, &cfg, 6, 2, 1);
+    s.resume = true;
+    let err = run_train(&s).unwrap_err().to_string();
+    assert!(err.contains("seed"), "{err}");
+    assert!(err.contains('5') && err.contains('6'), "message should name both seeds: {err}");
+
+    // Neither refusal touched the run.
+    assert_eq!(read_csv(&out.join("progress.csv")).1.len(), 1);
+    assert_eq!(checkpoint::load(&out.join("checkpoint.safetensors")).unwrap().meta.episode, 1);
+}
+
+// ---------------------------------------------------------------------------
+// 5. Config validation
+// ---------------------------------------------------------------------------
+
+#[test]
+fn config_typos_and_bad_values_are_named() {
+    let dir = TempDir::new("config");
+    let typo = dir.file("typo.json", r#"{"batch_sise": 32}"#);
+    let err = load_config(Some(&typo)).unwrap_err().to_string();
+    assert!(err.contains("batch_sise"), "{err}");
+
+    let gamma = dir.file("gamma.json", r#"{"gamma": 2.0}"#);
+    let err = load_config(Some(&gamma)).unwrap_err().to_string();
+    assert!(err.contains("gamma"), "{err}");
+
+    // Through run_train too, and nothing is written.
+    let out = dir.path().join("run");
+    let err = run_train(&opts(&out, &typo, 0, 1, 1)).unwrap_err().to_string();
+    assert!(err.contains("batch_sise"), "{err}");
+    assert!(!out.join("progress.csv").exists());
+
+    // A missing config file names the path.
+    let missing = dir.path().join("nope.json");
+    let err = load_config(Some(&missing)).unwrap_err().to_string();
+    assert!(err.contains("nope.json"), "{err}");
+
+    // The tiny config itself is fine and overrides the defaults.
+    let tiny = dir.file("tiny.json", TINY);
+    let c = load_config(Some(&tiny)).unwrap();
+    assert_eq!((c.batch_size, c.hidden, c.node_hidden.clone()), (32, 16, vec![16]));
+    assert_eq!(c.gamma, nlbac::algo::nlbac::NlbacConfig::default().gamma);
+}
+
+// ---------------------------------------------------------------------------
+// 6. Non-finite detection
+// ---------------------------------------------------------------------------
+
+fn assert_nonfinite_stop(dir: &TempDir, name: &str, config: &str) {
+    let cfg = dir.file(&format!("{name}.json"), config);
+    let out = dir.path().join(name);
+    let err = run_train(&opts(&out, &cfg, 0, 3, 1)).expect_err("a 1e30 learning rate must diverge");
+    let msg = err.to_string();
+    assert!(matches!(err, NlbacError::NonFinite(_)), "{name}: expected NonFinite, got {err:?}");
+    assert!(msg.contains("update"), "{name}: {msg}");
+    assert!(
+        ["critic", "lyapunov", "policy", "node"].iter().any(|n| msg.contains(n)),
+        "{name}: message names no network: {msg}"
+    );
+    let ck_path = out.join("checkpoint.safetensors");
+    if ck_path.exists() {
+        let ck = checkpoint::load(&ck_path).unwrap();
+        for n in ck.names() {
+            let t = ck.get(n).unwrap();
+            let v = t.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
+            assert!(v.iter().all(|x| x.is_finite()), "{name}: checkpoint tensor {n} is not finite");
+        }
+        // The checkpoint is a consistent resumable state.
+        let (_agent, _env) = load_agent(&ck_path).unwrap();
+    }
+}
+
+#[test]
+fn diverging_run_stops_with_nonfinite_error() {
+    let dir = TempDir::new("nonfinite");
+    let lr = r#""critic_lr": 1e30, "lyapunov_lr": 1e30"#;
+    // Updates start in episode 0: no checkpoint before the failure.
+    assert_nonfinite_stop(&dir, "early", &TINY.replace('}', &format!(", {lr}}}")));
+    // batch 320 > 300 steps: no update in episode 0, whose checkpoint is written,
+    // then the run diverges in episode 1.
+    let late = TINY.replace("\"batch_size\": 32", "\"batch_size\": 320").replace('}', &format!(", {lr}}}"));
+    assert_nonfinite_stop(&dir, "late", &late);
+    let ck = checkpoint::load(&dir.path().join("late/checkpoint.safetensors")).expect("episode-0 checkpoint");
+    assert_eq!(ck.meta.episode, 1);
+}
+
+// ---------------------------------------------------------------------------
+// 7. Checkpoint contents
+// ---------------------------------------------------------------------------
+
+#[test]
+fn checkpoint_holds_every_network_optimizer_and_scalar_state() {
+    let dir = TempDir::new("contents");
+    let path = tiny_checkpoint(&dir);
+    let ck = checkpoint::load(&path).unwrap();
+    let names: Vec<&str> = ck.names().collect();
+    for prefix in [
+        "policy.",
+        "backup_policy.",
+        "critic.",
+        "critic_target.",
+        "lyapunov.",
+        "lyapunov_target.",
+        "node.",
+        "optim.",
+    ] {
+        assert!(names.iter().any(|n| n.starts_with(prefix)), "no tensor under {prefix}: {names:?}");
+    }
+    assert!(names.contains(&"log_alpha") && names.contains(&"backup_log_alpha"), "{names:?}");
+    assert_eq!(ck.get("log_alpha").unwrap().dims(), [1]);
+
+    // Every parameter of every network, with [out, in] f32 weights.
+    let expect: &[(&str, &[usize])] = &[
+        ("policy.linear1.weight", &[16, 10]),
+        ("policy.linear1.bias", &[16]),
+        ("policy.linear2.weight", &[16, 16]),
+        ("policy.mean_linear.weight", &[1, 16]),
+        ("policy.log_std_linear.weight", &[1, 16]),
+        ("backup_policy.linear1.weight", &[16, 10]),
+        ("critic.linear1.weight", &[16, 11]),
+        ("critic.linear3.weight", &[1, 16]),
+        ("critic.linear4.weight", &[16, 11]),
+        ("critic.linear6.weight", &[1, 16]),
+        ("critic_target.linear1.weight", &[16, 11]),
+        ("lyapunov.linear3.weight", &[1, 16]),
+        ("lyapunov_target.linear3.weight", &[1, 16]),
+    ];
+    for (name, shape) in expect {
+        let t = ck.tensor(name, shape).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(t.dtype(), DType::F32, "{name}");
+    }
+    // Lyapunov input width = linear1's in.
+    let l1 = ck.get("lyapunov.linear1.weight").unwrap();
+    assert_eq!(l1.dims()[0], 16);
+    // The NODE vector field: one hidden layer of 16.
+    let node: Vec<&str> = names.iter().copied().filter(|n| n.starts_with("node.")).collect();
+    assert!(node.iter().any(|n| n.ends_with(".weight")), "{node:?}");
+    for n in &node {
+        if n.ends_with(".weight") {
+            let d = ck.get(n).unwrap().dims();
+            assert!(d[0] == 16 || d[1] == 16, "{n}: {d:?}");
+        }
+    }
+    // Every trained parameter has its Adam moments and step.
+    for n in ["policy.linear1.weight", "critic.linear1.weight", "lyapunov.linear1.weight", node[0]] {
+        for s in ["exp_avg", "exp_avg_sq"] {
+            let m = ck.get(&format!("optim.{n}.{s}")).unwrap_or_else(|| panic!("no optim.{n}.{s}: {names:?}"));
+            assert_eq!(m.dims(), ck.get(n).unwrap().dims(), "optim.{n}.{s}");
+        }
+        assert!(ck.get(&format!("optim.{n}.step")).is_some(), "no optim.{n}.step");
+    }
+    assert!(names.iter().any(|n| n.starts_with("optim.") && n.contains("log_alpha")), "no temperature Adam state");
+    // After 1 episode with batch 32 the networks were updated.
+    let step = ck.get("optim.critic.linear1.weight.step").unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()[0];
+    assert!(step > 0.0, "critic Adam step {step}");
+
+    // Metadata.
+    assert_eq!(ck.meta.algo, "nlbac");
+    assert_eq!(ck.meta.env, "car-following");
+    assert_eq!(ck.meta.episode, 1);
+    assert_eq!(ck.meta.step, 300);
+    assert_eq!(ck.meta.seed, 3);
+    let cfg: nlbac::algo::nlbac::NlbacConfig = serde_json::from_value(ck.meta.config.clone()).unwrap();
+    assert_eq!(cfg, load_config(Some(&dir.path().join("tiny.json"))).unwrap());
+    let saved_json = std::fs::read_to_string(path.with_file_name("config.json")).unwrap();
+    assert_eq!(nlbac::algo::nlbac::NlbacConfig::from_json(&saved_json, "config.json").unwrap(), cfg);
+    let agent = &ck.meta.state["agent"];
+    for key in ["updates", "penalty", "alpha", "backup_alpha", "multipliers", "backup_multipliers", "constraints"] {
+        assert!(!agent[key].is_null(), "agent state lacks {key}: {agent}");
+    }
+    assert_eq!(agent["multipliers"].as_array().unwrap().len(), 3);
+    assert_eq!(agent["backup_multipliers"].as_array().unwrap().len(), 2);
+    assert_eq!(agent["updates"].as_u64().unwrap() as f64, step, "agent updates vs critic Adam step");
+    assert!(ck.meta.state["rng"].is_object());
+    assert_eq!(ck.meta.state["total_steps"], 300);
+}
+
+// ---------------------------------------------------------------------------
+// 8. eval / act
+// ---------------------------------------------------------------------------
+
+/// `scale * tanh(mean(obs))` computed in f64 from the checkpoint's weights.
+fn manual_action(ck: &checkpoint::Checkpoint, obs: &[f64]) -> f64 {
+    let get = |n: &str| -> (Vec<usize>, Vec<f64>) {
+        let t = ck.get(n).unwrap();
+        (t.dims().to_vec(), t.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap())
+    };
+    let layer = |x: &[f64], name: &str, relu: bool| -> Vec<f64> {
+        let (wd, w) = get(&format!("policy.{name}.weight"));
+        let (_, b) = get(&format!("policy.{name}.bias"));
+        (0..wd[0])
+            .map(|o| {
+                let s = b[o] + (0..wd[1]).map(|i| w[o * wd[1] + i] * x[i]).sum::<f64>();
+                if relu {
+                    s.max(0.0)
+                } else {
+                    s
+                }
+            })
+            .collect()
+    };
+    let h = layer(obs, "linear1", true);
+    let h = layer(&h, "linear2", true);
+    let m = layer(&h, "mean_linear", false);
+    3.0 * m[0].tanh()
+}
+
+#[test]
+fn act_and_evaluate_run_the_trained_policy() {
+    let dir = TempDir::new("eval");
+    let path = tiny_checkpoint(&dir);
+    let ck = checkpoint::load(&path).unwrap();
+    let (agent, _env) = load_agent(&path).unwrap();
+    for obs in [
+        vec![0.42, 0.35, 0.34, 0.35, 0.26, 0.35, 0.18, 0.3, 0.1, 0.35],
+        vec![0.0; 10],
+        vec![5.0, -3.0, 2.0, 1.0, -1.0, 0.5, 0.0, 7.0, -2.0, 3.0],
+    ] {
+        let a = act(&path, &obs).unwrap();
+        assert_eq!(a.len(), 1);
+        assert!(a[0].is_finite() && (-3.0..=3.0).contains(&a[0]), "action {a:?}");
+        let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 10), &Device::Cpu).unwrap();
+        let d = agent.primary.policy.deterministic(&o).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a, d, "act vs the policy's deterministic forward");
+        let m = manual_action(&ck, &obs);
+        assert!((a[0] as f64 - m).abs() < 1e-4, "act {} vs manual {m}", a[0]);
+    }
+    // Bad observations.
+    let err = act(&path, &[0.0; 9]).unwrap_err().to_string();
+    assert!(err.contains("--obs") && err.contains('9'), "{err}");
+    let mut nan = vec![0.0; 10];
+    nan[3] = f64::NAN;
+    assert!(matches!(act(&path, &nan).unwrap_err(), NlbacError::NonFinite(_)));
+
+    // evaluate: 2 episodes, 2 JSON lines, a summary; deterministic.
+    let mut out1 = Vec::new();
+    let s1 = evaluate(&path, 2, 4, false, &mut out1).unwrap();
+    let text = String::from_utf8(out1).unwrap();
+    let lines: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 2, "{text}");
+    for (i, l) in lines.iter().enumerate() {
+        assert_eq!(l["episode"], i as u64);
+        for k in ["reward", "violations", "safety_cost", "reached", "backup_steps"] {
+            assert!(!l[k].is_null(), "line {i} lacks {k}: {l}");
+        }
+    }
+    let sum = &s1["summary"];
+    let rm = sum["reward_mean"].as_f64().unwrap();
+    let mean = (lines[0]["reward"].as_f64().unwrap() + lines[1]["reward"].as_f64().unwrap()) / 2.0;
+    assert!((rm - mean).abs() <= 1e-9 * mean.abs().max(1.0), "reward_mean {rm} vs {mean}");
+    assert_eq!(sum["episodes"], 2);
+    assert!(sum["reward_std"].as_f64().unwrap() >= 0.0);
+
+    let mut out2 = Vec::new();
+    let s2 = evaluate(&path, 2, 4, false, &mut out2).unwrap();
+    assert_eq!(s1, s2, "same seed, different summary");
+    assert_eq!(text, String::from_utf8(out2).unwrap());
+    // Stochastic evaluation is seeded too.
+    let (mut o3, mut o4) = (Vec::new(), Vec::new());
+    assert_eq!(evaluate(&path, 1, 4, true, &mut o3).unwrap(), evaluate(&path, 1, 4, true, &mut o4).unwrap());
+}
