@@ -113,6 +113,9 @@ impl ReplayMemory {
 
     /// Store a transition, overwriting the oldest once full.
     pub fn push(&mut self, tr: &Transition) -> Result<()> {
+        if self.capacity == 0 {
+            return Err(NlbacError::InvalidArgument("replay memory has capacity 0".into()));
+        }
         let rows: [&[f32]; 10] = [
             &tr.obs,
             &tr.action,
@@ -209,7 +212,13 @@ impl ReplayMemory {
                 NlbacError::checkpoint(path, format!("memory side file lacks `{k}` in its state"))
             })
         };
-        let (len, position) = (get("len")?, get("position")?);
+        let (len, position, saved_capacity) = (get("len")?, get("position")?, get("capacity")?);
+        if saved_capacity != capacity || len > capacity || position >= capacity.max(1) {
+            return Err(NlbacError::checkpoint(
+                path,
+                format!("memory saved with capacity {saved_capacity} (len {len}, position {position}); this run uses capacity {capacity}"),
+            ));
+        }
         let mut mem = Self::new(dims, capacity);
         let groups: BTreeMap<String, Tensor> = ck.group("memory");
         for (k, (name, w)) in FIELDS.iter().zip(mem.widths()).enumerate() {

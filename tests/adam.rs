@@ -237,7 +237,6 @@ fn non_finite_step_is_rejected_and_param_unchanged() {
 }
 
 #[test]
-#[ignore = "bug: Adam::step writes exp_avg/exp_avg_sq/step before the finiteness check (src/optim/adam.rs step)"]
 fn non_finite_step_leaves_optimizer_state_unchanged() {
     let p = Var::new(&[1.0f32, 2.0, 3.0], &DEV).unwrap();
     let mut opt = Adam::new(vec![("w".into(), p.clone())], AdamConfig::with_lr(0.01));
@@ -259,7 +258,6 @@ fn non_finite_step_leaves_optimizer_state_unchanged() {
 }
 
 #[test]
-#[ignore = "bug: Adam::step applies earlier parameters before a later one fails the finiteness check (src/optim/adam.rs step)"]
 fn non_finite_step_applies_to_no_parameter() {
     let a = Var::new(&[1.0f32, 2.0], &DEV).unwrap();
     let b = Var::new(&[3.0f32], &DEV).unwrap();

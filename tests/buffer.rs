@@ -307,7 +307,6 @@ fn load_rejects_other_widths_and_missing_files() {
 }
 
 #[test]
-#[ignore = "bug: ReplayMemory::load ignores the saved capacity and accepts len > capacity (src/buffer.rs load)"]
 fn load_rejects_capacity_smaller_than_stored_length() {
     let dir = TempDir::new("capacity");
     let path = dir.0.join("m.safetensors");
@@ -316,16 +315,10 @@ fn load_rejects_capacity_smaller_than_stored_length() {
         m.push(&tr(i)).unwrap();
     }
     m.save(&path, &CheckpointMeta::new("nlbac", "car_following", 0)).unwrap();
-    match ReplayMemory::load(&path, DIMS, 2) {
-        Err(_) => {}
-        Ok(l) => {
-            assert!(l.len() <= 2, "loaded memory of capacity 2 holds {} rows", l.len());
-        }
-    }
+    assert!(ReplayMemory::load(&path, DIMS, 2).is_err(), "a capacity-2 memory accepted 4 rows");
 }
 
 #[test]
-#[ignore = "bug: ReplayMemory with capacity 0 panics on push (slice index out of range, src/buffer.rs push)"]
 fn capacity_zero_push_does_not_panic() {
     let r = std::panic::catch_unwind(|| {
         let mut m = ReplayMemory::new(DIMS, 0);
@@ -337,8 +330,10 @@ fn capacity_zero_push_does_not_panic() {
 }
 
 #[test]
-#[ignore = "bug: ReplayMemory::load with a larger capacity than saved keeps the old ring position, so later pushes evict recent rows (src/buffer.rs load/push)"]
-fn load_into_larger_capacity_keeps_most_recent_rows() {
+fn load_into_another_capacity_is_refused() {
+    // A memory restores its ring exactly, so it only loads into the capacity it
+    // was saved with (a resumed run uses the same config); anything else would
+    // reorder evictions.
     let dir = TempDir::new("grow");
     let path = dir.0.join("m.safetensors");
     let mut m = ReplayMemory::new(DIMS, 3);
@@ -346,12 +341,8 @@ fn load_into_larger_capacity_keeps_most_recent_rows() {
         m.push(&tr(i)).unwrap(); // holds 1, 2, 3
     }
     m.save(&path, &CheckpointMeta::new("nlbac", "car_following", 0)).unwrap();
-    let mut l = ReplayMemory::load(&path, DIMS, 5).unwrap();
-    for i in 4..7 {
-        l.push(&tr(i)).unwrap();
-    }
-    assert_eq!(l.len(), 5);
-    let b = l.gather(&[0, 1, 2, 3, 4]).unwrap();
-    let held: BTreeSet<i64> = (0..5).map(|r| (row(&b, r).reward / 10.0) as i64).collect();
-    assert_eq!(held, (2..7).collect::<BTreeSet<i64>>(), "the 5 most recent transitions should remain");
+    let msg = ReplayMemory::load(&path, DIMS, 5).err().expect("other capacity accepted").to_string();
+    assert!(msg.contains("capacity 3") && msg.contains("capacity 5"), "{msg}");
+    let l = ReplayMemory::load(&path, DIMS, 3).unwrap();
+    assert_eq!(l.len(), 3);
 }

@@ -382,7 +382,6 @@ fn soft_update_rejects_mismatched_names_and_shapes() {
 }
 
 #[test]
-#[ignore = "bug: soft_update zips named_vars and silently ignores extra parameters (src/nn/linear.rs soft_update)"]
 fn soft_update_rejects_networks_with_different_parameter_counts() {
     let init = Init::TorchDefault;
     let two = Mlp::new(&["linear1", "linear2"], &[3, 4, 2], init, &mut seeded(1)).unwrap();

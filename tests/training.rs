@@ -123,16 +123,7 @@ fn checkpoint_bits(path: &Path) -> BTreeMap<String, (DType, Vec<usize>, Vec<u8>)
 }
 
 fn assert_same_checkpoints(a: &Path, b: &Path) {
-    let (ta, tb) = (checkpoint_bits(a), checkpoint_bits(b));
-    let na: Vec<&String> = ta.keys().collect();
-    let nb: Vec<&String> = tb.keys().collect();
-    assert_eq!(na, nb, "tensor names differ");
-    for (name, va) in &ta {
-        let vb = &tb[name];
-        assert_eq!(va.0, vb.0, "dtype of {name}");
-        assert_eq!(va.1, vb.1, "shape of {name}");
-        assert!(va.2 == vb.2, "tensor {name} differs bit for bit");
-    }
+    assert_same_tensors(a, b);
     let (ca, cb) = (checkpoint::load(a).unwrap(), checkpoint::load(b).unwrap());
     assert_eq!(ca.meta.episode, cb.meta.episode);
     assert_eq!(ca.meta.step, cb.meta.step);
@@ -141,6 +132,26 @@ fn assert_same_checkpoints(a: &Path, b: &Path) {
     assert_eq!(ca.meta.state["agent"], cb.meta.state["agent"], "agent scalar state");
     assert_eq!(ca.meta.state["rng"], cb.meta.state["rng"], "rng state");
     assert_eq!(ca.meta.state["total_steps"], cb.meta.state["total_steps"]);
+    // The memory side files too.
+    for f in ["memory.safetensors", "node_memory.safetensors"] {
+        assert_same_tensors(&a.with_file_name(f), &b.with_file_name(f));
+        let (ma, mb) = (checkpoint::load(&a.with_file_name(f)).unwrap(), checkpoint::load(&b.with_file_name(f)).unwrap());
+        assert_eq!(ma.meta.state, mb.meta.state, "{f} state");
+    }
+}
+
+/// Same tensor names, dtypes, shapes and bytes.
+fn assert_same_tensors(a: &Path, b: &Path) {
+    let (ta, tb) = (checkpoint_bits(a), checkpoint_bits(b));
+    let na: Vec<&String> = ta.keys().collect();
+    let nb: Vec<&String> = tb.keys().collect();
+    assert_eq!(na, nb, "tensor names differ");
+    for (name, va) in &ta {
+        let vb = &tb[name];
+        assert_eq!(va.0, vb.0, "dtype of {name}");
+        assert_eq!(va.1, vb.1, "shape of {name}");
+        assert!(va.2 == vb.2, "tensor {name} of {} differs bit for bit", a.display());
+    }
 }
 
 /// Copy the plain files of `from` into a new directory `to`.
@@ -169,9 +180,17 @@ fn same_seed_same_progress_other_seed_other_rewards() {
     let dir = TempDir::new("determinism");
     let cfg = dir.file("tiny.json", TINY);
     let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
-    assert_eq!(run_train(&opts(&a, &cfg, 7, 3, 10)).unwrap(), 3);
-    assert_eq!(run_train(&opts(&b, &cfg, 7, 3, 10)).unwrap(), 3);
-    assert_eq!(run_train(&opts(&c, &cfg, 8, 3, 10)).unwrap(), 3);
+    // The three runs are independent: run them side by side (this also checks
+    // that concurrent runs in one process do not disturb each other).
+    std::thread::scope(|s| {
+        let runs = [(&a, 7), (&b, 7), (&c, 8)].map(|(out, seed)| {
+            let o = opts(out, &cfg, seed, 3, 10);
+            s.spawn(move || run_train(&o))
+        });
+        for r in runs {
+            assert_eq!(r.join().unwrap().unwrap(), 3);
+        }
+    });
 
     let (header, rows) = read_csv(&a.join("progress.csv"));
     assert_eq!(rows.len(), 3);
@@ -216,41 +235,48 @@ fn resume_is_bit_identical_to_an_uninterrupted_run() {
     let cfg = dir.file("tiny.json", TINY);
     let (a, b, k) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("killed"));
 
-    // A: 4 episodes straight.
-    assert_eq!(run_train(&opts(&a, &cfg, 11, 4, 2)).unwrap(), 4);
+    // A: 4 episodes straight, in its own thread, while B runs 2 episodes.
+    std::thread::scope(|s| {
+        let oa = opts(&a, &cfg, 11, 4, 2);
+        let ta = s.spawn(move || run_train(&oa));
+        assert_eq!(run_train(&opts(&b, &cfg, 11, 2, 2)).unwrap(), 2);
+        assert_eq!(read_csv(&b.join("progress.csv")).1.len(), 2);
+        assert_eq!(checkpoint::load(&b.join("checkpoint.safetensors")).unwrap().meta.episode, 2);
 
-    // B: 2 episodes, then resume to 4.
-    assert_eq!(run_train(&opts(&b, &cfg, 11, 2, 2)).unwrap(), 2);
-    assert_eq!(read_csv(&b.join("progress.csv")).1.len(), 2);
-    copy_dir(&b, &k);
-    let mut resume = opts(&b, &cfg, 11, 4, 2);
-    resume.resume = true;
-    assert_eq!(run_train(&resume).unwrap(), 4);
+        // B': a run killed after episode 3 was logged but before its
+        // checkpoint (progress.csv has 3 rows, the checkpoint is at episode
+        // 2). Built from a copy of B's directory at episode 2 plus a bogus
+        // third row: resuming must drop that row and re-run the episode.
+        copy_dir(&b, &k);
+        let csv_k = k.join("progress.csv");
+        let (header, rows) = read_csv(&csv_k);
+        let mut bogus = rows[1].clone();
+        for (col, v) in [("episode", "2"), ("reward", "12345"), ("violations", "999")] {
+            bogus[header.iter().position(|h| h == col).unwrap()] = v.into();
+        }
+        let mut text = std::fs::read_to_string(&csv_k).unwrap();
+        text.push_str(&bogus.join(","));
+        text.push('\n');
+        std::fs::write(&csv_k, text).unwrap();
+        assert_eq!(read_csv(&csv_k).1.len(), 3);
+
+        // Resume B and B' to 4 episodes, side by side.
+        let mut ok = opts(&k, &cfg, 11, 4, 2);
+        ok.resume = true;
+        let tk = s.spawn(move || run_train(&ok));
+        let mut ob = opts(&b, &cfg, 11, 4, 2);
+        ob.resume = true;
+        assert_eq!(run_train(&ob).unwrap(), 4);
+        assert_eq!(tk.join().unwrap().unwrap(), 4);
+        assert_eq!(ta.join().unwrap().unwrap(), 4);
+    });
 
     let csv_a = non_timing(&a.join("progress.csv"));
     assert_eq!(csv_a.len(), 4);
     assert_eq!(csv_a, non_timing(&b.join("progress.csv")), "resumed progress.csv differs");
     assert_same_checkpoints(&a.join("checkpoint.safetensors"), &b.join("checkpoint.safetensors"));
 
-    // B': a run killed after episode 3 was logged but before its checkpoint
-    // (progress.csv has 3 rows, the checkpoint is at episode 2), then resumed to 4.
-    // Built from a copy of B's directory at episode 2 plus a bogus third row:
-    // the resume must drop that row and re-run episode 2 (0-based).
-    let csv_k = k.join("progress.csv");
-    let mut text = std::fs::read_to_string(&csv_k).unwrap();
-    let (header, rows_a) = read_csv(&a.join("progress.csv"));
-    let reward_col = header.iter().position(|h| h == "reward").unwrap();
-    let mut bogus = rows_a[2].clone();
-    bogus[reward_col] = "12345".into();
-    text.push_str(&bogus.join(","));
-    text.push('\n');
-    std::fs::write(&csv_k, text).unwrap();
-    assert_eq!(read_csv(&csv_k).1.len(), 3);
-    assert_eq!(checkpoint::load(&k.join("checkpoint.safetensors")).unwrap().meta.episode, 2);
-    let mut fin = opts(&k, &cfg, 11, 4, 2);
-    fin.resume = true;
-    assert_eq!(run_train(&fin).unwrap(), 4);
-    assert_eq!(csv_a, non_timing(&csv_k), "resume after a kill: progress.csv differs");
+    assert_eq!(csv_a, non_timing(&k.join("progress.csv")), "resume after a kill: progress.csv differs");
     assert_same_checkpoints(&a.join("checkpoint.safetensors"), &k.join("checkpoint.safetensors"));
 }
 

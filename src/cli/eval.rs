@@ -51,19 +51,42 @@ pub fn act(path: &Path, obs: &[f64]) -> Result<Vec<f32>> {
     Ok(agent.primary.policy.deterministic(&obs_tensor(obs)?)?.flatten_all()?.to_vec1::<f32>()?)
 }
 
-/// Evaluate `episodes` episodes from env resets seeded by `seed`; writes JSON
-/// lines to `out` and returns the summary object.
-pub fn evaluate(path: &Path, episodes: u64, seed: u64, stochastic: bool, out: &mut dyn std::io::Write) -> Result<serde_json::Value> {
-    let (agent, mut env) = load_agent(path)?;
+/// Totals of one evaluation episode.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EpisodeTotals {
+    /// Episode index.
+    pub episode: u64,
+    /// Cumulative reward.
+    pub reward: f64,
+    /// Sum of per-step safety violations.
+    pub violations: u64,
+    /// Sum of per-step safety costs.
+    pub safety_cost: f64,
+    /// Steps inside the desired region.
+    pub reached: u64,
+    /// Steps taken by the backup controller.
+    pub backup_steps: usize,
+}
+
+/// Run `episodes` episodes of the trained controllers (primary with the
+/// backup switching rule) from env resets seeded by `seed`; `on_step` sees
+/// every step (for custom metrics).
+pub fn run_episodes(
+    agent: &NlbacAgent,
+    env: &mut dyn Env,
+    episodes: u64,
+    seed: u64,
+    stochastic: bool,
+    on_step: &mut dyn FnMut(&crate::env::Step),
+) -> Result<Vec<EpisodeTotals>> {
     let mut rng = seeded(seed);
     let mut switch = CarFollowingSwitch::new(agent.config().backup.clone());
     let act_dim = env.spec().act_dim;
-    let mut rewards = Vec::new();
-    let mut violations = Vec::new();
-    for ep in 0..episodes {
+    let mut out = Vec::new();
+    for episode in 0..episodes {
         switch.reset();
         let mut obs = env.reset(&mut rng)?;
-        let (mut reward, mut viol, mut safety, mut reached) = (0.0, 0u64, 0.0, 0u64);
+        let mut tot = EpisodeTotals { episode, reward: 0.0, violations: 0, safety_cost: 0.0, reached: 0, backup_steps: 0 };
         loop {
             let policy = match switch.acting() {
                 Acting::Primary => &agent.primary.policy,
@@ -78,30 +101,40 @@ pub fn evaluate(path: &Path, episodes: u64, seed: u64, stochastic: bool, out: &m
             };
             let a: Vec<f64> = a.flatten_all()?.to_vec1::<f32>()?.iter().map(|&v| v as f64).collect();
             let step = env.step(&a)?;
-            reward += step.reward;
-            viol += step.violations as u64;
-            safety += step.safety_cost;
-            reached += step.reached as u64;
+            tot.reward += step.reward;
+            tot.violations += step.violations as u64;
+            tot.safety_cost += step.safety_cost;
+            tot.reached += step.reached as u64;
             switch.observe(&step);
+            on_step(&step);
             obs = step.obs;
             if step.done || step.terminated {
                 break;
             }
         }
-        let line = json!({"episode": ep, "reward": reward, "violations": viol, "safety_cost": safety,
-                          "reached": reached, "backup_steps": switch.backup_steps()});
-        writeln!(out, "{line}").map_err(|e| NlbacError::io("<stdout>", e))?;
-        rewards.push(reward);
-        violations.push(viol as f64);
+        tot.backup_steps = switch.backup_steps();
+        out.push(tot);
     }
-    let stats = |v: &[f64]| {
+    Ok(out)
+}
+
+/// Evaluate a checkpoint: one JSON line per episode to `out`, and the
+/// summary object (means and population standard deviations) returned.
+pub fn evaluate(path: &Path, episodes: u64, seed: u64, stochastic: bool, out: &mut dyn std::io::Write) -> Result<serde_json::Value> {
+    let (agent, mut env) = load_agent(path)?;
+    let totals = run_episodes(&agent, env.as_mut(), episodes, seed, stochastic, &mut |_| {})?;
+    for t in &totals {
+        let line = serde_json::to_string(t).map_err(|e| NlbacError::json("episode", e))?;
+        writeln!(out, "{line}").map_err(|e| NlbacError::io("<stdout>", e))?;
+    }
+    let stats = |v: Vec<f64>| {
         let n = v.len().max(1) as f64;
         let m = v.iter().sum::<f64>() / n;
         let s = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt();
         (m, s)
     };
-    let (rm, rs) = stats(&rewards);
-    let (vm, vs) = stats(&violations);
+    let (rm, rs) = stats(totals.iter().map(|t| t.reward).collect());
+    let (vm, vs) = stats(totals.iter().map(|t| t.violations as f64).collect());
     Ok(json!({"summary": {"episodes": episodes, "seed": seed, "stochastic": stochastic,
               "reward_mean": rm, "reward_std": rs, "violations_mean": vm, "violations_std": vs}}))
 }

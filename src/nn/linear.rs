@@ -40,9 +40,13 @@ pub trait Parameterized {
 
     /// Overwrite every parameter from `source`, keyed by relative name; every
     /// name must be present with the same shape. Values are converted to f32.
+    /// All names and shapes are checked before anything is written, so a
+    /// failed import leaves the network unchanged.
     fn import(&self, what: &str, source: &BTreeMap<String, Tensor>) -> Result<()> {
-        for (name, var) in self.named_vars() {
-            let t = source.get(&name).ok_or_else(|| {
+        let vars = self.named_vars();
+        let mut values = Vec::with_capacity(vars.len());
+        for (name, var) in &vars {
+            let t = source.get(name).ok_or_else(|| {
                 NlbacError::InvalidArgument(format!("{what}: missing parameter `{name}`"))
             })?;
             if t.dims() != var.dims() {
@@ -52,7 +56,10 @@ pub trait Parameterized {
                     format!("{:?}", t.dims()),
                 ));
             }
-            var.set(&t.to_dtype(DType::F32)?)?;
+            values.push(t.to_dtype(DType::F32)?);
+        }
+        for ((_, var), value) in vars.iter().zip(&values) {
+            var.set(value)?;
         }
         Ok(())
     }
@@ -78,7 +85,15 @@ pub trait Parameterized {
 pub fn soft_update(target: &dyn Parameterized, source: &dyn Parameterized, tau: f64) -> Result<()> {
     let keep = (1.0 - tau) as f32;
     let take = tau as f32;
-    for ((tn, tv), (sn, sv)) in target.named_vars().into_iter().zip(source.named_vars()) {
+    let (targets, sources) = (target.named_vars(), source.named_vars());
+    if targets.len() != sources.len() {
+        return Err(NlbacError::InvalidArgument(format!(
+            "soft_update: target has {} parameters, source {}",
+            targets.len(),
+            sources.len()
+        )));
+    }
+    for ((tn, tv), (sn, sv)) in targets.into_iter().zip(sources) {
         if tn != sn || tv.dims() != sv.dims() {
             return Err(NlbacError::InvalidArgument(format!(
                 "soft_update: target `{tn}` {:?} does not match source `{sn}` {:?}",

@@ -73,35 +73,45 @@ impl Adam {
         self.config.lr = lr;
     }
 
-    /// One Adam step with the gradients found in `grads`.
+    /// One Adam step with the gradients found in `grads`. The step is
+    /// transactional: every new parameter value and moment is computed first,
+    /// and nothing (values, moments, step counts) changes if any parameter
+    /// would become non-finite.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         let AdamConfig { lr, beta1, beta2, eps } = self.config;
         let (b1, b2) = ((1.0 - beta1) as f32, beta2 as f32);
         let one_minus_b2 = (1.0 - beta2) as f32;
-        for slot in &mut self.slots {
+        let eps = eps as f32;
+        let mut staged = Vec::with_capacity(self.slots.len());
+        for (idx, slot) in self.slots.iter().enumerate() {
             let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
             let g = g.flatten_all()?.to_vec1::<f32>()?;
             let mut p = slot.var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            slot.step += 1;
-            let k = slot.step as i32;
+            let k = (slot.step + 1) as i32;
             let step_size = (lr / (1.0 - beta1.powi(k))) as f32;
             let bc2_sqrt = ((1.0 - beta2.powi(k)).sqrt()) as f32;
-            let eps = eps as f32;
+            let mut m = slot.exp_avg.clone();
+            let mut v = slot.exp_avg_sq.clone();
             for i in 0..p.len() {
-                let m = slot.exp_avg[i] + b1 * (g[i] - slot.exp_avg[i]);
-                let v = slot.exp_avg_sq[i] * b2 + one_minus_b2 * g[i] * g[i];
-                slot.exp_avg[i] = m;
-                slot.exp_avg_sq[i] = v;
-                let denom = v.sqrt() / bc2_sqrt + eps;
-                p[i] += -step_size * (m / denom);
+                m[i] += b1 * (g[i] - m[i]);
+                v[i] = v[i] * b2 + one_minus_b2 * g[i] * g[i];
+                let denom = v[i].sqrt() / bc2_sqrt + eps;
+                p[i] += -step_size * (m[i] / denom);
             }
-            if let Some(bad) = p.iter().position(|v| !v.is_finite()) {
+            if let Some(bad) = p.iter().position(|x| !x.is_finite()) {
                 return Err(NlbacError::NonFinite(format!(
                     "parameter `{}` element {bad} would become {} (gradient {}); the step was not applied",
                     slot.name, p[bad], g[bad]
                 )));
             }
+            staged.push((idx, p, m, v));
+        }
+        for (idx, p, m, v) in staged {
+            let slot = &mut self.slots[idx];
             slot.var.set(&Tensor::from_vec(p, slot.var.shape(), slot.var.device())?)?;
+            slot.exp_avg = m;
+            slot.exp_avg_sq = v;
+            slot.step += 1;
         }
         Ok(())
     }
