@@ -245,6 +245,16 @@ impl NlbacTrainer {
     /// Run one training episode; `on_step(step_in_episode, updates_so_far)` is
     /// called after every environment step (for progress display).
     pub fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
+        self.run_episode_observed(on_step, &mut |_| {})
+    }
+
+    /// [`NlbacTrainer::run_episode`], also handing every environment step to
+    /// `observe` (for user metrics, e.g. a custom constraint's exceedances).
+    pub fn run_episode_observed(
+        &mut self,
+        on_step: &mut dyn FnMut(usize, u64),
+        observe: &mut dyn FnMut(&crate::env::Step),
+    ) -> Result<EpisodeRecord> {
         let names: Vec<String> = self.agent.constraints().iter().map(|c| c.name().to_string()).collect();
         let backup_names: Vec<String> = self.agent.backup.constraint_ids.iter().map(|&i| names[i].clone()).collect();
         let dt = self.env.spec().dt;
@@ -295,6 +305,7 @@ impl NlbacTrainer {
             };
             self.node_memory.push(&transition(node_k))?;
             self.switch.observe(&step);
+            observe(&step);
             self.total_steps += 1;
             steps += 1;
             on_step(steps, self.agent.updates);
