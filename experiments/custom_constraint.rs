@@ -16,7 +16,7 @@
 
 use candle_core::Tensor;
 use nlbac::algo::nlbac::train::default_constraints;
-use nlbac::algo::nlbac::{NlbacConfig, NlbacTrainer};
+use nlbac::algo::nlbac::{NlbacConfig, NlbacController, NlbacTrainer};
 use nlbac::cli::eval::run_episodes;
 use nlbac::constraint::{Constraint, ConstraintBatch, ConstraintKind};
 use nlbac::env::make_env;
@@ -79,7 +79,7 @@ fn run(label: &str, with_limit: bool, seed: u64, episodes: u64, eval_episodes: u
     }
     let (mut eval_over, mut eval_steps) = (0u64, 0u64);
     let mut env = make_env("car-following")?;
-    run_episodes(&trainer.agent, env.as_mut(), eval_episodes, 1000 + seed, false, &mut |step| {
+    run_episodes(&mut NlbacController::new(&trainer.agent), env.as_mut(), eval_episodes, 1000 + seed, false, &mut |step| {
         eval_steps += 1;
         eval_over += (step.state[7] > V_MAX) as u64;
     })?;

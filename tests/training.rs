@@ -4,14 +4,24 @@
 //!
 //! Every run uses a tiny config (hidden 16, batch 32) so that an episode
 //! (300 env steps) takes well under a few seconds in release.
+//!
+//! Candle's CPU matmul runs on rayon with one thread per core; for these tiny
+//! matrices on a busy machine the spinning workers make a run about 5x slower
+//! (mostly system time). [`single_threaded`] therefore sets
+//! `RAYON_NUM_THREADS=1` (read by candle at every matmul) unless the caller
+//! already set it; results are deterministic either way.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use nlbac::checkpoint;
-use nlbac::cli::eval::{act, evaluate, load_agent};
-use nlbac::cli::train::{load_config, run_train, TrainOptions};
+use nlbac::algo::nlbac::train::{agent_spec, default_constraints};
+use nlbac::algo::nlbac::{NlbacAgent, NlbacConfig};
+use nlbac::cli::eval::{act, evaluate};
+use nlbac::cli::train::{run_train, TrainOptions};
+use nlbac::env::make_env;
+use nlbac::rng::seeded;
 use nlbac::NlbacError;
 use serde_json::Value;
 
@@ -21,11 +31,22 @@ const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "sta
 /// Columns whose values depend on wall-clock time.
 const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
 
+/// Set `RAYON_NUM_THREADS=1` once, unless already set (see the module docs).
+fn single_threaded() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            std::env::set_var("RAYON_NUM_THREADS", "1");
+        }
+    });
+}
+
 /// A fresh directory under the system temp dir, removed on drop.
 struct TempDir(PathBuf);
 
 impl TempDir {
     fn new(test: &str) -> Self {
+        single_threaded();
         let path = std::env::temp_dir().join(format!("nlbac_training_{}_{test}", std::process::id()));
         let _ = std::fs::remove_dir_all(&path);
         std::fs::create_dir_all(&path).unwrap();
@@ -336,29 +357,31 @@ fn resume_with_another_config_or_seed_is_refused() {
 fn config_typos_and_bad_values_are_named() {
     let dir = TempDir::new("config");
     let typo = dir.file("typo.json", r#"{"batch_sise": 32}"#);
-    let err = load_config(Some(&typo)).unwrap_err().to_string();
-    assert!(err.contains("batch_sise"), "{err}");
-
     let gamma = dir.file("gamma.json", r#"{"gamma": 2.0}"#);
-    let err = load_config(Some(&gamma)).unwrap_err().to_string();
-    assert!(err.contains("gamma"), "{err}");
-
-    // Through run_train too, and nothing is written.
-    let out = dir.path().join("run");
-    let err = run_train(&opts(&out, &typo, 0, 1, 1)).unwrap_err().to_string();
+    let nested = dir.file("nested.json", r#"{"backup": {"max_step": 3}}"#);
+    for (file, word) in [(&typo, "batch_sise"), (&gamma, "gamma"), (&nested, "max_step")] {
+        let out = dir.path().join("run");
+        let err = run_train(&opts(&out, file, 0, 1, 1)).unwrap_err();
+        let msg = err.to_string();
+        assert!(matches!(err, NlbacError::Json { .. } | NlbacError::Config(_)), "{err:?}");
+        assert!(msg.contains(word), "error should name `{word}`: {msg}");
+        assert!(!out.join("progress.csv").exists() && !out.join("config.json").exists(), "nothing may be written");
+    }
+    // The same through the config parser itself.
+    let err = NlbacConfig::from_json(r#"{"batch_sise": 32}"#, "cfg").unwrap_err().to_string();
     assert!(err.contains("batch_sise"), "{err}");
-    assert!(!out.join("progress.csv").exists());
+    let err = NlbacConfig::from_json(r#"{"gamma": 2.0}"#, "cfg").unwrap_err().to_string();
+    assert!(err.contains("gamma"), "{err}");
 
     // A missing config file names the path.
     let missing = dir.path().join("nope.json");
-    let err = load_config(Some(&missing)).unwrap_err().to_string();
+    let err = run_train(&opts(&dir.path().join("run"), &missing, 0, 1, 1)).unwrap_err().to_string();
     assert!(err.contains("nope.json"), "{err}");
 
-    // The tiny config itself is fine and overrides the defaults.
-    let tiny = dir.file("tiny.json", TINY);
-    let c = load_config(Some(&tiny)).unwrap();
+    // The tiny config itself is fine and overrides only what it names.
+    let c = NlbacConfig::from_json(TINY, "tiny").unwrap();
     assert_eq!((c.batch_size, c.hidden, c.node_hidden.clone()), (32, 16, vec![16]));
-    assert_eq!(c.gamma, nlbac::algo::nlbac::NlbacConfig::default().gamma);
+    assert_eq!(c.gamma, NlbacConfig::default().gamma);
 }
 
 // ---------------------------------------------------------------------------
@@ -370,6 +393,7 @@ fn assert_nonfinite_stop(dir: &TempDir, name: &str, config: &str) {
     let out = dir.path().join(name);
     let err = run_train(&opts(&out, &cfg, 0, 3, 1)).expect_err("a 1e30 learning rate must diverge");
     let msg = err.to_string();
+    eprintln!("{name}: {msg}");
     assert!(matches!(err, NlbacError::NonFinite(_)), "{name}: expected NonFinite, got {err:?}");
     assert!(msg.contains("update"), "{name}: {msg}");
     assert!(
@@ -384,8 +408,9 @@ fn assert_nonfinite_stop(dir: &TempDir, name: &str, config: &str) {
             let v = t.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
             assert!(v.iter().all(|x| x.is_finite()), "{name}: checkpoint tensor {n} is not finite");
         }
-        // The checkpoint is a consistent resumable state.
-        let (_agent, _env) = load_agent(&ck_path).unwrap();
+        // It still drives the controller.
+        let a = act_f64(&ck_path, &[0.0; 10]);
+        assert!(a[0].is_finite(), "{name}: action {a:?}");
     }
 }
 
@@ -479,10 +504,10 @@ fn checkpoint_holds_every_network_optimizer_and_scalar_state() {
     assert_eq!(ck.meta.episode, 1);
     assert_eq!(ck.meta.step, 300);
     assert_eq!(ck.meta.seed, 3);
-    let cfg: nlbac::algo::nlbac::NlbacConfig = serde_json::from_value(ck.meta.config.clone()).unwrap();
-    assert_eq!(cfg, load_config(Some(&dir.path().join("tiny.json"))).unwrap());
+    let cfg: NlbacConfig = serde_json::from_value(ck.meta.config.clone()).unwrap();
+    assert_eq!(cfg, NlbacConfig::from_json(TINY, "tiny").unwrap());
     let saved_json = std::fs::read_to_string(path.with_file_name("config.json")).unwrap();
-    assert_eq!(nlbac::algo::nlbac::NlbacConfig::from_json(&saved_json, "config.json").unwrap(), cfg);
+    assert_eq!(NlbacConfig::from_json(&saved_json, "config.json").unwrap(), cfg);
     let agent = &ck.meta.state["agent"];
     for key in ["updates", "penalty", "alpha", "backup_alpha", "multipliers", "backup_multipliers", "constraints"] {
         assert!(!agent[key].is_null(), "agent state lacks {key}: {agent}");
@@ -497,6 +522,22 @@ fn checkpoint_holds_every_network_optimizer_and_scalar_state() {
 // ---------------------------------------------------------------------------
 // 8. eval / act
 // ---------------------------------------------------------------------------
+
+/// `act` with its action as f64 (whatever float type it returns).
+#[allow(clippy::unnecessary_cast)]
+fn act_f64(path: &Path, obs: &[f64]) -> Vec<f64> {
+    act(path, obs).unwrap_or_else(|e| panic!("act {}: {e}", path.display())).into_iter().map(|v| v as f64).collect()
+}
+
+/// An agent rebuilt from a checkpoint's config and networks.
+fn agent_from(ck: &checkpoint::Checkpoint) -> NlbacAgent {
+    let cfg: NlbacConfig = serde_json::from_value(ck.meta.config.clone()).unwrap();
+    let env = make_env(&ck.meta.env).unwrap();
+    let constraints = default_constraints(&ck.meta.env, &cfg).unwrap();
+    let agent = NlbacAgent::new(cfg, agent_spec(env.as_ref()).unwrap(), constraints, &mut seeded(0)).unwrap();
+    agent.import_networks(ck).unwrap();
+    agent
+}
 
 /// `scale * tanh(mean(obs))` computed in f64 from the checkpoint's weights.
 fn manual_action(ck: &checkpoint::Checkpoint, obs: &[f64]) -> f64 {
@@ -529,20 +570,20 @@ fn act_and_evaluate_run_the_trained_policy() {
     let dir = TempDir::new("eval");
     let path = tiny_checkpoint(&dir);
     let ck = checkpoint::load(&path).unwrap();
-    let (agent, _env) = load_agent(&path).unwrap();
+    let agent = agent_from(&ck);
     for obs in [
         vec![0.42, 0.35, 0.34, 0.35, 0.26, 0.35, 0.18, 0.3, 0.1, 0.35],
         vec![0.0; 10],
         vec![5.0, -3.0, 2.0, 1.0, -1.0, 0.5, 0.0, 7.0, -2.0, 3.0],
     ] {
-        let a = act(&path, &obs).unwrap();
+        let a = act_f64(&path, &obs);
         assert_eq!(a.len(), 1);
         assert!(a[0].is_finite() && (-3.0..=3.0).contains(&a[0]), "action {a:?}");
         let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 10), &Device::Cpu).unwrap();
         let d = agent.primary.policy.deterministic(&o).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(a, d, "act vs the policy's deterministic forward");
+        assert_eq!(a, [d[0] as f64], "act vs the policy's deterministic forward");
         let m = manual_action(&ck, &obs);
-        assert!((a[0] as f64 - m).abs() < 1e-4, "act {} vs manual {m}", a[0]);
+        assert!((a[0] - m).abs() < 1e-4, "act {} vs manual {m}", a[0]);
     }
     // Bad observations.
     let err = act(&path, &[0.0; 9]).unwrap_err().to_string();

@@ -1,5 +1,63 @@
-//! Learning algorithms.
+//! Learning algorithms and the interfaces the command line drives them by.
 //!
 //! - [`nlbac`]: the paper's method (Algorithm 2).
+//! - [`registry`]: algorithm names -> configs, fresh runs, resumed runs and
+//!   trained controllers loaded from checkpoints.
+//!
+//! Every algorithm provides a [`TrainingRun`] (episode by episode, with
+//! checkpoints at episode boundaries) and a [`Controller`] (acting from a
+//! checkpoint), so `nlbac train`, `nlbac eval`, `nlbac act` and
+//! `reproduce_fig1` treat all methods alike and write the same
+//! `progress.csv` columns.
 
 pub mod nlbac;
+pub mod registry;
+
+use std::path::Path;
+
+use crate::env::Step;
+use crate::error::Result;
+use crate::record::Row;
+use crate::rng::SeedRng;
+
+/// Metrics of one training episode (one `progress.csv` row).
+#[derive(Clone, Debug)]
+pub struct EpisodeRecord {
+    /// The CSV row, columns in a fixed order. Every algorithm starts with
+    /// `episode, steps, total_steps, updates, reward, violations,
+    /// safety_cost, lyapunov_cost, reached, backup_steps` and ends with the
+    /// timing columns `updates_per_second, wall_seconds`.
+    pub row: Row,
+    /// Cumulative reward.
+    pub reward: f64,
+    /// Sum of per-step safety violations.
+    pub violations: u64,
+}
+
+/// A training run driven episode by episode.
+pub trait TrainingRun {
+    /// Run one training episode; `on_step(step_in_episode, updates_so_far)`
+    /// is called after every environment step.
+    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord>;
+    /// Completed episodes.
+    fn episodes_done(&self) -> u64;
+    /// The run seed.
+    fn seed(&self) -> u64;
+    /// Write the checkpoint (and any side files) into `dir`, atomically.
+    fn save(&self, dir: &Path) -> Result<()>;
+}
+
+/// Trained controllers acting in an environment (evaluation, `nlbac act`).
+pub trait Controller {
+    /// Start of an episode.
+    fn reset(&mut self);
+    /// The action for observation `obs`: the deterministic one, or a sample
+    /// drawn with `rng` when `stochastic`.
+    fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>>;
+    /// See the step the last action produced (e.g. for a switching rule).
+    fn observe(&mut self, step: &Step);
+    /// Steps taken by a backup controller in the current episode (0 if none).
+    fn backup_steps(&self) -> usize {
+        0
+    }
+}

@@ -7,19 +7,18 @@
 //! checkpoint; rows logged after it are dropped and re-run) or `--force`
 //! (start over) is given.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::algo::nlbac::train::{default_constraints, CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE};
-use crate::algo::nlbac::{NlbacConfig, NlbacTrainer};
+use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE};
+use crate::algo::registry::{resolve_config, resume_run, start_run};
 use crate::env::make_env;
 use crate::error::{NlbacError, Result};
 use crate::record::CsvLog;
 use crate::util::write_atomic;
 
-/// The algorithms `nlbac train` knows.
-pub const ALGOS: &[&str] = &["nlbac"];
+pub use crate::algo::registry::ALGOS;
 
 /// Options of one training run.
 #[derive(Clone, Debug)]
@@ -46,50 +45,42 @@ pub struct TrainOptions {
     pub progress: bool,
 }
 
-/// Load the config named by `path`, or the defaults.
-pub fn load_config(path: Option<&Path>) -> Result<NlbacConfig> {
-    match path {
-        None => Ok(NlbacConfig::default()),
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| NlbacError::io(p, e))?;
-            NlbacConfig::from_json(&text, &p.display().to_string())
-        }
-    }
+/// NLBAC's config from the JSON file `path` (missing fields take the
+/// defaults; unknown keys and invalid values are errors), or the defaults.
+pub fn load_config(path: Option<&std::path::Path>) -> Result<crate::algo::nlbac::NlbacConfig> {
+    let value = resolve_config(crate::algo::nlbac::train::ALGO, path)?;
+    serde_json::from_value(value).map_err(|e| NlbacError::json("nlbac config", e))
 }
 
+/// The files of a run directory (`--force` removes them).
 const RUN_FILES: [&str; 5] = ["config.json", "progress.csv", CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE];
 
 /// Run (or continue) a training run; returns the number of episodes done.
 pub fn run_train(opts: &TrainOptions) -> Result<u64> {
-    if !ALGOS.contains(&opts.algo.as_str()) {
-        return Err(NlbacError::InvalidArgument(format!("unknown --algo `{}`; known: {}", opts.algo, ALGOS.join(", "))));
-    }
     if opts.checkpoint_every == 0 {
         return Err(NlbacError::InvalidArgument("--checkpoint-every must be at least 1".into()));
     }
     let out = &opts.out;
-    let cfg = load_config(opts.config.as_deref())?;
-    let env = make_env(&opts.env)?;
-    let constraints = default_constraints(&opts.env, &cfg)?;
+    let cfg = resolve_config(&opts.algo, opts.config.as_deref())?;
     let has_run = RUN_FILES.iter().any(|f| out.join(f).exists());
     let csv_path = out.join("progress.csv");
     let config_path = out.join("config.json");
-    let config_json = serde_json::to_string_pretty(&cfg).map_err(|e| NlbacError::json("config", e))?;
 
     let mut trainer = if has_run && opts.resume && out.join(CHECKPOINT_FILE).exists() {
         let saved = std::fs::read_to_string(&config_path).map_err(|e| NlbacError::io(&config_path, e))?;
-        let saved_cfg = NlbacConfig::from_json(&saved, &config_path.display().to_string())?;
+        let saved_cfg: serde_json::Value =
+            serde_json::from_str(&saved).map_err(|e| NlbacError::json(config_path.display().to_string(), e))?;
         if saved_cfg != cfg {
             return Err(NlbacError::Config(format!(
                 "{} differs from the config given now; resume with the same --config",
                 config_path.display()
             )));
         }
-        let t = NlbacTrainer::resume(cfg, env, constraints, out)?;
+        let t = resume_run(&opts.algo, &opts.env, &cfg, out)?;
         if t.seed() != opts.seed {
             return Err(NlbacError::Config(format!("{} was trained with seed {}, not {}", out.display(), t.seed(), opts.seed)));
         }
-        CsvLog::truncate_rows(&csv_path, t.episode as usize)?;
+        CsvLog::truncate_rows(&csv_path, t.episodes_done() as usize)?;
         t
     } else {
         if has_run && !opts.resume && !opts.force {
@@ -98,6 +89,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
                 out.display()
             )));
         }
+        let t = start_run(&opts.algo, &opts.env, &cfg, opts.seed)?;
         std::fs::create_dir_all(out).map_err(|e| NlbacError::io(out, e))?;
         for f in RUN_FILES {
             let p = out.join(f);
@@ -105,12 +97,13 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
                 std::fs::remove_file(&p).map_err(|e| NlbacError::io(&p, e))?;
             }
         }
-        write_atomic(&config_path, config_json.as_bytes())?;
-        NlbacTrainer::new(cfg, env, constraints, opts.seed)?
+        let text = serde_json::to_string_pretty(&cfg).map_err(|e| NlbacError::json("config", e))?;
+        write_atomic(&config_path, text.as_bytes())?;
+        t
     };
 
-    if trainer.episode >= opts.episodes {
-        return Ok(trainer.episode);
+    if trainer.episodes_done() >= opts.episodes {
+        return Ok(trainer.episodes_done());
     }
     let mut csv = CsvLog::open(&csv_path)?;
     let max_steps = make_env(&opts.env)?.spec().max_steps as u64;
@@ -120,14 +113,14 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
             ProgressStyle::with_template("{bar:30} ep {msg} [{elapsed_precise} < {eta_precise}]")
                 .map_err(|e| NlbacError::InvalidArgument(e.to_string()))?,
         );
-        b.set_position(trainer.episode * max_steps);
+        b.set_position(trainer.episodes_done() * max_steps);
         b
     } else {
         ProgressBar::hidden()
     };
     let mut last = String::new();
-    while trainer.episode < opts.episodes {
-        let ep = trainer.episode;
+    while trainer.episodes_done() < opts.episodes {
+        let ep = trainer.episodes_done();
         let mut on_step = |step: usize, updates: u64| {
             if step % 25 == 0 {
                 bar.set_position(ep * max_steps + step as u64);
@@ -138,10 +131,11 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
         csv.append(&rec.row)?;
         let ups = rec.row.get("updates_per_second").unwrap_or("?");
         last = format!("| last: reward {:.1}, violations {}, {ups} upd/s", rec.reward, rec.violations);
-        if trainer.episode % opts.checkpoint_every == 0 || trainer.episode == opts.episodes {
+        let done = trainer.episodes_done();
+        if done % opts.checkpoint_every == 0 || done == opts.episodes {
             trainer.save(out)?;
         }
     }
     bar.finish_and_clear();
-    Ok(trainer.episode)
+    Ok(trainer.episodes_done())
 }

@@ -5,15 +5,18 @@
 //! - [`config`]: every hyperparameter, defaults = the authors' reference run.
 //! - [`agent`]: networks, optimizers and one update (randomness from outside).
 //! - [`switch`]: the backup switching rule (a trait; car following's rule).
+//! - [`controller`]: the trained primary + backup policies acting together.
 //! - [`train`]: the training loop, checkpoints and resumption.
 
 pub mod agent;
 pub mod config;
+pub mod controller;
 mod persist;
 pub mod switch;
 pub mod train;
 
 pub use agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
+pub use controller::NlbacController;
 pub use config::{BackupSwitchConfig, NlbacConfig, NodeTime};
 pub use switch::{Acting, BackupSwitch, CarFollowingSwitch};
-pub use train::{EpisodeRecord, NlbacTrainer};
+pub use train::NlbacTrainer;

@@ -32,6 +32,7 @@ use crate::checkpoint::{self, CheckpointMeta};
 use crate::constraint::{car_following_constraints, Constraint};
 use crate::env::{make_env, Env};
 use crate::error::{NlbacError, Result};
+use crate::algo::{EpisodeRecord, TrainingRun};
 use crate::record::Row;
 use crate::rng::{seeded, standard_normal_f32, SeedRng};
 
@@ -43,17 +44,6 @@ pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 pub const MEMORY_FILE: &str = "memory.safetensors";
 /// Side file of the NODE memory.
 pub const NODE_MEMORY_FILE: &str = "node_memory.safetensors";
-
-/// Metrics of one training episode (one `progress.csv` row).
-#[derive(Clone, Debug)]
-pub struct EpisodeRecord {
-    /// The CSV row, columns in a fixed order.
-    pub row: Row,
-    /// Cumulative reward.
-    pub reward: f64,
-    /// Sum of per-step safety violations.
-    pub violations: u64,
-}
 
 /// Running means of named update metrics over one episode.
 #[derive(Default)]
@@ -408,5 +398,23 @@ impl NlbacTrainer {
         run.memory = ReplayMemory::load(&dir.join(MEMORY_FILE), dims, capacity)?;
         run.node_memory = ReplayMemory::load(&dir.join(NODE_MEMORY_FILE), dims, capacity)?;
         Ok(run)
+    }
+}
+
+impl TrainingRun for NlbacTrainer {
+    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
+        NlbacTrainer::run_episode(self, on_step)
+    }
+
+    fn episodes_done(&self) -> u64 {
+        self.episode
+    }
+
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        NlbacTrainer::save(self, dir)
     }
 }

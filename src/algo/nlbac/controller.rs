@@ -1,0 +1,63 @@
+//! NLBAC's trained controllers acting together: the primary policy, handing
+//! over to the backup policy by the switching rule, as in training.
+
+use std::borrow::Borrow;
+
+use candle_core::{Device, Tensor};
+
+use super::agent::NlbacAgent;
+use super::switch::{Acting, BackupSwitch, CarFollowingSwitch};
+use crate::algo::Controller;
+use crate::env::Step;
+use crate::error::{NlbacError, Result};
+use crate::rng::{standard_normal_f32, SeedRng};
+
+/// The primary and backup policies of an agent (owned or borrowed) with the
+/// car-following switching rule.
+pub struct NlbacController<A: Borrow<NlbacAgent>> {
+    agent: A,
+    switch: CarFollowingSwitch,
+}
+
+impl<A: Borrow<NlbacAgent>> NlbacController<A> {
+    /// Controllers of `agent`, switching by the agent's configured rule.
+    pub fn new(agent: A) -> Self {
+        let switch = CarFollowingSwitch::new(agent.borrow().config().backup.clone());
+        Self { agent, switch }
+    }
+}
+
+impl<A: Borrow<NlbacAgent>> Controller for NlbacController<A> {
+    fn reset(&mut self) {
+        self.switch.reset();
+    }
+
+    fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>> {
+        let agent = self.agent.borrow();
+        let dim = agent.spec().obs_dim;
+        if obs.len() != dim {
+            return Err(NlbacError::shape("observation", dim, obs.len()));
+        }
+        let policy = match self.switch.acting() {
+            Acting::Primary => &agent.primary.policy,
+            Acting::Backup => &agent.backup.policy,
+        };
+        let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &Device::Cpu)?;
+        let a = if stochastic {
+            let m = agent.spec().act_dim;
+            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;
+            policy.sample(&o, &eps)?.action
+        } else {
+            policy.deterministic(&o)?
+        };
+        Ok(a.flatten_all()?.to_vec1::<f32>()?.iter().map(|&v| v as f64).collect())
+    }
+
+    fn observe(&mut self, step: &Step) {
+        self.switch.observe(step);
+    }
+
+    fn backup_steps(&self) -> usize {
+        self.switch.backup_steps()
+    }
+}
