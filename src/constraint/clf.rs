@@ -6,6 +6,8 @@
 //! side. `z_k` is the measured input (from the batch when stored, otherwise
 //! selected from `x_k`) and `L(z_k)` carries no gradient; `z_{k+1}` comes from
 //! the NODE prediction `x_{k+1}` and passes gradient back to the action.
+//! The network's parameters are constants here (the CLF shapes the policy;
+//! the Lyapunov net is trained by its own TD loss).
 
 use candle_core::Tensor;
 
@@ -60,8 +62,8 @@ impl Constraint for Clf {
             None => self.select(batch.state(0)?)?,
         };
         let z1 = self.select(batch.state(1)?)?;
-        let l0 = lyapunov.forward(&z)?.detach();
-        let l1 = lyapunov.forward(&z1)?;
+        let l0 = lyapunov.forward_frozen(&z)?.detach();
+        let l1 = lyapunov.forward_frozen(&z1)?;
         Ok(((l1 - &l0)? + l0.affine(self.beta, 0.0)?)?)
     }
 }

@@ -38,6 +38,13 @@ impl TwinQ {
         Ok((self.q1.forward(&xu)?, self.q2.forward(&xu)?))
     }
 
+    /// `min(Q1, Q2)` `(B, 1)` with the critics' parameters treated as
+    /// constants: the gradient reaches `obs` and `action` only (the policy loss).
+    pub fn min_q_frozen(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
+        let xu = Tensor::cat(&[obs, action], 1)?;
+        Ok(self.q1.forward_frozen(&xu)?.minimum(&self.q2.forward_frozen(&xu)?)?)
+    }
+
     /// `min(Q1, Q2)`, `(B, 1)`.
     pub fn min_q(&self, obs: &Tensor, action: &Tensor) -> Result<Tensor> {
         let (a, b) = self.forward(obs, action)?;

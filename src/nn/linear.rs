@@ -160,10 +160,22 @@ impl Linear {
 
     /// `x: (B, in) -> (B, out)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, self.weight.as_tensor(), self.bias.as_tensor())
+    }
+
+    /// The same values as [`Linear::forward`], with the parameters treated as
+    /// constants: gradients still flow to `x`, but none are computed for the
+    /// weights (for a network that another loss trains, e.g. the critic inside
+    /// the policy loss).
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, &self.weight.as_tensor().detach(), &self.bias.as_tensor().detach())
+    }
+
+    fn apply(&self, x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
         let batch = x.dim(0)?;
         let ones = Tensor::ones((batch, 1), x.dtype(), x.device())?;
-        let bias_rows = ones.matmul(&self.bias.as_tensor().unsqueeze(0)?)?;
-        Ok((x.matmul(&self.weight.as_tensor().t()?)? + bias_rows)?)
+        let bias_rows = ones.matmul(&bias.unsqueeze(0)?)?;
+        Ok((x.matmul(&weight.t()?)? + bias_rows)?)
     }
 }
 
@@ -218,13 +230,23 @@ impl Mlp {
 
     /// `x: (B, in) -> (B, out)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, false)
+    }
+
+    /// [`Mlp::forward`] with the parameters treated as constants (gradients
+    /// flow to `x` only); see [`Linear::forward_frozen`].
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, true)
+    }
+
+    fn run(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
         if x.rank() != 2 || x.dim(1)? != self.in_dim() {
             return Err(NlbacError::shape("Mlp input", format!("(B, {})", self.in_dim()), format!("{:?}", x.dims())));
         }
         let last = self.layers.len() - 1;
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h)?;
+            h = if frozen { layer.forward_frozen(&h)? } else { layer.forward(&h)? };
             if i < last {
                 h = relu(&h)?;
             }

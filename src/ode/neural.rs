@@ -22,15 +22,21 @@ use crate::optim::Adam;
 use crate::rng::SeedRng;
 
 /// `F_psi` with its time input held at `t_in` `(B, 1)`.
+/// With `frozen`, the parameters are constants (gradients reach `x`, `u` only).
 struct HeldTimeField<'a> {
     net: &'a Mlp,
     t_in: &'a Tensor,
+    frozen: bool,
 }
 
 impl VectorField for HeldTimeField<'_> {
     fn eval(&self, _t: &Tensor, x: &Tensor, u: &Tensor) -> Result<Tensor> {
         let input = Tensor::cat(&[x, u, self.t_in], 1)?;
-        self.net.forward(&input)
+        if self.frozen {
+            self.net.forward_frozen(&input)
+        } else {
+            self.net.forward(&input)
+        }
     }
 }
 
@@ -99,12 +105,17 @@ impl NeuralOde {
         HeldTimeField {
             net: &self.net,
             t_in,
+            frozen: false,
         }
         .eval(t_in, x, u)
     }
 
     /// One control interval: `x (B, n), u (B, m), t_in (B, 1) -> x_hat(t + dt) (B, n)`.
     pub fn predict(&self, x: &Tensor, u: &Tensor, t_in: &Tensor) -> Result<Tensor> {
+        self.predict_with(x, u, t_in, false)
+    }
+
+    fn predict_with(&self, x: &Tensor, u: &Tensor, t_in: &Tensor, frozen: bool) -> Result<Tensor> {
         let (b, n) = x.dims2()?;
         if n != self.state_dim || u.dims() != [b, self.act_dim] || t_in.dims() != [b, 1] {
             return Err(NlbacError::shape(
@@ -119,6 +130,7 @@ impl NeuralOde {
         let field = HeldTimeField {
             net: &self.net,
             t_in,
+            frozen,
         };
         self.solver.step(&field, t_in, self.dt, x, u)
     }
@@ -128,7 +140,9 @@ impl NeuralOde {
     /// `first_action` `(B, m)` is applied at step 0; `policy(j, x_j)` gives the
     /// action at step `j >= 1` from the predicted state `x_j`. `times[j]`
     /// `(B, 1)` is the time input of step `j`; `times.len()` is the horizon.
-    /// Returns `[x0, x1, ..., x_H]`.
+    /// Returns `([x0, x1, ..., x_H], [a0, ..., a_{H-1}])`. The model's own
+    /// parameters are constants here: gradients reach `x0` and the actions,
+    /// never the NODE (it is trained by [`NeuralOde::train_step`] alone).
     pub fn rollout(
         &self,
         x0: &Tensor,
@@ -143,7 +157,7 @@ impl NeuralOde {
                 let a = policy(j, &states[j])?;
                 actions.push(a);
             }
-            let next = self.predict(&states[j], &actions[j], t)?;
+            let next = self.predict_with(&states[j], &actions[j], t, true)?;
             states.push(next);
         }
         Ok((states, actions))

@@ -392,7 +392,7 @@ impl NlbacAgent {
     }
 
     fn sac_loss(&self, obs: &Tensor, action: &Tensor, log_prob: &Tensor, alpha: f32) -> Result<Tensor> {
-        let q = self.critic.min_q(obs, action)?;
+        let q = self.critic.min_q_frozen(obs, action)?;
         Ok((log_prob.affine(alpha as f64, 0.0)? - q)?.mean_all()?)
     }
 

@@ -1,0 +1,246 @@
+//! The `nlbac` binary: every bad input exits non-zero with ONE line
+//! `error: ...` on stderr naming the problem (never a panic), and the happy
+//! paths of `replay`, `train` and `act` print what they promise.
+//!
+//! Trainings use a tiny config for one episode, with `RAYON_NUM_THREADS=1`
+//! (candle's matmul threads only slow such tiny runs down on a busy machine).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use candle_core::{Device, Tensor};
+use nlbac::checkpoint::{self, CheckpointMeta};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_nlbac");
+
+const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "start_steps": 60, "node_batch_cap": 256, "updates_per_step": 1}"#;
+
+/// A valid unscaled initial state of the car-following env.
+const STATE: &str = "[42,3.5,34,3.5,26,3.5,18,3,10,3.5]";
+
+/// A fresh directory under the system temp dir, removed on drop.
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(test: &str) -> Self {
+        let path = std::env::temp_dir().join(format!("nlbac_cli_{}_{test}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&path);
+        std::fs::create_dir_all(&path).unwrap();
+        TempDir(path)
+    }
+
+    fn path(&self) -> &Path {
+        &self.0
+    }
+
+    fn file(&self, name: &str, bytes: impl AsRef<[u8]>) -> PathBuf {
+        let p = self.0.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {BIN}: {e}"))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Run `args`, expect failure with one `error: ...` line naming every word
+/// of `words` (case-insensitive); returns that line.
+fn fails(args: &[&str], words: &[&str]) -> String {
+    let out = run(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(!out.status.success(), "{args:?} succeeded; stdout: {stdout}");
+    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
+    assert_eq!(out.status.code(), Some(1), "{args:?}: exit status {:?}, stderr: {stderr}", out.status);
+    let lines: Vec<&str> = stderr.trim_end().lines().collect();
+    assert_eq!(lines.len(), 1, "{args:?}: expected one stderr line, got: {stderr}");
+    let line = lines[0];
+    assert!(line.starts_with("error: "), "{args:?}: {line}");
+    let lower = line.to_lowercase();
+    for w in words {
+        assert!(lower.contains(&w.to_lowercase()), "{args:?}: error should mention `{w}`: {line}");
+    }
+    assert!(stdout.is_empty(), "{args:?}: nothing may be printed on stdout: {stdout}");
+    line.to_string()
+}
+
+/// Train a tiny one-episode run with the binary; returns its checkpoint.
+fn train_tiny(dir: &TempDir) -> PathBuf {
+    let cfg = dir.file("tiny.json", TINY);
+    let out = dir.path().join("run");
+    let o = run(&["train", "--config", s(&cfg), "--episodes", "1", "--seed", "2", "--out", s(&out), "--quiet"]);
+    assert!(o.status.success(), "tiny train failed: {}", String::from_utf8_lossy(&o.stderr));
+    let ck = out.join("checkpoint.safetensors");
+    assert!(ck.is_file(), "no checkpoint at {}", ck.display());
+    ck
+}
+
+const OBS: &str = "0.42,0.35,0.34,0.35,0.26,0.35,0.18,0.3,0.1,0.35";
+
+// ---------------------------------------------------------------------------
+// replay
+// ---------------------------------------------------------------------------
+
+#[test]
+fn replay_prints_one_json_line_per_action() {
+    let dir = TempDir::new("replay_ok");
+    let input = dir.file("in.json", format!(r#"{{"initial_state": {STATE}, "t0": 0.0, "actions": [[1.0], [0.5], [-2.0]]}}"#));
+    let out = run(&["replay", "--env", "car-following", "--input", s(&input)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 3, "{text}");
+    assert!(text.ends_with('\n'));
+    let mut keys = ["obs", "state", "reward", "lyapunov_cost", "safety_cost", "violations", "reached", "done"];
+    keys.sort();
+    for l in lines {
+        let v: Value = serde_json::from_str(l).unwrap();
+        let mut got: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        got.sort();
+        assert_eq!(got, keys, "{l}");
+        assert_eq!(v["obs"].as_array().unwrap().len(), 10);
+        assert_eq!(v["state"].as_array().unwrap().len(), 10);
+        assert!(v["violations"].is_u64() && v["reached"].is_u64() && v["done"].is_boolean(), "{l}");
+        assert!(v["reward"].as_f64().unwrap().is_finite());
+    }
+}
+
+#[test]
+fn replay_bad_inputs_are_one_line_errors() {
+    let dir = TempDir::new("replay_bad");
+    let missing = dir.path().join("missing.json");
+    fails(&["replay", "--input", s(&missing)], &["missing.json"]);
+
+    let invalid = dir.file("invalid.json", r#"{"initial_state": [1, 2"#);
+    fails(&["replay", "--input", s(&invalid)], &["invalid.json"]);
+
+    let no_actions = dir.file("no_actions.json", format!(r#"{{"initial_state": {STATE}}}"#));
+    fails(&["replay", "--input", s(&no_actions)], &["actions"]);
+
+    let short = dir.file("short.json", r#"{"initial_state": [42,3.5,34,3.5,26,3.5,18,3,10], "actions": [[1.0]]}"#);
+    fails(&["replay", "--input", s(&short)], &["initial_state", "9"]);
+
+    let huge = dir.file("huge.json", format!(r#"{{"initial_state": {STATE}, "actions": [[1.0], [1e400]]}}"#));
+    let line = fails(&["replay", "--input", s(&huge)], &["actions[1]"]);
+    assert!(line.contains("non-finite") || line.contains("1e400"), "{line}");
+
+    fails(&["replay", "--env", "moon-landing", "--input", s(&short)], &["moon-landing"]);
+}
+
+// ---------------------------------------------------------------------------
+// train
+// ---------------------------------------------------------------------------
+
+#[test]
+fn train_bad_inputs_are_one_line_errors() {
+    let dir = TempDir::new("train_bad");
+    let out = dir.path().join("run");
+    let line = fails(&["train", "--algo", "foo", "--episodes", "1", "--out", s(&out), "--quiet"], &["foo", "nlbac"]);
+    assert!(line.contains("known"), "should list the known algorithms: {line}");
+    assert!(!out.join("progress.csv").exists());
+
+    let cfg = dir.file("typo.json", r#"{"batch_size": 32, "hiden": 16}"#);
+    fails(&["train", "--config", s(&cfg), "--episodes", "1", "--out", s(&out), "--quiet"], &["hiden"]);
+    assert!(!out.join("progress.csv").exists());
+
+    let cfg = dir.file("gamma.json", r#"{"gamma": 2.0}"#);
+    fails(&["train", "--config", s(&cfg), "--episodes", "1", "--out", s(&out), "--quiet"], &["gamma"]);
+
+    let nope = dir.path().join("nope.json");
+    fails(&["train", "--config", s(&nope), "--episodes", "1", "--out", s(&out), "--quiet"], &["nope.json"]);
+
+    let tiny = dir.file("tiny.json", TINY);
+    fails(&["train", "--config", s(&tiny), "--checkpoint-every", "0", "--out", s(&out), "--quiet"], &["--checkpoint-every"]);
+}
+
+// ---------------------------------------------------------------------------
+// act
+// ---------------------------------------------------------------------------
+
+/// A copy of the real checkpoint `ck` with metadata `key` set to `value`.
+fn with_metadata(ck: &Path, key: &str, value: &str) -> Vec<u8> {
+    let bytes = std::fs::read(ck).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut map = meta.metadata().clone().expect("a checkpoint has metadata");
+    assert!(map.contains_key(key), "{key} is not a checkpoint metadata key: {map:?}");
+    map.insert(key.to_string(), value.to_string());
+    safetensors::serialize(st.tensors(), Some(map)).unwrap()
+}
+
+#[test]
+fn act_prints_the_action_and_rejects_bad_inputs() {
+    let dir = TempDir::new("act");
+    let ck = train_tiny(&dir);
+
+    // Positive: one finite action in the action box.
+    let out = run(&["act", "--checkpoint", s(&ck), "--obs", OBS]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text.lines().count(), 1, "{text}");
+    let v: Value = serde_json::from_str(text.trim()).unwrap();
+    assert_eq!(v.as_object().unwrap().len(), 1, "{text}");
+    let a = v["action"].as_array().unwrap();
+    assert_eq!(a.len(), 1, "{text}");
+    let x = a[0].as_f64().unwrap();
+    assert!(x.is_finite() && (-3.0..=3.0).contains(&x), "{text}");
+    // The same as the library's act (what the binary promises to wrap).
+    #[allow(clippy::unnecessary_cast)]
+    let lib = nlbac::cli::eval::act(&ck, &OBS.split(',').map(|t| t.parse().unwrap()).collect::<Vec<f64>>()).unwrap()[0] as f64;
+    assert_eq!(x as f32, lib as f32, "binary {x} vs library {lib}");
+    // Negative numbers are accepted as values of --obs.
+    let neg = "-0.42,0.35,0.34,0.35,0.26,0.35,0.18,0.3,0.1,-0.35";
+    assert!(run(&["act", "--checkpoint", s(&ck), "--obs", neg]).status.success());
+
+    // Bad observations.
+    fails(&["act", "--checkpoint", s(&ck), "--obs", "1,2,3,4,5,6,7,8,9"], &["--obs", "10", "9"]);
+    fails(&["act", "--checkpoint", s(&ck), "--obs", "1,2,x,4,5,6,7,8,9,10"], &["--obs", "`x`"]);
+
+    // Bad checkpoints.
+    let missing = dir.path().join("missing.safetensors");
+    fails(&["act", "--checkpoint", s(&missing), "--obs", OBS], &["missing.safetensors"]);
+
+    let bytes = std::fs::read(&ck).unwrap();
+    let truncated = dir.file("truncated.safetensors", &bytes[..bytes.len() / 2]);
+    fails(&["act", "--checkpoint", s(&truncated), "--obs", OBS], &["truncated.safetensors"]);
+
+    let garbage: Vec<u8> = (0..4096u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect();
+    let corrupt = dir.file("corrupt.safetensors", &garbage);
+    fails(&["act", "--checkpoint", s(&corrupt), "--obs", OBS], &["corrupt.safetensors"]);
+
+    let empty = dir.file("empty.safetensors", b"");
+    fails(&["act", "--checkpoint", s(&empty), "--obs", OBS], &["empty.safetensors"]);
+
+    let other_algo = dir.path().join("ppo.safetensors");
+    let w = Tensor::zeros((16, 10), candle_core::DType::F32, &Device::Cpu).unwrap();
+    checkpoint::save(&other_algo, &CheckpointMeta::new("ppo-lag", "car-following", 0), &[("policy.linear1.weight".to_string(), w)]).unwrap();
+    fails(&["act", "--checkpoint", s(&other_algo), "--obs", OBS], &["ppo-lag", "ppo.safetensors"]);
+
+    let v99 = dir.file("v99.safetensors", with_metadata(&ck, "format", "nlbac-checkpoint"));
+    // (sanity: a rewritten copy with unchanged metadata still works)
+    assert!(run(&["act", "--checkpoint", s(&v99), "--obs", OBS]).status.success());
+    let v99 = dir.file("v99.safetensors", with_metadata(&ck, "format_version", "99"));
+    fails(&["act", "--checkpoint", s(&v99), "--obs", OBS], &["v99.safetensors", "99", "version"]);
+
+    let not_ours = dir.file("plain.safetensors", with_metadata(&ck, "format", "something-else"));
+    fails(&["act", "--checkpoint", s(&not_ours), "--obs", OBS], &["plain.safetensors", "format"]);
+
+    let other_env = dir.file("env.safetensors", with_metadata(&ck, "env", "moon-landing"));
+    fails(&["act", "--checkpoint", s(&other_env), "--obs", OBS], &["moon-landing"]);
+}
