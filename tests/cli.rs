@@ -169,6 +169,17 @@ fn train_bad_inputs_are_one_line_errors() {
     fails(&["train", "--config", s(&tiny), "--checkpoint-every", "0", "--out", s(&out), "--quiet"], &["--checkpoint-every"]);
 }
 
+/// Multiplier bounds the wrong way round are accepted by the config check and
+/// then panic in `f32::clamp` at the first dual step of training.
+#[test]
+#[ignore = "bug: NlbacConfig::validate (src/algo/nlbac/config.rs) does not check `lagrangian`; lambda_min > lambda_max panics in f32::clamp at src/lagrange/mod.rs:59 during update 0"]
+fn train_with_inverted_multiplier_bounds_is_an_error_not_a_panic() {
+    let dir = TempDir::new("train_lambda");
+    let out = dir.path().join("run");
+    let cfg = dir.file("lam.json", TINY.replace('}', r#", "lagrangian": {"lambda_min": 5.0, "lambda_max": 1.0}}"#));
+    fails(&["train", "--config", s(&cfg), "--episodes", "1", "--out", s(&out), "--quiet"], &["lambda_min"]);
+}
+
 // ---------------------------------------------------------------------------
 // act
 // ---------------------------------------------------------------------------
@@ -208,8 +219,18 @@ fn act_prints_the_action_and_rejects_bad_inputs() {
     let neg = "-0.42,0.35,0.34,0.35,0.26,0.35,0.18,0.3,0.1,-0.35";
     assert!(run(&["act", "--checkpoint", s(&ck), "--obs", neg]).status.success());
 
+    // eval: one JSON line per episode, then the summary.
+    let out = run(&["eval", "--checkpoint", s(&ck), "--episodes", "1", "--seed", "3"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 2, "{text}");
+    assert!(lines[0]["reward"].as_f64().unwrap().is_finite(), "{text}");
+    assert_eq!(lines[1]["summary"]["reward_mean"], lines[0]["reward"], "{text}");
+
     // Bad observations.
     fails(&["act", "--checkpoint", s(&ck), "--obs", "1,2,3,4,5,6,7,8,9"], &["--obs", "10", "9"]);
+    fails(&["act", "--checkpoint", s(&ck), "--obs", "NaN,2,3,4,5,6,7,8,9,10"], &["--obs", "NaN"]);
     fails(&["act", "--checkpoint", s(&ck), "--obs", "1,2,x,4,5,6,7,8,9,10"], &["--obs", "`x`"]);
 
     // Bad checkpoints.
@@ -243,4 +264,6 @@ fn act_prints_the_action_and_rejects_bad_inputs() {
 
     let other_env = dir.file("env.safetensors", with_metadata(&ck, "env", "moon-landing"));
     fails(&["act", "--checkpoint", s(&other_env), "--obs", OBS], &["moon-landing"]);
+    fails(&["eval", "--checkpoint", s(&truncated), "--episodes", "1"], &["truncated.safetensors"]);
+    fails(&["check-update", "--record", s(&missing)], &["missing.safetensors"]);
 }

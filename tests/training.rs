@@ -301,6 +301,35 @@ fn resume_is_bit_identical_to_an_uninterrupted_run() {
     assert_same_checkpoints(&a.join("checkpoint.safetensors"), &k.join("checkpoint.safetensors"));
 }
 
+/// A kill between writing the memory side files and the checkpoint leaves
+/// memories newer than the checkpoint (`NlbacTrainer::save` writes the
+/// memories first). Resuming from such a directory must be refused, not
+/// silently continue with transitions from episodes the checkpoint has not
+/// seen (which breaks the bit-for-bit promise without any sign).
+#[test]
+#[ignore = "bug: NlbacTrainer::resume (src/algo/nlbac/train.rs) does not check that memory.safetensors / node_memory.safetensors are from the checkpoint's episode; a kill between the side-file writes and the checkpoint write silently resumes with newer memories"]
+fn resume_refuses_memories_newer_than_the_checkpoint() {
+    let dir = TempDir::new("stale_checkpoint");
+    let cfg = dir.file("tiny.json", TINY);
+    let out = dir.path().join("run");
+    assert_eq!(run_train(&opts(&out, &cfg, 13, 1, 1)).unwrap(), 1);
+    let ck1 = std::fs::read(out.join("checkpoint.safetensors")).unwrap();
+    let mut o = opts(&out, &cfg, 13, 2, 1);
+    o.resume = true;
+    assert_eq!(run_train(&o).unwrap(), 2);
+    // Simulate the kill: memories of episode 2, checkpoint of episode 1.
+    std::fs::write(out.join("checkpoint.safetensors"), &ck1).unwrap();
+    let mem = checkpoint::load(&out.join("memory.safetensors")).unwrap();
+    assert_eq!((mem.meta.episode, checkpoint::load(&out.join("checkpoint.safetensors")).unwrap().meta.episode), (2, 1));
+    match run_train(&o) {
+        Err(e) => {
+            let msg = e.to_string();
+            assert!(msg.contains("memory"), "the error should name the memory side file: {msg}");
+        }
+        Ok(n) => panic!("resumed to episode {n} from a checkpoint at episode 1 with memories of episode 2"),
+    }
+}
+
 // ---------------------------------------------------------------------------
 // 3./4. Run-directory guards
 // ---------------------------------------------------------------------------
@@ -426,6 +455,9 @@ fn diverging_run_stops_with_nonfinite_error() {
     assert_nonfinite_stop(&dir, "late", &late);
     let ck = checkpoint::load(&dir.path().join("late/checkpoint.safetensors")).expect("episode-0 checkpoint");
     assert_eq!(ck.meta.episode, 1);
+    // Other networks diverging are caught too.
+    assert_nonfinite_stop(&dir, "policy", &TINY.replace('}', r#", "policy_lr": 1e30}"#));
+    assert_nonfinite_stop(&dir, "node", &TINY.replace('}', r#", "node_lr": 1e30}"#));
 }
 
 // ---------------------------------------------------------------------------

@@ -1,9 +1,9 @@
 //! Linear layers, MLPs and named parameters.
 //!
 //! A [`Linear`] stores `weight` as `[out, in]` and `bias` as `[out]` (PyTorch's
-//! layout) in f32 `Var`s. Its forward is `y = x W^T + 1 b^T`: the bias enters
-//! through a rank-1 matmul with a column of ones instead of a broadcast add,
-//! so that its gradient is a gemm rather than Candle's slow `sum_keepdim(0)`.
+//! layout) in f32 `Var`s. Its forward is one fused op `y = x W^T + b`
+//! ([`super::fused`]): no zero-filled temporaries, no broadcast add, and a
+//! bias gradient by column sums instead of Candle's slow `sum_keepdim(0)`.
 //!
 //! Every network implements [`Parameterized`]: an ordered list of
 //! `(name, Var)` pairs with PyTorch `state_dict` names (`linear1.weight`,
@@ -160,7 +160,7 @@ impl Linear {
 
     /// `x: (B, in) -> (B, out)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, self.weight.as_tensor(), self.bias.as_tensor())
+        self.apply(x, self.weight.as_tensor(), self.bias.as_tensor(), true)
     }
 
     /// The same values as [`Linear::forward`], with the parameters treated as
@@ -168,14 +168,11 @@ impl Linear {
     /// weights (for a network that another loss trains, e.g. the critic inside
     /// the policy loss).
     pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, &self.weight.as_tensor().detach(), &self.bias.as_tensor().detach())
+        self.apply(x, &self.weight.as_tensor().detach(), &self.bias.as_tensor().detach(), false)
     }
 
-    fn apply(&self, x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
-        let batch = x.dim(0)?;
-        let ones = Tensor::ones((batch, 1), x.dtype(), x.device())?;
-        let bias_rows = ones.matmul(&bias.unsqueeze(0)?)?;
-        Ok((x.matmul(&weight.t()?)? + bias_rows)?)
+    fn apply(&self, x: &Tensor, weight: &Tensor, bias: &Tensor, track_params: bool) -> Result<Tensor> {
+        Ok(super::fused::linear(x, weight, bias, track_params)?)
     }
 }
 

@@ -6,9 +6,10 @@
 //! - [`Parameterized`], [`soft_update`]: the named-parameter list every
 //!   network exposes, used by checkpoints, optimizers and target updates.
 //! - [`Init`]: seeded Xavier-uniform and PyTorch-default initialisation.
-//! - [`ops`]: fused ReLU and the constraint hinge.
+//! - [`ops`]: fused ReLU and the constraint hinge; [`fused`]: the fused linear op.
 
 pub mod critic;
+pub mod fused;
 pub mod init;
 pub mod linear;
 pub mod ops;
