@@ -20,6 +20,10 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Parser)]
 #[command(name = "nlbac", version, about = "Stable and safe RL with neural-ODE dynamics (NLBAC)")]
 struct Cli {
+    /// Threads for tensor operations (sets RAYON_NUM_THREADS). One is fastest
+    /// at these sizes; run seeds in parallel processes to use more cores.
+    #[arg(long, global = true, default_value_t = 1)]
+    threads: usize,
     #[command(subcommand)]
     command: Command,
 }
@@ -160,7 +164,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    // Candle sizes its thread pool from this variable on first use; an
+    // explicit environment setting wins over the flag's default.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", cli.threads.max(1).to_string());
+    }
+    match run(cli) {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e}");

@@ -172,7 +172,6 @@ fn train_bad_inputs_are_one_line_errors() {
 /// Multiplier bounds the wrong way round are accepted by the config check and
 /// then panic in `f32::clamp` at the first dual step of training.
 #[test]
-#[ignore = "bug: NlbacConfig::validate (src/algo/nlbac/config.rs) does not check `lagrangian`; lambda_min > lambda_max panics in f32::clamp at src/lagrange/mod.rs:59 during update 0"]
 fn train_with_inverted_multiplier_bounds_is_an_error_not_a_panic() {
     let dir = TempDir::new("train_lambda");
     let out = dir.path().join("run");

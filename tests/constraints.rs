@@ -326,19 +326,20 @@ fn clf_with_stored_lyapunov_input() {
     close(&col(&g), &want, 1e-6, "clf g");
 
     // Gradient: to states[1] (w on the selected columns, 0 on column 0),
-    // none through L(z): z gets no gradient and dL/db comes only from L(z1).
+    // none through L(z): z gets no gradient, and none reaches L's parameters.
     let grads = g.sum_all().unwrap().backward().unwrap();
     let dx1 = col(grads.get(x1.as_tensor()).expect("no gradient to states[1]"));
     assert_eq!(dx1, vec![0.0, 0.5, -1.0, 0.0, 0.5, -1.0]);
     if let Some(dz) = grads.get(z.as_tensor()) {
         assert!(col(dz).iter().all(|&v| v == 0.0), "gradient through L(z): {:?}", col(dz));
     }
-    let vars = lyap.named_vars();
-    let dw = col(grads.get(vars[0].1.as_tensor()).unwrap());
-    let db = col(grads.get(vars[1].1.as_tensor()).unwrap());
-    // d/dw sum_b L(z1_b) = sum_b z1_b = [1 - 3, 2 + 0.5]
-    close(&dw, &[-2.0, 2.5], 1e-6, "dL/dw");
-    close(&db, &[2.0], 1e-6, "dL/db");
+    // The Lyapunov net's parameters are constants inside the CLF (it is
+    // trained by its own TD loss): no gradient reaches them.
+    for (name, var) in lyap.named_vars() {
+        if let Some(g) = grads.get(var.as_tensor()) {
+            assert!(col(g).iter().all(|&v| v == 0.0), "gradient reached Lyapunov parameter {name}");
+        }
+    }
 }
 
 #[test]

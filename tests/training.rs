@@ -307,7 +307,6 @@ fn resume_is_bit_identical_to_an_uninterrupted_run() {
 /// silently continue with transitions from episodes the checkpoint has not
 /// seen (which breaks the bit-for-bit promise without any sign).
 #[test]
-#[ignore = "bug: NlbacTrainer::resume (src/algo/nlbac/train.rs) does not check that memory.safetensors / node_memory.safetensors are from the checkpoint's episode; a kill between the side-file writes and the checkpoint write silently resumes with newer memories"]
 fn resume_refuses_memories_newer_than_the_checkpoint() {
     let dir = TempDir::new("stale_checkpoint");
     let cfg = dir.file("tiny.json", TINY);
@@ -376,6 +375,13 @@ fn resume_with_another_config_or_seed_is_refused() {
     // Neither refusal touched the run.
     assert_eq!(read_csv(&out.join("progress.csv")).1.len(), 1);
     assert_eq!(checkpoint::load(&out.join("checkpoint.safetensors")).unwrap().meta.episode, 1);
+
+    // A config file that spells out a default resolves to the same config: accepted.
+    let same = dir.file("same.json", &TINY.replace('}', r#", "gamma": 0.99}"#));
+    let mut o = opts(&out, &same, 5, 2, 1);
+    o.resume = true;
+    assert_eq!(run_train(&o).unwrap(), 2);
+    assert_eq!(read_csv(&out.join("progress.csv")).1.len(), 2);
 }
 
 // ---------------------------------------------------------------------------

@@ -56,7 +56,7 @@ impl Multiplier for AugmentedMultiplier {
 
     fn update(&mut self, measured: f64, penalty: f64) {
         let raw = self.lambda as f32 + penalty as f32 * measured as f32;
-        self.lambda = raw.clamp(self.min as f32, self.max as f32) as f64;
+        self.lambda = raw.max(self.min as f32).min(self.max as f32) as f64;
     }
 
     fn loss_term(&self, f: &Tensor, penalty: f64) -> Result<Tensor> {
@@ -136,6 +136,29 @@ impl Default for AugmentedLagrangianConfig {
             penalty_max: 200.0,
             clf_ratio_floor: 0.002,
         }
+    }
+}
+
+impl AugmentedLagrangianConfig {
+    /// Reject settings that cannot work, naming the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |f: &str, why: &str| Err(NlbacError::Config(format!("lagrangian.{f}: {why}")));
+        if !(self.lambda_min >= 0.0 && self.lambda_min <= self.lambda_max) {
+            return bad("lambda_min", "must satisfy 0 <= lambda_min <= lambda_max");
+        }
+        if !(self.lambda_init.is_finite() && self.lambda_max.is_finite()) {
+            return bad("lambda_init/lambda_max", "must be finite");
+        }
+        if !(self.penalty_init > 0.0 && self.penalty_init <= self.penalty_max && self.penalty_max.is_finite()) {
+            return bad("penalty_init", "must satisfy 0 < penalty_init <= penalty_max < inf");
+        }
+        if !(self.penalty_growth >= 1.0 && self.penalty_growth.is_finite()) {
+            return bad("penalty_growth", "must be a finite factor >= 1");
+        }
+        if !(self.clf_ratio_floor >= 0.0 && self.clf_ratio_floor.is_finite()) {
+            return bad("clf_ratio_floor", "must be finite and >= 0");
+        }
+        Ok(())
     }
 }
 
@@ -251,5 +274,87 @@ impl AugmentedLagrangian {
             });
         }
         Ok(AssembledLoss { loss, expectations: f, clf_ratio, stability_terms_dropped: dropped })
+    }
+}
+
+/// safety-starter-agents' learned penalty: `lambda = softplus(xi)`, with `xi`
+/// moved by Adam on the loss `L(xi) = -xi (J_c - limit)` (its
+/// `penalty_param_loss = True`: the loss uses `xi`, not `softplus(xi)`), so
+/// `lambda` grows while the measured cost is above the limit and shrinks while
+/// it is below. The Adam step is TensorFlow's (`safe_rl` is TF1):
+/// ```text
+/// g = -(J_c - limit);  m <- b1 m + (1 - b1) g;  v <- b2 v + (1 - b2) g^2;  t <- t + 1
+/// xi <- xi - lr sqrt(1 - b2^t) / (1 - b1^t) * m / (sqrt(v) + eps)
+/// ```
+/// in f64. On a scalar, Adam moves `xi` by about `lr` per step whatever the
+/// size of the violation. The whole state is plain data (serde), so a
+/// checkpoint restores it exactly.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SoftplusAdamMultiplier {
+    /// The raw parameter; `lambda = softplus(xi)`.
+    pub xi: f64,
+    /// Adam learning rate (safety-starter-agents: 0.05).
+    pub lr: f64,
+    /// Adam first-moment decay (0.9).
+    pub beta1: f64,
+    /// Adam second-moment decay (0.999).
+    pub beta2: f64,
+    /// Adam epsilon (TF's 1e-8).
+    pub eps: f64,
+    /// First moment.
+    pub m: f64,
+    /// Second moment.
+    pub v: f64,
+    /// Steps taken.
+    pub t: u64,
+}
+
+/// `log(1 + e^x)`, overflow-free.
+pub fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// The inverse of [`softplus`] for `y > 0`: `log(e^y - 1)`.
+pub fn softplus_inverse(y: f64) -> f64 {
+    y + (-(-y).exp_m1()).ln()
+}
+
+impl SoftplusAdamMultiplier {
+    /// Start at `lambda = initial > 0` (`xi = softplus^-1(initial)`; 1.0 gives
+    /// safety-starter-agents' `xi0 = log(e - 1)`), Adam with step size `lr`.
+    pub fn new(initial: f64, lr: f64) -> Result<Self> {
+        if !(initial > 0.0 && initial.is_finite()) {
+            return Err(NlbacError::Config(format!("softplus penalty: initial value {initial} must be positive and finite")));
+        }
+        if !(lr > 0.0 && lr.is_finite()) {
+            return Err(NlbacError::Config(format!("softplus penalty: learning rate {lr} must be positive and finite")));
+        }
+        Ok(Self { xi: softplus_inverse(initial), lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, m: 0.0, v: 0.0, t: 0 })
+    }
+}
+
+impl Multiplier for SoftplusAdamMultiplier {
+    fn value(&self) -> f64 {
+        softplus(self.xi)
+    }
+
+    /// `measured = J_c - limit` (> 0: the cost is above the limit).
+    fn update(&mut self, measured: f64, _penalty: f64) {
+        let g = -measured;
+        self.t += 1;
+        self.m = self.beta1 * self.m + (1.0 - self.beta1) * g;
+        self.v = self.beta2 * self.v + (1.0 - self.beta2) * g * g;
+        let k = self.t as i32;
+        let lr_t = self.lr * (1.0 - self.beta2.powi(k)).sqrt() / (1.0 - self.beta1.powi(k));
+        self.xi -= lr_t * self.m / (self.v.sqrt() + self.eps);
+    }
+
+    fn loss_term(&self, f: &Tensor, _penalty: f64) -> Result<Tensor> {
+        Ok(f.affine(self.value(), 0.0)?)
+    }
+
+    /// Sets `xi = softplus^-1(value)`; the Adam moments are kept.
+    fn set_value(&mut self, value: f64) {
+        self.xi = softplus_inverse(value);
     }
 }

@@ -3,6 +3,7 @@
 //! - [`Linear`], [`Mlp`]: ReLU MLPs in PyTorch's `nn.Linear` layout.
 //! - [`TanhGaussianPolicy`]: SAC's squashed Gaussian actor.
 //! - [`TwinQ`]: clipped double-Q critics.
+//! - [`gaussian`]: the diagonal Gaussian policy and tanh MLPs of the on-policy baselines.
 //! - [`Parameterized`], [`soft_update`]: the named-parameter list every
 //!   network exposes, used by checkpoints, optimizers and target updates.
 //! - [`Init`]: seeded Xavier-uniform and PyTorch-default initialisation.
@@ -10,6 +11,7 @@
 
 pub mod critic;
 pub mod fused;
+pub mod gaussian;
 pub mod init;
 pub mod linear;
 pub mod ops;

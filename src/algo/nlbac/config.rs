@@ -181,6 +181,6 @@ impl NlbacConfig {
         if self.backup.min_steps > self.backup.max_steps {
             return bad("backup.min_steps", "must not exceed backup.max_steps");
         }
-        Ok(())
+        self.lagrangian.validate()
     }
 }

@@ -395,6 +395,18 @@ impl NlbacTrainer {
         run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
         let dims = TransitionDims { obs: run.agent.spec().obs_dim, act: run.agent.spec().act_dim, lyapunov: run.agent.spec().lyapunov_dim };
         let capacity = run.agent.config().replay_capacity;
+        for file in [MEMORY_FILE, NODE_MEMORY_FILE] {
+            let side = checkpoint::read_metadata_only(&dir.join(file))?;
+            if (side.episode, side.step) != (ck.meta.episode, ck.meta.step) {
+                return Err(NlbacError::checkpoint(
+                    dir.join(file),
+                    format!(
+                        "was written at episode {} step {}, the checkpoint at episode {} step {} (a save was interrupted); restart the run with --force",
+                        side.episode, side.step, ck.meta.episode, ck.meta.step
+                    ),
+                ));
+            }
+        }
         run.memory = ReplayMemory::load(&dir.join(MEMORY_FILE), dims, capacity)?;
         run.node_memory = ReplayMemory::load(&dir.join(NODE_MEMORY_FILE), dims, capacity)?;
         Ok(run)
