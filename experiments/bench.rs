@@ -47,19 +47,7 @@ fn filled_memory(env: &mut dyn Env, n: usize, rng: &mut SeedRng) -> nlbac::Resul
     for k in 0..n {
         let u = rng.random_range(-3.0..3.0f32);
         let step = env.step(&[u as f64])?;
-        let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
-        mem.push(&Transition {
-            obs: f(&obs),
-            action: vec![u],
-            reward: step.reward as f32,
-            lyapunov_cost: step.lyapunov_cost as f32,
-            lyapunov_input: f(&step.lyapunov_input_before),
-            next_lyapunov_input: f(&step.lyapunov_input_after),
-            next_obs: f(&step.obs),
-            mask: 1.0,
-            t: ((k % 300) as f64 * s.dt) as f32,
-            next_t: ((k % 300 + 1) as f64 * s.dt) as f32,
-        })?;
+        mem.push(&Transition::from_step(&obs, &[u], &step, (k % 300) as f64, s.dt))?;
         obs = if step.done { env.reset(rng)? } else { step.obs };
     }
     Ok(mem)

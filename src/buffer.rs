@@ -52,6 +52,28 @@ pub struct Transition {
     pub next_t: f32,
 }
 
+impl Transition {
+    /// The transition of environment step `k` (0-based within its episode):
+    /// `obs` before the step, the f32 `action` applied, and the env's `step`;
+    /// times are `k dt` and `(k + 1) dt` seconds. The mask is 1: the only
+    /// `done` of the supported tasks is a time limit, which is a truncation.
+    pub fn from_step(obs: &[f64], action: &[f32], step: &crate::env::Step, k: f64, dt: f64) -> Self {
+        let f32v = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        Self {
+            obs: f32v(obs),
+            action: action.to_vec(),
+            reward: step.reward as f32,
+            lyapunov_cost: step.lyapunov_cost as f32,
+            lyapunov_input: f32v(&step.lyapunov_input_before),
+            next_lyapunov_input: f32v(&step.lyapunov_input_after),
+            next_obs: f32v(&step.obs),
+            mask: 1.0,
+            t: (k * dt) as f32,
+            next_t: ((k + 1.0) * dt) as f32,
+        }
+    }
+}
+
 /// A sampled batch; every tensor has `B` rows, scalars are `(B, 1)`.
 #[derive(Clone, Debug)]
 pub struct Batch {

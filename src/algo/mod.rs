@@ -1,6 +1,7 @@
 //! Learning algorithms and the interfaces the command line drives them by.
 //!
 //! - [`nlbac`]: the paper's method (Algorithm 2).
+//! - [`on_policy`]: PPO-Lagrangian, TRPO-Lagrangian and CPO on one shared core.
 //! - [`registry`]: algorithm names -> configs, fresh runs, resumed runs and
 //!   trained controllers loaded from checkpoints.
 //!
@@ -11,6 +12,7 @@
 //! `progress.csv` columns.
 
 pub mod nlbac;
+pub mod on_policy;
 pub mod registry;
 
 use std::path::Path;

@@ -8,6 +8,7 @@ use serde_json::Value;
 
 use super::nlbac::train::{agent_spec, default_constraints, ALGO as NLBAC};
 use super::nlbac::{NlbacAgent, NlbacConfig, NlbacController, NlbacTrainer};
+use super::on_policy::{self, Cpo, PpoLag, TrpoLag, CPO, PPO_LAG, TRPO_LAG};
 use super::{Controller, TrainingRun};
 use crate::checkpoint;
 use crate::env::{make_env, Env};
@@ -15,7 +16,7 @@ use crate::error::{NlbacError, Result};
 use crate::rng::seeded;
 
 /// The algorithms `nlbac train` knows.
-pub const ALGOS: &[&str] = &[NLBAC];
+pub const ALGOS: &[&str] = &[NLBAC, PPO_LAG, TRPO_LAG, CPO];
 
 fn unknown(algo: &str) -> NlbacError {
     NlbacError::InvalidArgument(format!("unknown algorithm `{algo}`; known: {}", ALGOS.join(", ")))
@@ -42,6 +43,9 @@ pub fn resolve_config(algo: &str, file: Option<&Path>) -> Result<Value> {
             };
             serde_json::to_value(cfg).map_err(|e| NlbacError::json("nlbac config", e))
         }
+        PPO_LAG => on_policy::resolve_config::<PpoLag>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
+        TRPO_LAG => on_policy::resolve_config::<TrpoLag>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
+        CPO => on_policy::resolve_config::<Cpo>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         other => Err(unknown(other)),
     }
 }
@@ -50,6 +54,9 @@ pub fn resolve_config(algo: &str, file: Option<&Path>) -> Result<Value> {
 pub fn start_run(algo: &str, env: &str, config: &Value, seed: u64) -> Result<Box<dyn TrainingRun>> {
     match algo {
         NLBAC => Ok(Box::new(NlbacTrainer::with_defaults(nlbac_config(config)?, env, seed)?)),
+        PPO_LAG => on_policy::start_run::<PpoLag>(config, env, seed),
+        TRPO_LAG => on_policy::start_run::<TrpoLag>(config, env, seed),
+        CPO => on_policy::start_run::<Cpo>(config, env, seed),
         other => Err(unknown(other)),
     }
 }
@@ -62,6 +69,9 @@ pub fn resume_run(algo: &str, env: &str, config: &Value, dir: &Path) -> Result<B
             let constraints = default_constraints(env, &cfg)?;
             Ok(Box::new(NlbacTrainer::resume(cfg, make_env(env)?, constraints, dir)?))
         }
+        PPO_LAG => on_policy::resume_run::<PpoLag>(config, env, dir),
+        TRPO_LAG => on_policy::resume_run::<TrpoLag>(config, env, dir),
+        CPO => on_policy::resume_run::<Cpo>(config, env, dir),
         other => Err(unknown(other)),
     }
 }
@@ -80,6 +90,9 @@ pub fn load_controller(path: &Path) -> Result<(Box<dyn Controller>, Box<dyn Env>
             agent.import_networks(&ck)?;
             Ok((Box::new(NlbacController::new(agent)), env))
         }
+        PPO_LAG => on_policy::load_controller::<PpoLag>(&checkpoint::load(path)?),
+        TRPO_LAG => on_policy::load_controller::<TrpoLag>(&checkpoint::load(path)?),
+        CPO => on_policy::load_controller::<Cpo>(&checkpoint::load(path)?),
         other => Err(NlbacError::checkpoint(path, format!("holds algorithm `{other}`, which this build cannot run; known: {}", ALGOS.join(", ")))),
     }
 }

@@ -273,19 +273,7 @@ impl NlbacTrainer {
             lyapunov_cost += step.lyapunov_cost;
             reached += step.reached as u64;
             let k = steps as f64;
-            let f32v = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-            let transition = |t: f64| Transition {
-                obs: f32v(&obs),
-                action: action.clone(),
-                reward: step.reward as f32,
-                lyapunov_cost: step.lyapunov_cost as f32,
-                lyapunov_input: f32v(&step.lyapunov_input_before),
-                next_lyapunov_input: f32v(&step.lyapunov_input_after),
-                next_obs: f32v(&step.obs),
-                mask: 1.0,
-                t: (t * dt) as f32,
-                next_t: ((t + 1.0) * dt) as f32,
-            };
+            let transition = |k: f64| Transition::from_step(&obs, &action, &step, k, dt);
             if acting == Acting::Primary {
                 self.memory.push(&transition(k))?;
             }

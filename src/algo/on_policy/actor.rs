@@ -15,7 +15,7 @@ use serde::Serialize;
 use serde_json::Value;
 
 use super::config::{OnPolicyConfig, PenaltyConfig};
-use super::core::EpochBatch;
+use super::nets::EpochBatch;
 use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};
 use crate::lagrange::{Multiplier, SoftplusAdamMultiplier};

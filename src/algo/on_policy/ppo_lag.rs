@@ -20,7 +20,7 @@ use serde_json::{json, Value};
 
 use super::actor::{lagrangian_advantage, policy_terms, scalar, ActorUpdate, LagrangePenalty};
 use super::config::{OnPolicyConfig, PpoLagConfig};
-use super::core::EpochBatch;
+use super::nets::EpochBatch;
 use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};
 use crate::nn::gaussian::DiagGaussianPolicy;

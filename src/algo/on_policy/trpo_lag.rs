@@ -16,7 +16,7 @@ use serde_json::{json, Value};
 
 use super::actor::{lagrangian_advantage, ActorUpdate, LagrangePenalty};
 use super::config::{OnPolicyConfig, TrpoLagConfig};
-use super::core::EpochBatch;
+use super::nets::EpochBatch;
 use super::trust_region::{TrialEval, TrustRegion, EPS};
 use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};

@@ -13,7 +13,7 @@ use candle_core::Tensor;
 
 use super::actor::{policy_terms, scalar, surrogate};
 use super::config::TrustRegionConfig;
-use super::core::EpochBatch;
+use super::nets::EpochBatch;
 use crate::error::Result;
 use crate::nn::gaussian::{DiagGaussianPolicy, GAUSSIAN_EPS};
 use crate::nn::Parameterized;

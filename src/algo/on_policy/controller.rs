@@ -1,0 +1,61 @@
+//! A trained on-policy Gaussian policy acting (`nlbac eval`, `nlbac act`).
+//!
+//! Deterministic actions are the mean `mu(s)`; stochastic ones
+//! `mu(s) + sigma eps` with `eps` drawn from the caller's RNG. Either is
+//! clipped to the action box (`[-3, 3]` for car following), as in training:
+//! the environment does not clip.
+
+use candle_core::{Device, Tensor};
+
+use crate::algo::Controller;
+use crate::env::Step;
+use crate::error::{NlbacError, Result};
+use crate::nn::gaussian::DiagGaussianPolicy;
+use crate::optim::fisher::GaussianMean;
+use crate::rng::{standard_normal_f32, SeedRng};
+
+/// A Gaussian policy with its action box.
+pub struct OnPolicyController {
+    policy: DiagGaussianPolicy,
+    low: Vec<f64>,
+    high: Vec<f64>,
+}
+
+impl OnPolicyController {
+    /// `policy` acting in the box `[low, high]` (one bound per action dim).
+    pub fn new(policy: DiagGaussianPolicy, low: Vec<f64>, high: Vec<f64>) -> Result<Self> {
+        let m = policy.act_dim();
+        if low.len() != m || high.len() != m {
+            return Err(NlbacError::shape("action bounds", m, format!("{} and {}", low.len(), high.len())));
+        }
+        Ok(Self { policy, low, high })
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> &DiagGaussianPolicy {
+        &self.policy
+    }
+}
+
+impl Controller for OnPolicyController {
+    fn reset(&mut self) {}
+
+    fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>> {
+        let dim = self.policy.obs_dim();
+        if obs.len() != dim {
+            return Err(NlbacError::shape("observation", dim, obs.len()));
+        }
+        let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &Device::Cpu)?;
+        let a = if stochastic {
+            let m = self.policy.act_dim();
+            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;
+            self.policy.sample(&o, &eps)?
+        } else {
+            self.policy.mean(&o)?
+        };
+        let a = a.flatten_all()?.to_vec1::<f32>()?;
+        Ok(a.iter().zip(self.low.iter().zip(&self.high)).map(|(&v, (&lo, &hi))| (v as f64).clamp(lo, hi)).collect())
+    }
+
+    fn observe(&mut self, _step: &Step) {}
+}

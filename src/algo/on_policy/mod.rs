@@ -1,0 +1,99 @@
+//! The on-policy safe-RL baselines of Fig. 1 on one shared core:
+//! PPO-Lagrangian and TRPO-Lagrangian (Ray et al. 2019) and CPO (Achiam et
+//! al. 2017), as OpenAI's safety-starter-agents implements them
+//! (`../shared/spec/baselines.md` §2, §6-8).
+//!
+//! Composition, not copies. Everything but the actor update is shared:
+//! - [`config`]: the shared [`OnPolicyConfig`] (epoch size, widths, GAE,
+//!   cost limit and cost signal) nested in each method's config;
+//! - [`buffer`]: the rollout buffer, reward and cost GAE with time-out bootstrap;
+//! - [`nets`]: the policy ([`crate::nn::gaussian::DiagGaussianPolicy`]), `V`,
+//!   `V_c`, the epoch batch and the value fit;
+//! - [`run`]: the epoch loop, `progress.csv` rows, checkpoints, resumption;
+//! - [`controller`]: the trained policy acting (mean action, clipped).
+//!
+//! The three differ only in an [`ActorUpdate`] ([`actor`]), assembled from
+//! shared parts:
+//!
+//! | method | cost handling | policy step |
+//! |---|---|---|
+//! | [`PpoLag`] ([`ppo_lag`]) | [`LagrangePenalty`] + [`lagrangian_advantage`] | clipped surrogate, Adam, KL early stop |
+//! | [`TrpoLag`] ([`trpo_lag`]) | [`LagrangePenalty`] + [`lagrangian_advantage`] | [`trust_region`]: natural gradient, line search |
+//! | [`Cpo`] ([`cpo`]) | the constraint inside the step: dual case analysis | [`trust_region`] with CPO's step and test |
+//!
+//! The constraint is `J_c <= cost_limit`, `J_c` the expected episode sum of
+//! the per-step cost (the env's `safety_cost` by default). The generic
+//! functions below are what [`crate::algo::registry`] calls for each method.
+
+pub mod actor;
+pub mod buffer;
+pub mod config;
+pub mod controller;
+pub mod cpo;
+pub mod nets;
+pub mod ppo_lag;
+pub mod run;
+pub mod trpo_lag;
+pub mod trust_region;
+
+use std::path::Path;
+
+use serde_json::Value;
+
+pub use actor::{lagrangian_advantage, ActorUpdate, LagrangePenalty};
+pub use config::{CostSignal, CpoConfig, OnPolicyConfig, PenaltyConfig, PpoConfig, PpoLagConfig, TrpoLagConfig, TrustRegionConfig};
+pub use controller::OnPolicyController;
+pub use cpo::{Cpo, CPO};
+pub use ppo_lag::{PpoLag, PPO_LAG};
+pub use run::OnPolicyRun;
+pub use trpo_lag::{TrpoLag, TRPO_LAG};
+
+use super::{Controller, TrainingRun};
+use crate::checkpoint::Checkpoint;
+use crate::env::{make_env, Env};
+use crate::error::{NlbacError, Result};
+use crate::nn::gaussian::DiagGaussianPolicy;
+use crate::nn::Init;
+use crate::rng::seeded;
+
+/// `A`'s config from a resolved JSON value (validated).
+pub fn parse_config<A: ActorUpdate>(config: &Value) -> Result<A::Config> {
+    let cfg: A::Config = serde_json::from_value(config.clone()).map_err(|e| NlbacError::json(format!("{} config", A::ALGO), e))?;
+    A::validate(&cfg)?;
+    Ok(cfg)
+}
+
+/// `A`'s full config as JSON: the defaults, overridden by the JSON `text`
+/// (`(text, context for errors)`) if given.
+pub fn resolve_config<A: ActorUpdate>(text: Option<(&str, &str)>) -> Result<Value> {
+    let cfg: A::Config = match text {
+        Some((t, ctx)) => serde_json::from_str(t).map_err(|e| NlbacError::json(ctx, e))?,
+        None => A::Config::default(),
+    };
+    A::validate(&cfg)?;
+    serde_json::to_value(cfg).map_err(|e| NlbacError::json(format!("{} config", A::ALGO), e))
+}
+
+/// A fresh run of `A` on the environment named `env`.
+pub fn start_run<A: ActorUpdate + 'static>(config: &Value, env: &str, seed: u64) -> Result<Box<dyn TrainingRun>> {
+    Ok(Box::new(OnPolicyRun::<A>::new(parse_config::<A>(config)?, make_env(env)?, seed)?))
+}
+
+/// Continue the run of `A` saved in `dir`.
+pub fn resume_run<A: ActorUpdate + 'static>(config: &Value, env: &str, dir: &Path) -> Result<Box<dyn TrainingRun>> {
+    Ok(Box::new(OnPolicyRun::<A>::resume(parse_config::<A>(config)?, make_env(env)?, dir)?))
+}
+
+/// The trained policy of an `A` checkpoint, and its environment.
+pub fn load_controller<A: ActorUpdate>(ck: &Checkpoint) -> Result<(Box<dyn Controller>, Box<dyn Env>)> {
+    ck.expect_kind(A::ALGO, &ck.meta.env)?;
+    let cfg: A::Config = serde_json::from_value(ck.meta.config.clone())
+        .map_err(|e| NlbacError::checkpoint(&ck.path, format!("its config does not parse: {e}")))?;
+    let core = A::core(&cfg);
+    let env = make_env(&ck.meta.env)?;
+    let spec = env.spec().clone();
+    let init = Init::XavierUniform { gain: core.init_gain };
+    let policy = DiagGaussianPolicy::new(spec.obs_dim, spec.act_dim, &core.hidden, core.log_std_init, init, &mut seeded(0))?;
+    nets::OnPolicyNets::import_policy(&policy, ck)?;
+    Ok((Box::new(OnPolicyController::new(policy, spec.action_low, spec.action_high)?), env))
+}

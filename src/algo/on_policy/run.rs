@@ -1,0 +1,285 @@
+//! The shared epoch loop: one [`OnPolicyRun`] drives any [`ActorUpdate`]
+//! episode by episode, with checkpoints and exact resumption.
+//!
+//! Each step the policy samples `a = mu(s) + sigma eps` (`eps` from the run's
+//! RNG); the buffer keeps the raw `a` (its log-likelihood is what the update
+//! needs) and the environment receives `a` clipped to the action box
+//! (`[-3, 3]` for car following: the env itself does not clip, and neither
+//! does safety-starter-agents). The per-step cost is the configured signal
+//! ([`CostSignal`]). After an episode, when the buffer holds `epoch_steps`
+//! steps, the epoch's update runs (the actor's, then the value fit) and the
+//! buffer is cleared; `epoch_steps` is a multiple of the episode length, so
+//! epochs end exactly at episode boundaries.
+//!
+//! Randomness: one [`SeedRng`] per run, seeded by the run seed, draws the
+//! initial weights (policy, `V`, `V_c`), then per episode the env reset and
+//! one normal per action dimension and step. Updates draw nothing.
+//!
+//! Checkpoints (after any episode) hold the networks, every optimizer state,
+//! the actor's scalars, the RNG state (serde of ChaCha12: seed, stream, word
+//! position), the counters and, when an epoch is under way, the epoch's
+//! finished episodes (`rollout.*` tensors in the same file), so a resumed run
+//! continues bit for bit. No side files.
+//!
+//! `progress.csv` columns: `episode, steps, total_steps, updates, reward,
+//! violations, safety_cost, lyapunov_cost, reached, backup_steps` (always 0),
+//! `cost` (the episode's summed cost signal), the actor's state columns (e.g.
+//! `lambda`), `epoch_cost` (the `J_c` its update saw), the actor's update
+//! columns, `loss_v, loss_v_after, loss_vc, loss_vc_after, entropy`, then
+//! `updates_per_second, wall_seconds`. Update columns are NaN in episodes that
+//! end without an update.
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use serde_json::{json, Value};
+
+use super::actor::ActorUpdate;
+use super::buffer::RolloutBuffer;
+use super::config::CostSignal;
+use super::nets::{OnPolicyNets, ValueFit};
+use crate::algo::{EpisodeRecord, TrainingRun};
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::env::Env;
+use crate::error::{NlbacError, Result};
+use crate::record::Row;
+use crate::rng::{seeded, standard_normal_f32, SeedRng};
+
+/// The checkpoint file inside a run directory (the name `nlbac train` looks for).
+pub use crate::algo::nlbac::train::CHECKPOINT_FILE;
+
+/// Checkpoint prefix of the epoch's stored experience.
+const ROLLOUT: &str = "rollout";
+
+/// A training run of one on-policy method.
+pub struct OnPolicyRun<A: ActorUpdate> {
+    cfg: A::Config,
+    nets: OnPolicyNets,
+    actor: A,
+    buffer: RolloutBuffer,
+    env: Box<dyn Env>,
+    env_name: String,
+    action_low: Vec<f64>,
+    action_high: Vec<f64>,
+    rng: SeedRng,
+    seed: u64,
+    total_steps: u64,
+    episode: u64,
+    updates: u64,
+    wall_before: f64,
+    started: Instant,
+}
+
+impl<A: ActorUpdate> OnPolicyRun<A> {
+    /// A fresh run on `env`, seeded by `seed`.
+    pub fn new(cfg: A::Config, env: Box<dyn Env>, seed: u64) -> Result<Self> {
+        A::validate(&cfg)?;
+        let spec = env.spec().clone();
+        A::core(&cfg).validate_for_episode_length(spec.max_steps)?;
+        let mut rng = seeded(seed);
+        let nets = OnPolicyNets::new(spec.obs_dim, spec.act_dim, A::core(&cfg), &mut rng)?;
+        let actor = A::new(&cfg, &nets.policy)?;
+        Ok(Self {
+            cfg,
+            nets,
+            actor,
+            buffer: RolloutBuffer::new(spec.obs_dim, spec.act_dim),
+            env_name: spec.name.to_string(),
+            env,
+            action_low: spec.action_low,
+            action_high: spec.action_high,
+            rng,
+            seed,
+            total_steps: 0,
+            episode: 0,
+            updates: 0,
+            wall_before: 0.0,
+            started: Instant::now(),
+        })
+    }
+
+    /// The networks (policy, `V`, `V_c`).
+    pub fn nets(&self) -> &OnPolicyNets {
+        &self.nets
+    }
+
+    /// The method's actor.
+    pub fn actor(&self) -> &A {
+        &self.actor
+    }
+
+    /// The config.
+    pub fn config(&self) -> &A::Config {
+        &self.cfg
+    }
+
+    /// Policy updates (epochs) done.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// Seconds of training so far, including earlier sessions of a resumed run.
+    pub fn wall_seconds(&self) -> f64 {
+        self.wall_before + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Run one training episode (and the epoch's update if it completes one).
+    pub fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
+        let core = A::core(&self.cfg).clone();
+        let episode_start = Instant::now();
+        let act_dim = self.action_low.len();
+        let obs_dim = self.buffer.obs_dim();
+        let mut obs = self.env.reset(&mut self.rng)?;
+        let (mut reward, mut violations, mut safety_cost, mut lyapunov_cost, mut reached, mut cost) = (0.0, 0u64, 0.0, 0.0, 0u64, 0.0);
+        let mut steps = 0usize;
+        loop {
+            let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+            let obs_t = Tensor::from_vec(obs32.clone(), (1, obs_dim), &Device::Cpu)?;
+            let eps = Tensor::from_vec(standard_normal_f32(&mut self.rng, act_dim), (1, act_dim), &Device::Cpu)?;
+            let raw = self.nets.policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
+            if let Some(bad) = raw.iter().find(|v| !v.is_finite()) {
+                return Err(NlbacError::NonFinite(format!("episode {}: the policy produced action {bad}", self.episode)));
+            }
+            let action: Vec<f64> = raw
+                .iter()
+                .zip(self.action_low.iter().zip(&self.action_high))
+                .map(|(&a, (&lo, &hi))| (a as f64).clamp(lo, hi))
+                .collect();
+            let step = self.env.step(&action)?;
+            let c = match core.cost_signal {
+                CostSignal::SafetyCost => step.safety_cost,
+                CostSignal::Violations => step.violations as f64,
+            };
+            self.buffer.push(&obs32, &raw, step.reward, c)?;
+            reward += step.reward;
+            violations += step.violations as u64;
+            safety_cost += step.safety_cost;
+            lyapunov_cost += step.lyapunov_cost;
+            reached += step.reached as u64;
+            cost += c;
+            self.total_steps += 1;
+            steps += 1;
+            on_step(steps, self.updates);
+            obs = step.obs;
+            if step.done || step.terminated {
+                let last: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+                self.buffer.finish_path(&last, !step.terminated)?;
+                break;
+            }
+        }
+
+        let mut update: Option<(f64, Vec<f64>, ValueFit)> = None;
+        if self.buffer.len() >= core.epoch_steps {
+            let batch = self.nets.prepare_batch(&self.buffer, &core)?;
+            let stats = self.actor.update(&self.nets.policy, &batch)?;
+            let fit = self.nets.fit_values(&batch, core.vf_iters)?;
+            self.buffer.clear();
+            self.updates += 1;
+            update = Some((batch.ep_cost_mean, stats, fit));
+        }
+
+        let episode = self.episode;
+        self.episode += 1;
+        let mut row = Row::default();
+        row.push("episode", episode)
+            .push("steps", steps)
+            .push("total_steps", self.total_steps)
+            .push("updates", self.updates)
+            .push("reward", reward)
+            .push("violations", violations)
+            .push("safety_cost", safety_cost)
+            .push("lyapunov_cost", lyapunov_cost)
+            .push("reached", reached)
+            .push("backup_steps", 0)
+            .push("cost", cost);
+        for (name, v) in A::STATE_COLUMNS.iter().zip(self.actor.state_values()) {
+            row.push(*name, v);
+        }
+        let nan = f64::NAN;
+        let (epoch_cost, stats, fit) = match &update {
+            Some((j, s, f)) => (*j, s.clone(), Some(*f)),
+            None => (nan, vec![nan; A::UPDATE_COLUMNS.len()], None),
+        };
+        row.push("epoch_cost", epoch_cost);
+        for (name, v) in A::UPDATE_COLUMNS.iter().zip(stats) {
+            row.push(*name, v);
+        }
+        row.push("loss_v", fit.map_or(nan, |f| f.loss_v))
+            .push("loss_v_after", fit.map_or(nan, |f| f.loss_v_after))
+            .push("loss_vc", fit.map_or(nan, |f| f.loss_vc))
+            .push("loss_vc_after", fit.map_or(nan, |f| f.loss_vc_after))
+            .push("entropy", self.nets.policy.entropy()?);
+        let secs = episode_start.elapsed().as_secs_f64();
+        let done_updates = if update.is_some() { 1.0 } else { 0.0 };
+        row.push("updates_per_second", format!("{:.3}", done_updates / secs.max(1e-9)));
+        row.push("wall_seconds", format!("{:.3}", self.wall_seconds()));
+        Ok(EpisodeRecord { row, reward, violations })
+    }
+
+    /// Write the checkpoint into `dir` (atomically).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let mut meta = CheckpointMeta::new(A::ALGO, &self.env_name, self.seed);
+        meta.episode = self.episode;
+        meta.step = self.total_steps;
+        meta.config = serde_json::to_value(&self.cfg).map_err(|e| NlbacError::json("config", e))?;
+        meta.state = json!({
+            "updates": self.updates,
+            "total_steps": self.total_steps,
+            "episode": self.episode,
+            "rng": serde_json::to_value(&self.rng).map_err(|e| NlbacError::json("rng state", e))?,
+            "wall_seconds": self.wall_seconds(),
+            "rollout_steps": self.buffer.len(),
+            "actor": self.actor.scalar_state()?,
+        });
+        let mut tensors = self.nets.export()?;
+        tensors.extend(self.actor.export()?);
+        tensors.extend(self.buffer.export(ROLLOUT)?);
+        checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &tensors)
+    }
+
+    /// Continue the run saved in `dir`; `cfg` must equal the saved config.
+    pub fn resume(cfg: A::Config, env: Box<dyn Env>, dir: &Path) -> Result<Self> {
+        let path = dir.join(CHECKPOINT_FILE);
+        let ck = checkpoint::load(&path)?;
+        ck.expect_kind(A::ALGO, env.spec().name)?;
+        let saved: A::Config = serde_json::from_value(ck.meta.config.clone())
+            .map_err(|e| NlbacError::checkpoint(&path, format!("its config does not parse: {e}")))?;
+        if saved != cfg {
+            return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
+        }
+        let mut run = Self::new(cfg, env, ck.meta.seed)?;
+        run.nets.import(&ck)?;
+        let state = &ck.meta.state;
+        let need = |k: &str| state.get(k).ok_or_else(|| NlbacError::checkpoint(&path, format!("state lacks `{k}`")));
+        let count = |k: &str| need(k).and_then(|v| v.as_u64().ok_or_else(|| NlbacError::checkpoint(&path, format!("state `{k}` is not a count"))));
+        run.actor.import(&ck, need("actor")?)?;
+        run.rng = serde_json::from_value(need("rng")?.clone())
+            .map_err(|e| NlbacError::checkpoint(&path, format!("state `rng` does not parse: {e}")))?;
+        run.updates = count("updates")?;
+        run.total_steps = count("total_steps")?;
+        run.episode = count("episode")?;
+        run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
+        let rollout = usize::try_from(count("rollout_steps")?).map_err(|_| NlbacError::checkpoint(&path, "state `rollout_steps` is too large"))?;
+        run.buffer.import(&ck, ROLLOUT, rollout)?;
+        Ok(run)
+    }
+}
+
+impl<A: ActorUpdate> TrainingRun for OnPolicyRun<A> {
+    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
+        OnPolicyRun::run_episode(self, on_step)
+    }
+
+    fn episodes_done(&self) -> u64 {
+        self.episode
+    }
+
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        OnPolicyRun::save(self, dir)
+    }
+}
