@@ -1,0 +1,63 @@
+//! The fused linear op agrees with Candle's own composition
+//! (`x.matmul(W^T) + b`): forward bit for bit (the same gemm accumulates into
+//! the bias rows), gradients to float rounding; the frozen variant returns
+//! the same input gradient and no parameter gradients.
+
+use candle_core::{DType, Device, Tensor, Var};
+use nlbac::nn::fused::linear;
+use nlbac::rng::{seeded, uniform_f64};
+
+fn random(rows: usize, cols: usize, seed: u64, dtype: DType) -> Tensor {
+    let v = uniform_f64(&mut seeded(seed), rows * cols, -1.0, 1.0);
+    Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+}
+
+fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
+    let a = a.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
+    let b = b.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
+    let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+    a.iter().zip(&b).fold(0.0f64, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+fn check(batch: usize, fan_in: usize, fan_out: usize, dtype: DType, grad_tol: f64) {
+    let x = Var::from_tensor(&random(batch, fan_in, 1, dtype)).unwrap();
+    let w = Var::from_tensor(&random(fan_out, fan_in, 2, dtype)).unwrap();
+    let b = Var::from_tensor(&random(1, fan_out, 3, dtype).squeeze(0).unwrap()).unwrap();
+    let upstream = random(batch, fan_out, 4, dtype);
+
+    let fused = linear(x.as_tensor(), w.as_tensor(), b.as_tensor(), true).unwrap();
+    let reference = x.as_tensor().matmul(&w.as_tensor().t().unwrap()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+    assert_eq!(max_rel(&fused, &reference), 0.0, "forward {batch}x{fan_in}->{fan_out} {dtype:?}");
+
+    let gf = (fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+    let gr = (reference * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+    for (name, v) in [("x", &x), ("W", &w), ("b", &b)] {
+        let d = max_rel(gf.get(v.as_tensor()).unwrap(), gr.get(v.as_tensor()).unwrap());
+        assert!(d <= grad_tol, "d{name}: relative deviation {d} for {batch}x{fan_in}->{fan_out} {dtype:?}");
+    }
+
+    let frozen = linear(x.as_tensor(), &w.as_tensor().detach(), &b.as_tensor().detach(), false).unwrap();
+    let gz = (frozen * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+    assert_eq!(max_rel(gz.get(x.as_tensor()).unwrap(), gf.get(x.as_tensor()).unwrap()), 0.0);
+    assert!(gz.get(w.as_tensor()).is_none() && gz.get(b.as_tensor()).is_none());
+}
+
+#[test]
+fn fused_linear_matches_candle_composition() {
+    // f32: sums of up to 256 products differ only in association order (~1e-6).
+    for (bsz, i, o) in [(1, 10, 256), (256, 11, 256), (256, 256, 256), (256, 256, 1), (300, 12, 64), (7, 3, 5)] {
+        check(bsz, i, o, DType::F32, 1e-5);
+        check(bsz, i, o, DType::F64, 1e-12);
+    }
+}
+
+#[test]
+fn fused_linear_rejects_mismatched_shapes() {
+    let x = random(4, 3, 1, DType::F32);
+    let w = random(5, 2, 2, DType::F32);
+    let b = random(1, 5, 3, DType::F32).squeeze(0).unwrap();
+    let err = linear(&x, &w, &b, true).unwrap_err().to_string();
+    assert!(err.contains("do not fit"), "{err}");
+    let w64 = random(5, 3, 2, DType::F64);
+    assert!(linear(&x, &w64, &b, true).is_err());
+}
