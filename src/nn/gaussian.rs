@@ -43,7 +43,7 @@ impl TanhMlp {
     /// `dims = [in, h1, ..., out]`; layers are named `linear1 .. linear{L}`
     /// and drawn from `rng` in order (each weight before its bias).
     pub fn new(dims: &[usize], init: Init, rng: &mut SeedRng) -> Result<Self> {
-        if dims.len() < 2 || dims.iter().any(|&d| d == 0) {
+        if dims.len() < 2 || dims.contains(&0) {
             return Err(NlbacError::InvalidArgument(format!("TanhMlp: dims {dims:?} need an input and an output, all positive")));
         }
         let layers = dims

@@ -53,7 +53,6 @@ pub struct GaussianFisher<'a> {
     log_std_diag: Vec<f64>,
     n_mean: usize,
     damping: f64,
-    kl_eps: f64,
 }
 
 impl<'a> GaussianFisher<'a> {
@@ -75,17 +74,12 @@ impl<'a> GaussianFisher<'a> {
         let inv_var = Tensor::from_vec(inv, (1, log_std.len()), obs.device())?;
         let log_std_diag = var.iter().map(|v| 2.0 * v / (v + kl_eps)).collect();
         let n_mean = flat_len(&mean_vars);
-        Ok(Self { model, obs: obs.detach(), mean_vars, mu, inv_var, log_std_diag, n_mean, damping, kl_eps })
+        Ok(Self { model, obs: obs.detach(), mean_vars, mu, inv_var, log_std_diag, n_mean, damping })
     }
 
     /// Length of the flat vectors (mean-network parameters + log-std).
     pub fn dim(&self) -> usize {
         self.n_mean + self.log_std_diag.len()
-    }
-
-    /// The KL epsilon this product was built with.
-    pub fn kl_eps(&self) -> f64 {
-        self.kl_eps
     }
 
     /// `(H + damping I) v` (see the module docs); `v` has length [`Self::dim`].

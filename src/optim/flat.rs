@@ -31,7 +31,7 @@ pub fn flat_grads(grads: &GradStore, vars: &[Var]) -> Result<Vec<f64>> {
     for v in vars {
         match grads.get(v.as_tensor()) {
             Some(g) => out.extend(g.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?),
-            None => out.extend(std::iter::repeat(0.0).take(v.elem_count())),
+            None => out.extend(std::iter::repeat_n(0.0, v.elem_count())),
         }
     }
     Ok(out)

@@ -65,9 +65,10 @@ pub struct OnPolicyConfig {
     /// it can only be infeasible or at `c = 0`, where `r / c` blows up) and
     /// makes any single brush with the 2.5 m threshold a violation of the
     /// constraint; 2.0 metre-steps is, e.g., 20 steps (0.4 s) at 0.1 m inside
-    /// the threshold per episode, while the untrained policy's episodes cost
-    /// far more (so the constraint is active from the start). Safety Gym's
-    /// 25 (binary cost, 1000 steps) does not transfer: our cost is a
+    /// the threshold per episode, and it is above zero yet below what
+    /// untrained policies cost (mean over the first 10 episodes: 228 for seed
+    /// 0, 4.7 for seed 1), so the constraint is active from the start. Safety
+    /// Gym's 25 (binary cost, 1000 steps) does not transfer: our cost is a
     /// magnitude in metres.
     pub cost_limit: f64,
     /// Which env signal is the per-step cost.
@@ -128,7 +129,7 @@ impl OnPolicyConfig {
         if self.epoch_steps == 0 {
             return bad("core.epoch_steps", "must be positive");
         }
-        if self.hidden.iter().any(|&h| h == 0) {
+        if self.hidden.contains(&0) {
             return bad("core.hidden", "widths must be positive");
         }
         unit("core.gamma", self.gamma)?;
@@ -148,7 +149,7 @@ impl OnPolicyConfig {
 
     /// Check the epoch against the environment's episode length.
     pub fn validate_for_episode_length(&self, max_steps: usize) -> Result<()> {
-        if max_steps == 0 || self.epoch_steps % max_steps != 0 {
+        if max_steps == 0 || !self.epoch_steps.is_multiple_of(max_steps) {
             return bad(
                 "core.epoch_steps",
                 &format!("{} is not a multiple of the episode length {max_steps}", self.epoch_steps),

@@ -88,7 +88,7 @@ pub fn resume_run<A: ActorUpdate + 'static>(config: &Value, env: &str, dir: &Pat
 pub fn load_controller<A: ActorUpdate>(ck: &Checkpoint) -> Result<(Box<dyn Controller>, Box<dyn Env>)> {
     ck.expect_kind(A::ALGO, &ck.meta.env)?;
     let cfg: A::Config = serde_json::from_value(ck.meta.config.clone())
-        .map_err(|e| NlbacError::checkpoint(&ck.path, format!("its config does not parse: {e}")))?;
+        .map_err(|e| NlbacError::checkpoint(&ck.path, format!("its {} config does not parse: {e}", A::ALGO)))?;
     let core = A::core(&cfg);
     let env = make_env(&ck.meta.env)?;
     let spec = env.spec().clone();

@@ -244,7 +244,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         let ck = checkpoint::load(&path)?;
         ck.expect_kind(A::ALGO, env.spec().name)?;
         let saved: A::Config = serde_json::from_value(ck.meta.config.clone())
-            .map_err(|e| NlbacError::checkpoint(&path, format!("its config does not parse: {e}")))?;
+            .map_err(|e| NlbacError::checkpoint(&path, format!("its {} config does not parse: {e}", A::ALGO)))?;
         if saved != cfg {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }
