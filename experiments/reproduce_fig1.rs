@@ -2,16 +2,16 @@
 //! Simulated Car Following, mean +- std over seeds.
 //!
 //! ```text
-//! cargo run --release --example reproduce_fig1                 # short: 2 seeds x 25 episodes
-//! cargo run --release --example reproduce_fig1 -- --full       # 10 seeds x 200 episodes
+//! cargo run --release --example reproduce_fig1                 # short: 2 seeds x 25 episodes -> experiments/results_short, paper/fig1_short.*
+//! cargo run --release --example reproduce_fig1 -- --full       # 10 seeds x 200 episodes -> experiments/results, paper/fig1.*
 //! cargo run --release --example reproduce_fig1 -- --reference-check   # seeds 0-2 x 60 episodes vs the authors' curves
 //! cargo run --release --example reproduce_fig1 -- --plot-only  # redraw from experiments/results/ alone
 //! ```
-//! Other flags: `--seeds N`, `--episodes N`, `--methods nlbac,...`,
+//! Other flags: `--seeds N`, `--episodes N`, `--methods nlbac,...` (default:
+//! every registered method),
 //! `--jobs J` (parallel processes, default: the number of cores),
 //! `--shard K/N` (run only every N-th job starting at the K-th, 1-based, for
-//! job arrays), `--results DIR` (default `experiments/results`), `--figure STEM`
-//! (default `paper/fig1`).
+//! job arrays), `--results DIR`, `--figure STEM`.
 //!
 //! Every (method, seed) is an independent single-threaded child process
 //! (`RAYON_NUM_THREADS=1`) writing `DIR/<method>/s<seed>/`; complete runs are
@@ -22,6 +22,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::Instant;
 
+use nlbac::algo::registry::ALGOS;
 use nlbac::cli::train::{run_train, TrainOptions};
 use plotters::style::RGBColor;
 use nlbac::report::{method_color, plot_reward_violations, read_csv_columns, window_means, Series};
@@ -64,14 +65,17 @@ fn parse_args(argv: &[String]) -> Result<Args> {
     }
     let has = |f: &str| argv.iter().any(|a| a == f);
     let reference_check = has("--reference-check");
-    let (mut n_seeds, mut episodes) = if has("--full") { (10, 200) } else if reference_check { (3, 60) } else { (2, 25) };
+    let (mut n_seeds, mut episodes) = if has("--full") {
+        (10, 200)
+    } else if reference_check { (3, 60) } else { (2, 25) };
     if let Some(v) = value("--seeds")? {
         n_seeds = v.parse().map_err(|_| bad(format!("--seeds `{v}` is not a count")))?;
     }
     if let Some(v) = value("--episodes")? {
         episodes = v.parse().map_err(|_| bad(format!("--episodes `{v}` is not a count")))?;
     }
-    let methods = value("--methods")?.unwrap_or_else(|| "nlbac".into()).split(',').map(str::to_string).collect();
+    let reference_default = if reference_check { "nlbac".to_string() } else { ALGOS.join(",") };
+    let methods = value("--methods")?.unwrap_or(reference_default).split(',').map(str::to_string).collect();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let jobs = match value("--jobs")? {
         Some(v) => v.parse().map_err(|_| bad(format!("--jobs `{v}` is not a count")))?,
@@ -89,7 +93,17 @@ fn parse_args(argv: &[String]) -> Result<Args> {
             (k, n)
         }
     };
-    let default_figure = if reference_check { "paper/reference_check" } else { "paper/fig1" };
+    let full = has("--full");
+    let default_figure = if reference_check {
+        "paper/reference_check"
+    } else if full {
+        "paper/fig1"
+    } else {
+        "paper/fig1_short"
+    };
+    // The short default run keeps its own results, so that it always trains
+    // (and never mixes with the full runs' 200-episode CSVs).
+    let default_results = if full || reference_check { "experiments/results" } else { "experiments/results_short" };
     Ok(Args {
         seeds: (0..n_seeds).collect(),
         episodes,
@@ -98,7 +112,7 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         shard,
         plot_only: has("--plot-only"),
         reference_check,
-        results: PathBuf::from(value("--results")?.unwrap_or_else(|| "experiments/results".into())),
+        results: PathBuf::from(value("--results")?.unwrap_or_else(|| default_results.into())),
         figure: PathBuf::from(value("--figure")?.unwrap_or_else(|| default_figure.into())),
     })
 }
@@ -270,7 +284,17 @@ fn orchestrate(argv: &[String]) -> Result<()> {
     if !args.plot_only {
         train_all(&args)?;
     }
-    let mut series = args.methods.iter().map(|m| load_series(&args, m)).collect::<Result<Vec<_>>>()?;
+    let mut series: Vec<Series> = args
+        .methods
+        .iter()
+        .map(|m| load_series(&args, m))
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .filter(|s| !s.reward.is_empty())
+        .collect();
+    if series.is_empty() {
+        return Err(NlbacError::InvalidArgument(format!("no progress.csv under {}", args.results.display())));
+    }
     let command = format!("cargo run --release --example reproduce_fig1 -- {}", argv.join(" "));
     let title;
     let mut extra = serde_json::Value::Null;
