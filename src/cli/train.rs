@@ -122,7 +122,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
     while trainer.episodes_done() < opts.episodes {
         let ep = trainer.episodes_done();
         let mut on_step = |step: usize, updates: u64| {
-            if step % 25 == 0 {
+            if step.is_multiple_of(25) {
                 bar.set_position(ep * max_steps + step as u64);
                 bar.set_message(format!("{}/{} {last} updates {updates}", ep + 1, opts.episodes));
             }

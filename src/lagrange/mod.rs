@@ -1,13 +1,15 @@
 //! Lagrange multipliers for constrained policy optimisation.
 //!
 //! A [`Multiplier`] is a small object fed one measured scalar per dual step.
-//! Two rules ship:
+//! The rules that ship:
 //! - [`AugmentedMultiplier`]: NLBAC's augmented-Lagrangian rule
 //!   `lambda <- clamp(lambda + c f, lo, hi)` with the primal term
 //!   `lambda f + (c/2) f^2` (the penalty `c` is shared, see [`Penalty`]).
 //! - [`GradientAscent`]: projected gradient ascent
 //!   `lambda <- max(0, lambda + lr (J_c - limit))` with the primal term
-//!   `lambda f`, for the Lagrangian baselines.
+//!   `lambda f`.
+//! - [`SoftplusAdamMultiplier`]: `lambda = softplus(xi)` with an Adam step on
+//!   `xi` per epoch (the Lagrangian baselines, as safety-starter-agents).
 //!
 //! [`AugmentedLagrangian`] assembles a controller's constraint loss from its
 //! hinged expectations in the reference's order: dual step (every
@@ -240,7 +242,7 @@ impl AugmentedLagrangian {
             .iter()
             .map(|t| Ok(t.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?))
             .collect::<Result<_>>()?;
-        if cfg.multiplier_update_interval > 0 && update_counter % cfg.multiplier_update_interval == 0 {
+        if cfg.multiplier_update_interval > 0 && update_counter.is_multiple_of(cfg.multiplier_update_interval) {
             for (m, fi) in self.multipliers.iter_mut().zip(&f) {
                 m.update(*fi, penalty.0);
             }

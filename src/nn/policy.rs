@@ -58,7 +58,7 @@ impl TanhGaussianPolicy {
         init: Init,
         rng: &mut SeedRng,
     ) -> Result<Self> {
-        if !(action_high > action_low) {
+        if action_high.partial_cmp(&action_low) != Some(std::cmp::Ordering::Greater) {
             return Err(NlbacError::InvalidArgument(format!(
                 "policy action bounds [{action_low}, {action_high}] are empty"
             )));

@@ -268,7 +268,7 @@ impl NlbacAgent {
 
     /// Whether the next update includes a NODE step.
     pub fn node_step_due(&self) -> bool {
-        self.updates % self.cfg.node_update_interval == 0
+        self.updates.is_multiple_of(self.cfg.node_update_interval)
     }
 
     /// The number of extra (detached) policy draws per controller in the

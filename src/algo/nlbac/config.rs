@@ -154,7 +154,7 @@ impl NlbacConfig {
         if self.batch_size == 0 {
             return bad("batch_size", "must be positive");
         }
-        if self.hidden == 0 || self.node_hidden.iter().any(|&h| h == 0) {
+        if self.hidden == 0 || self.node_hidden.contains(&0) {
             return bad("hidden/node_hidden", "widths must be positive");
         }
         if self.node_update_interval == 0 {
