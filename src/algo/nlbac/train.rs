@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use serde_json::{json, Value};
 
 use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
@@ -125,28 +125,6 @@ pub fn default_constraints(env_name: &str, cfg: &NlbacConfig) -> Result<Vec<Box<
         crate::env::car_following::NAME => Ok(car_following_constraints(cfg.cbf_margin, cfg.gamma_b, cfg.clf_beta)),
         other => Err(NlbacError::InvalidArgument(format!("no default NLBAC constraints for env `{other}`"))),
     }
-}
-
-fn rng_state(rng: &SeedRng) -> Value {
-    let seed: String = rng.get_seed().iter().map(|b| format!("{b:02x}")).collect();
-    json!({ "seed": seed, "stream": rng.get_stream(), "word_pos": rng.get_word_pos().to_string() })
-}
-
-fn restore_rng(v: &Value, path: &Path) -> Result<SeedRng> {
-    let bad = || NlbacError::checkpoint(path, "metadata state has no valid `rng`");
-    let hex = v.get("seed").and_then(Value::as_str).ok_or_else(bad)?;
-    if hex.len() != 64 {
-        return Err(bad());
-    }
-    let mut seed = [0u8; 32];
-    for (i, b) in seed.iter_mut().enumerate() {
-        *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).map_err(|_| bad())?;
-    }
-    let mut rng = SeedRng::from_seed(seed);
-    rng.set_stream(v.get("stream").and_then(Value::as_u64).ok_or_else(bad)?);
-    let pos: u128 = v.get("word_pos").and_then(Value::as_str).and_then(|s| s.parse().ok()).ok_or_else(bad)?;
-    rng.set_word_pos(pos);
-    Ok(rng)
 }
 
 impl NlbacTrainer {
@@ -358,7 +336,7 @@ impl NlbacTrainer {
             "agent": self.agent.scalar_state(),
             "total_steps": self.total_steps,
             "episode": self.episode,
-            "rng": rng_state(&self.rng),
+            "rng": crate::rng::state_json(&self.rng),
             "wall_seconds": self.wall_seconds(),
         });
         checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
@@ -377,7 +355,7 @@ impl NlbacTrainer {
         let mut run = Self::new(cfg, env, constraints, ck.meta.seed)?;
         run.agent.import_all(&ck)?;
         let state = &ck.meta.state;
-        run.rng = restore_rng(state.get("rng").unwrap_or(&Value::Null), &path)?;
+        run.rng = crate::rng::restore_state(state.get("rng").unwrap_or(&Value::Null), &path.display().to_string())?;
         run.total_steps = state.get("total_steps").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `total_steps`"))?;
         run.episode = state.get("episode").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `episode`"))?;
         run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);

@@ -16,7 +16,7 @@
 //! one normal per action dimension and step. Updates draw nothing.
 //!
 //! Checkpoints (after any episode) hold the networks, every optimizer state,
-//! the actor's scalars, the RNG state (serde of ChaCha12: seed, stream, word
+//! the actor's scalars, the RNG state (`rng::state_json`: seed, stream, word
 //! position), the counters and, when an epoch is under way, the epoch's
 //! finished episodes (`rollout.*` tensors in the same file), so a resumed run
 //! continues bit for bit. No side files.
@@ -227,7 +227,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
             "updates": self.updates,
             "total_steps": self.total_steps,
             "episode": self.episode,
-            "rng": serde_json::to_value(&self.rng).map_err(|e| NlbacError::json("rng state", e))?,
+            "rng": crate::rng::state_json(&self.rng),
             "wall_seconds": self.wall_seconds(),
             "rollout_steps": self.buffer.len(),
             "actor": self.actor.scalar_state()?,
@@ -254,8 +254,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         let need = |k: &str| state.get(k).ok_or_else(|| NlbacError::checkpoint(&path, format!("state lacks `{k}`")));
         let count = |k: &str| need(k).and_then(|v| v.as_u64().ok_or_else(|| NlbacError::checkpoint(&path, format!("state `{k}` is not a count"))));
         run.actor.import(&ck, need("actor")?)?;
-        run.rng = serde_json::from_value(need("rng")?.clone())
-            .map_err(|e| NlbacError::checkpoint(&path, format!("state `rng` does not parse: {e}")))?;
+        run.rng = crate::rng::restore_state(need("rng")?, &path.display().to_string())?;
         run.updates = count("updates")?;
         run.total_steps = count("total_steps")?;
         run.episode = count("episode")?;
