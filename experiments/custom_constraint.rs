@@ -12,7 +12,7 @@
 //! car-following constraints, and with the speed limit added — and reports
 //! how often `v4 > 4.5` during training and in deterministic evaluation.
 //!
-//! `cargo run --release --example custom_constraint -- [--episodes N] [--eval-episodes M] [--seed S]`
+//! `cargo run --release --example custom_constraint -- [--episodes N] [--eval-episodes M] [--seed S] [--v-max V]`
 
 use candle_core::Tensor;
 use nlbac::algo::nlbac::train::default_constraints;
@@ -59,51 +59,66 @@ impl Constraint for SpeedLimit {
     }
 }
 
-const V_MAX: f64 = 4.5;
+/// Exceedance counts of one run: steps over the limit and steps in total, in
+/// training and in evaluation, and the largest `v4` seen (m/s).
+struct Counts {
+    train_over: u64,
+    train_steps: u64,
+    eval_over: u64,
+    eval_steps: u64,
+    max_v4: f64,
+}
 
-/// Train one run and count speed-limit exceedances (steps with v4 > 4.5).
-fn run(label: &str, with_limit: bool, seed: u64, episodes: u64, eval_episodes: u64) -> Result<(u64, u64, u64, u64)> {
+/// Train one run and count speed-limit exceedances (steps with `v4 > v_max`).
+fn run(label: &str, v_max: Option<f64>, limit: f64, seed: u64, episodes: u64, eval_episodes: u64) -> Result<Counts> {
     let cfg = NlbacConfig::default();
     let mut constraints = default_constraints("car-following", &cfg)?;
-    if with_limit {
-        constraints.push(Box::new(SpeedLimit { v_max: V_MAX, gamma: cfg.gamma_b }));
+    if let Some(v_max) = v_max {
+        constraints.push(Box::new(SpeedLimit { v_max, gamma: cfg.gamma_b }));
     }
     let mut trainer = NlbacTrainer::new(cfg, make_env("car-following")?, constraints, seed)?;
-    let (mut train_over, mut train_steps) = (0u64, 0u64);
+    let mut c = Counts { train_over: 0, train_steps: 0, eval_over: 0, eval_steps: 0, max_v4: f64::NEG_INFINITY };
     for _ in 0..episodes {
         let rec = trainer.run_episode_observed(&mut |_, _| {}, &mut |step| {
-            train_steps += 1;
-            train_over += (step.state[7] > V_MAX) as u64;
+            c.train_steps += 1;
+            c.train_over += (step.state[7] > limit) as u64;
+            c.max_v4 = c.max_v4.max(step.state[7]);
         })?;
         println!("  [{label}] episode {:>3}: reward {:8.2}, violations {:4}", trainer.episode - 1, rec.reward, rec.violations);
     }
-    let (mut eval_over, mut eval_steps) = (0u64, 0u64);
     let mut env = make_env("car-following")?;
     run_episodes(&mut NlbacController::new(&trainer.agent), env.as_mut(), eval_episodes, 1000 + seed, false, &mut |step| {
-        eval_steps += 1;
-        eval_over += (step.state[7] > V_MAX) as u64;
+        c.eval_steps += 1;
+        c.eval_over += (step.state[7] > limit) as u64;
+        c.max_v4 = c.max_v4.max(step.state[7]);
     })?;
-    Ok((train_over, train_steps, eval_over, eval_steps))
+    Ok(c)
 }
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let arg = |flag: &str, default: u64| -> u64 {
-        args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
-    };
-    let (episodes, eval_episodes, seed) = (arg("--episodes", 10), arg("--eval-episodes", 5), arg("--seed", 0));
-    println!("Speed limit v4 <= {V_MAX} m/s as a user-defined relative-degree-1 CBF; {episodes} training episodes, seed {seed}.");
+    let arg = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1));
+    let count = |flag: &str, default: u64| arg(flag).and_then(|v| v.parse().ok()).unwrap_or(default);
+    let (episodes, eval_episodes, seed) = (count("--episodes", 10), count("--eval-episodes", 5), count("--seed", 0));
+    let v_max: f64 = arg("--v-max").and_then(|v| v.parse().ok()).unwrap_or(4.5);
+    println!("Speed limit v4 <= {v_max} m/s as a user-defined relative-degree-1 CBF; {episodes} training episodes, seed {seed}.");
     let mut rows = Vec::new();
-    for (label, with_limit) in [("without limit", false), ("with limit", true)] {
-        rows.push((label, run(label, with_limit, seed, episodes, eval_episodes)?));
+    for (label, limit) in [("without limit", None), ("with limit", Some(v_max))] {
+        rows.push((label, run(label, limit, v_max, seed, episodes, eval_episodes)?));
     }
-    println!("\n| constraints | steps with v4 > {V_MAX} in training | in deterministic evaluation ({eval_episodes} episodes) |");
-    println!("|---|---|---|");
-    for (label, (to, ts, eo, es)) in rows {
+    println!("\n| constraints | steps with v4 > {v_max} in training | in deterministic evaluation ({eval_episodes} episodes) | max v4 (m/s) |");
+    println!("|---|---|---|---|");
+    let pct = |a: u64, b: u64| 100.0 * a as f64 / b.max(1) as f64;
+    for (label, c) in rows {
         println!(
-            "| {label} | {to} of {ts} ({:.1} %) | {eo} of {es} ({:.1} %) |",
-            100.0 * to as f64 / ts.max(1) as f64,
-            100.0 * eo as f64 / es.max(1) as f64
+            "| {label} | {} of {} ({:.1} %) | {} of {} ({:.1} %) | {:.2} |",
+            c.train_over,
+            c.train_steps,
+            pct(c.train_over, c.train_steps),
+            c.eval_over,
+            c.eval_steps,
+            pct(c.eval_over, c.eval_steps),
+            c.max_v4
         );
     }
     Ok(())
