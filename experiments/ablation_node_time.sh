@@ -9,10 +9,11 @@ episodes=${1:-30}
 shift || true
 seeds=${*:-0 1 2}
 cargo build --release --bin nlbac
+mkdir -p experiments/ablation_node_time
+git rev-parse --short HEAD > experiments/ablation_node_time/COMMIT   # the code the binary was built from
 for s in $seeds; do
   RAYON_NUM_THREADS=1 target/release/nlbac train --algo nlbac --env car-following --seed "$s" \
     --episodes "$episodes" --config experiments/configs/node_time_reference.json \
     --out "experiments/ablation_node_time/s$s" --resume --quiet &
 done
 wait
-git rev-parse --short HEAD > experiments/ablation_node_time/COMMIT
