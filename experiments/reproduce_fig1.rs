@@ -157,7 +157,7 @@ fn worker(argv: &[String]) -> Result<()> {
     let info = json!({
         "command": format!("nlbac train --algo {} --env car-following --seed {seed} --episodes {episodes} --out {} --resume", opts.algo, out.display()),
         "launched_by": "cargo run --release --example reproduce_fig1",
-        "commit": commit(),
+        "commit": std::env::var("NLBAC_COMMIT").unwrap_or_else(|_| commit()),
         "episodes": episodes,
         "wall_seconds_total": wall,
         "wall_seconds_this_session": started.elapsed().as_secs_f64(),
@@ -167,18 +167,42 @@ fn worker(argv: &[String]) -> Result<()> {
     nlbac::util::write_atomic(&out.join("run.json"), text.as_bytes())
 }
 
-fn spawn(method: &str, seed: u64, episodes: u64, dir: &Path) -> Result<Child> {
-    let exe = std::env::current_exe().map_err(|e| NlbacError::io("current_exe", e))?;
-    Command::new(exe)
+/// A private copy of this executable for the workers, so that a rebuild
+/// during a long job cannot swap the code under it, and the commit that
+/// built it, as recorded in every worker's `run.json`.
+struct WorkerExe {
+    path: PathBuf,
+    commit: String,
+}
+
+impl WorkerExe {
+    fn snapshot() -> Result<Self> {
+        let exe = std::env::current_exe().map_err(|e| NlbacError::io("current_exe", e))?;
+        let path = std::env::temp_dir().join(format!("nlbac-reproduce-fig1-{}", std::process::id()));
+        std::fs::copy(&exe, &path).map_err(|e| NlbacError::io(&path, e))?;
+        Ok(Self { path, commit: commit() })
+    }
+}
+
+impl Drop for WorkerExe {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+fn spawn(exe: &WorkerExe, method: &str, seed: u64, episodes: u64, dir: &Path) -> Result<Child> {
+    Command::new(&exe.path)
         .args(["--worker", "--method", method, "--seed", &seed.to_string(), "--episodes", &episodes.to_string()])
         .arg("--out")
         .arg(dir)
         .env("RAYON_NUM_THREADS", "1")
+        .env("NLBAC_COMMIT", &exe.commit)
         .spawn()
         .map_err(|e| NlbacError::io("spawn worker", e))
 }
 
 fn train_all(args: &Args) -> Result<()> {
+    let exe = WorkerExe::snapshot()?;
     let jobs: Vec<(String, u64)> = args
         .methods
         .iter()
@@ -206,7 +230,7 @@ fn train_all(args: &Args) -> Result<()> {
             let (m, s) = pending.remove(0);
             let dir = run_dir(&args.results, &m, s);
             std::fs::create_dir_all(&dir).map_err(|e| NlbacError::io(&dir, e))?;
-            running.push((m.clone(), s, spawn(&m, s, args.episodes, &dir)?));
+            running.push((m.clone(), s, spawn(&exe, &m, s, args.episodes, &dir)?));
         }
         let (m, s, mut child) = running.remove(0);
         let status = child.wait().map_err(|e| NlbacError::io("wait worker", e))?;
