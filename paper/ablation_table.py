@@ -30,6 +30,9 @@ for name, pattern in sources.items():
     runs = [load(pattern.format(s=s)) for s in range(3)]
     cells = []
     for w in windows:
+        if any(len(run[0]) < w + 10 for run in runs):
+            cells.append("—")
+            continue
         r = [statistics.mean(run[0][w:w + 10]) for run in runs]
         v = [statistics.mean(run[1][w:w + 10]) for run in runs]
         cells.append(f"{statistics.mean(r):.1f} [{min(r):.0f}, {max(r):.0f}] / {statistics.mean(v):.1f} [{min(v):.0f}, {max(v):.0f}]")
