@@ -16,13 +16,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor, WithDType};
 use gemm::Parallelism;
 
-/// Row-major contiguous slice of a CPU storage, or an error naming `what`.
-fn slice<'a, T: WithDType>(data: &'a [T], layout: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("fused linear: {what} must be contiguous"),
-    }
-}
+use super::ops::contiguous as slice;
 
 /// `dst (m, n) (+)= lhs (m, k) * rhs (k, n)` with explicit element strides
 /// `(row stride, column stride)` for each operand.
@@ -147,17 +141,17 @@ impl CustomOp3 for FusedLinear {
         let (batch, fan_in, fan_out) = dims(l1, l2, l3)?;
         let out = match (s1, s2, s3) {
             (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(forward(
-                slice(x, l1, "x")?,
-                slice(w, l2, "W")?,
-                slice(b, l3, "b")?,
+                slice(x, l1, "fused linear x")?,
+                slice(w, l2, "fused linear W")?,
+                slice(b, l3, "fused linear b")?,
                 batch,
                 fan_in,
                 fan_out,
             )?),
             (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(forward(
-                slice(x, l1, "x")?,
-                slice(w, l2, "W")?,
-                slice(b, l3, "b")?,
+                slice(x, l1, "fused linear x")?,
+                slice(w, l2, "fused linear W")?,
+                slice(b, l3, "fused linear b")?,
                 batch,
                 fan_in,
                 fan_out,
@@ -187,17 +181,17 @@ impl CustomOp3 for FusedLinear {
         let sizes = (batch, fan_in, fan_out);
         match (&*gs, &*xs, &*ws) {
             (Storage::Cpu(CpuStorage::F32(g)), Storage::Cpu(CpuStorage::F32(xv)), Storage::Cpu(CpuStorage::F32(wv))) => backward(
-                slice(g, gl, "grad")?,
-                slice(xv, xl, "x")?,
-                slice(wv, wl, "W")?,
+                slice(g, gl, "fused linear grad")?,
+                slice(xv, xl, "fused linear x")?,
+                slice(wv, wl, "fused linear W")?,
                 sizes,
                 self.track_params,
                 &dev,
             ),
             (Storage::Cpu(CpuStorage::F64(g)), Storage::Cpu(CpuStorage::F64(xv)), Storage::Cpu(CpuStorage::F64(wv))) => backward(
-                slice(g, gl, "grad")?,
-                slice(xv, xl, "x")?,
-                slice(wv, wl, "W")?,
+                slice(g, gl, "fused linear grad")?,
+                slice(xv, xl, "fused linear x")?,
+                slice(wv, wl, "fused linear W")?,
                 sizes,
                 self.track_params,
                 &dev,

@@ -24,10 +24,12 @@ fn masked_slice<T: Copy + PartialOrd + Default>(out: &[T], grad: &[T]) -> Vec<T>
         .collect()
 }
 
-fn contiguous<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> candle_core::Result<&'a [T]> {
+/// The elements of a contiguous CPU storage described by `layout`, or an
+/// error naming `what` (custom ops here require contiguous inputs).
+pub(crate) fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("{op}: input must be contiguous"),
+        None => candle_core::bail!("{what}: input must be contiguous"),
     }
 }
 
