@@ -657,3 +657,21 @@ fn act_and_evaluate_run_the_trained_policy() {
     let (mut o3, mut o4) = (Vec::new(), Vec::new());
     assert_eq!(evaluate(&path, 1, 4, true, &mut o3).unwrap(), evaluate(&path, 1, 4, true, &mut o4).unwrap());
 }
+
+#[test]
+fn resume_without_a_checkpoint_starts_over_and_keeps_the_old_log() {
+    single_threaded();
+    let dir = TempDir::new("resume_no_ckpt");
+    let config = dir.file("tiny.json", TINY);
+    let out = dir.path().join("run");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("progress.csv"), "episode,reward\n0,1.5\n").unwrap();
+    let mut o = opts(&out, &config, 3, 1, 1);
+    o.resume = true;
+    assert_eq!(run_train(&o).unwrap(), 1);
+    let kept = std::fs::read_to_string(out.join("progress.before-restart.csv")).unwrap();
+    assert_eq!(kept, "episode,reward\n0,1.5\n");
+    let fresh = std::fs::read_to_string(out.join("progress.csv")).unwrap();
+    assert_eq!(fresh.lines().count(), 2, "header and one episode");
+    assert!(fresh.starts_with("episode,steps,"));
+}

@@ -5,7 +5,9 @@
 //! episodes and at the end, atomically) and the two memory side files. An
 //! existing directory is refused unless `--resume` (continue from the last
 //! checkpoint; rows logged after it are dropped and re-run) or `--force`
-//! (start over) is given.
+//! (start over) is given. `--resume` on a directory without a checkpoint
+//! starts over and keeps the old `progress.csv` as
+//! `progress.before-restart.csv`.
 
 use std::path::PathBuf;
 
@@ -91,6 +93,17 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
         }
         let t = start_run(&opts.algo, &opts.env, &cfg, opts.seed)?;
         std::fs::create_dir_all(out).map_err(|e| NlbacError::io(out, e))?;
+        if has_run && opts.resume && csv_path.exists() {
+            // --resume without a checkpoint cannot continue; it starts over,
+            // keeping the old log beside the new one rather than deleting it.
+            let kept = out.join("progress.before-restart.csv");
+            std::fs::rename(&csv_path, &kept).map_err(|e| NlbacError::io(&kept, e))?;
+            eprintln!(
+                "warning: {} has no checkpoint to resume; starting over (old log kept as {})",
+                out.display(),
+                kept.display()
+            );
+        }
         for f in RUN_FILES {
             let p = out.join(f);
             if p.exists() {
