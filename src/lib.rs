@@ -10,7 +10,7 @@
 //! only the barrier constraints.
 //!
 //! Module map:
-//! - [`env`]: environments (`Env` trait, the exact Simulated Car Following task).
+//! - [`env`](mod@env): environments (`Env` trait, the exact Simulated Car Following task).
 //! - [`ode`]: vector fields, Butcher-tableau and adaptive solvers, the `NeuralOde`.
 //! - [`nn`]: MLPs, the tanh-Gaussian policy, twin Q, seeded init, fused ReLU.
 //! - [`optim`]: a PyTorch-exact, checkpointable Adam.
