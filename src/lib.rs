@@ -24,6 +24,19 @@
 //! - [`cli`]: the `nlbac` subcommands as library functions.
 //! - [`checkpoint`]: safetensors checkpoints with a metadata header.
 
+//! ```
+//! use nlbac::env::{make_env, Env};
+//! use nlbac::rng::seeded;
+//!
+//! // The exact Simulated Car Following task: 300 steps of 0.02 s.
+//! let mut env = make_env("car-following")?;
+//! let obs = env.reset(&mut seeded(0))?;
+//! assert_eq!(obs.len(), env.spec().obs_dim);
+//! let step = env.step(&[0.5])?;
+//! assert!(step.reward.is_finite() && !step.done);
+//! # Ok::<(), nlbac::NlbacError>(())
+//! ```
+
 pub mod algo;
 pub mod buffer;
 pub mod checkpoint;
