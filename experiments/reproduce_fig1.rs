@@ -260,7 +260,16 @@ fn load_series(args: &Args, method: &str) -> Result<Series> {
         reward.push(take("reward"));
         violations.push(take("violations"));
     }
-    Ok(Series { label: format!("{} ({} seeds)", method.to_uppercase(), reward.len()), color: method_color(method), reward, violations })
+    // Seeds may stop at different episodes (runs still going); say so.
+    let full = reward.iter().filter(|r| r.len() as u64 >= args.episodes).count();
+    let label = if full == reward.len() {
+        format!("{} ({} seeds)", method.to_uppercase(), reward.len())
+    } else {
+        let last = reward.iter().map(Vec::len).max().unwrap_or(0);
+        let at_last = reward.iter().filter(|r| r.len() == last).count();
+        format!("{} ({} seeds; {} up to episode {})", method.to_uppercase(), reward.len(), at_last, last.saturating_sub(1))
+    };
+    Ok(Series { label, color: method_color(method), reward, violations })
 }
 
 fn reference_series(dir: &Path) -> Result<Series> {
@@ -333,7 +342,7 @@ fn orchestrate(argv: &[String]) -> Result<()> {
         series.push(reference);
         title = "NLBAC (ours, Rust) vs the authors' PyTorch code, Simulated Car Following".to_string();
     } else {
-        title = format!("Simulated Car Following: mean +- std over {} seeds", args.seeds.len());
+        title = "Simulated Car Following: mean +- 1 std over seeds (seeds per method in the legend)".to_string();
     }
     plot_reward_violations(&args.figure, &title, &series, args.episodes as usize)?;
     let meta = json!({ "command": command, "commit": commit(), "seeds": args.seeds, "episodes": args.episodes,
