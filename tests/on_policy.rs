@@ -11,6 +11,8 @@
 //! `RAYON_NUM_THREADS=1` is set unless the caller set it (tiny matmuls on a
 //! busy 2-core machine run faster on one thread; results are identical).
 
+mod common;
+use common::{single_threaded, TempDir};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -38,42 +40,6 @@ const METHODS: [&str; 3] = ["ppo-lag", "trpo-lag", "cpo"];
 const COMMON: [&str; 10] =
     ["episode", "steps", "total_steps", "updates", "reward", "violations", "safety_cost", "lyapunov_cost", "reached", "backup_steps"];
 
-fn single_threaded() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-            std::env::set_var("RAYON_NUM_THREADS", "1");
-        }
-    });
-}
-
-struct TempDir(PathBuf);
-
-impl TempDir {
-    fn new(test: &str) -> Self {
-        single_threaded();
-        let path = std::env::temp_dir().join(format!("nlbac_on_policy_{}_{test}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&path);
-        std::fs::create_dir_all(&path).unwrap();
-        TempDir(path)
-    }
-
-    fn path(&self) -> &Path {
-        &self.0
-    }
-
-    fn file(&self, name: &str, text: &str) -> PathBuf {
-        let p = self.0.join(name);
-        std::fs::write(&p, text).unwrap();
-        p
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 /// A tiny config of `algo` (one-episode epochs unless `epoch_steps` says otherwise).
 fn tiny(algo: &str, cost_limit: f64, epoch_steps: usize) -> String {

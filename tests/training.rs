@@ -11,6 +11,8 @@
 //! `RAYON_NUM_THREADS=1` (read by candle at every matmul) unless the caller
 //! already set it; results are deterministic either way.
 
+mod common;
+use common::{single_threaded, TempDir};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -31,45 +33,6 @@ const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "sta
 /// Columns whose values depend on wall-clock time.
 const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
 
-/// Set `RAYON_NUM_THREADS=1` once, unless already set (see the module docs).
-fn single_threaded() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-            std::env::set_var("RAYON_NUM_THREADS", "1");
-        }
-    });
-}
-
-/// A fresh directory under the system temp dir, removed on drop.
-struct TempDir(PathBuf);
-
-impl TempDir {
-    fn new(test: &str) -> Self {
-        single_threaded();
-        let path = std::env::temp_dir().join(format!("nlbac_training_{}_{test}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&path);
-        std::fs::create_dir_all(&path).unwrap();
-        TempDir(path)
-    }
-
-    fn path(&self) -> &Path {
-        &self.0
-    }
-
-    /// Write `text` to `name` inside the directory; returns its path.
-    fn file(&self, name: &str, text: &str) -> PathBuf {
-        let p = self.0.join(name);
-        std::fs::write(&p, text).unwrap();
-        p
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 fn opts(out: &Path, config: &Path, seed: u64, episodes: u64, checkpoint_every: u64) -> TrainOptions {
     TrainOptions {
