@@ -86,7 +86,7 @@ fn main() -> nlbac::Result<()> {
         let obs = Tensor::from_vec(vec![0.3f32; 10], (1, 10), &Device::Cpu)?;
         time("policy sample, batch 1 (acting)", reps * 10, || {
             let eps = Tensor::from_vec(standard_normal_f32(&mut rng, 1), (1, 1), &Device::Cpu)?;
-            agent.primary.policy.sample(&obs, &eps).map(|_| ())
+            agent.primary.actor.policy.sample(&obs, &eps).map(|_| ())
         })?;
     }
     if run("sample") {

@@ -12,7 +12,7 @@
 //! busy 2-core machine run faster on one thread; results are identical).
 
 mod common;
-use common::{single_threaded, TempDir};
+use common::{checkpoint_bits, column_f64 as column, non_timing, read_csv, single_threaded, TempDir};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -34,7 +34,6 @@ use nlbac::nn::{Init, Parameterized};
 use nlbac::optim::cg::CgConfig;
 use nlbac::rng::seeded;
 
-const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
 const METHODS: [&str; 3] = ["ppo-lag", "trpo-lag", "cpo"];
 /// The first columns every algorithm's `progress.csv` starts with.
 const COMMON: [&str; 10] =
@@ -65,29 +64,8 @@ fn opts(algo: &str, out: &Path, config: &Path, episodes: u64, checkpoint_every: 
     }
 }
 
-fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<String> = lines.next().unwrap().split(',').map(str::to_string).collect();
-    let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
-    for r in &rows {
-        assert_eq!(r.len(), header.len());
-    }
-    (header, rows)
-}
 
-fn non_timing(path: &Path) -> Vec<BTreeMap<String, String>> {
-    let (header, rows) = read_csv(path);
-    rows.iter()
-        .map(|r| header.iter().zip(r).filter(|(h, _)| !TIMING.contains(&h.as_str())).map(|(h, v)| (h.clone(), v.clone())).collect())
-        .collect()
-}
 
-fn column(path: &Path, name: &str) -> Vec<f64> {
-    let (header, rows) = read_csv(path);
-    let i = header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {header:?}"));
-    rows.iter().map(|r| r[i].parse().unwrap()).collect()
-}
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol * (1.0 + b.abs())
@@ -451,24 +429,6 @@ fn smoke_runs_are_deterministic_and_learn_in_the_right_direction() {
     }
 }
 
-/// Tensor names with their bytes.
-fn bits(path: &Path) -> BTreeMap<String, (Vec<usize>, Vec<u8>)> {
-    let ck = checkpoint::load(path).unwrap();
-    ck.names()
-        .map(|n| {
-            let t = ck.get(n).unwrap();
-            let flat = t.flatten_all().unwrap();
-            let bytes: Vec<u8> = match t.dtype() {
-                DType::F32 => flat.to_vec1::<f32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-                DType::F64 => flat.to_vec1::<f64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-                DType::I64 => flat.to_vec1::<i64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-                DType::U8 => flat.to_vec1::<u8>().unwrap(),
-                other => panic!("unexpected dtype {other:?}"),
-            };
-            (n.to_string(), (t.dims().to_vec(), bytes))
-        })
-        .collect()
-}
 
 #[test]
 fn resume_mid_epoch_is_bit_identical_to_an_uninterrupted_run() {
@@ -488,7 +448,7 @@ fn resume_mid_epoch_is_bit_identical_to_an_uninterrupted_run() {
         assert_eq!(run_train(&o).unwrap(), 3);
         assert_eq!(non_timing(&full.join("progress.csv")), non_timing(&part.join("progress.csv")), "{algo}");
         let (a, b) = (full.join("checkpoint.safetensors"), part.join("checkpoint.safetensors"));
-        assert_eq!(bits(&a), bits(&b), "{algo}: checkpoints differ");
+        assert_eq!(checkpoint_bits(&a), checkpoint_bits(&b), "{algo}: checkpoints differ");
         let (ca, cb) = (checkpoint::load(&a).unwrap(), checkpoint::load(&b).unwrap());
         for key in ["rng", "actor", "updates", "total_steps", "rollout_steps"] {
             assert_eq!(ca.meta.state[key], cb.meta.state[key], "{algo}: state {key}");

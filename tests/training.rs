@@ -12,8 +12,7 @@
 //! already set it; results are deterministic either way.
 
 mod common;
-use common::{single_threaded, TempDir};
-use std::collections::BTreeMap;
+use common::{checkpoint_bits, non_timing, read_csv, single_threaded, TempDir};
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -30,10 +29,6 @@ use serde_json::Value;
 /// The tiny config of these tests.
 const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "start_steps": 60, "node_batch_cap": 256, "updates_per_step": 1}"#;
 
-/// Columns whose values depend on wall-clock time.
-const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
-
-
 fn opts(out: &Path, config: &Path, seed: u64, episodes: u64, checkpoint_every: u64) -> TrainOptions {
     TrainOptions {
         algo: "nlbac".into(),
@@ -49,61 +44,10 @@ fn opts(out: &Path, config: &Path, seed: u64, episodes: u64, checkpoint_every: u
     }
 }
 
-/// `(header, rows)` of a CSV file without quoting.
-fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
-    let mut lines = text.lines();
-    let header: Vec<String> = lines.next().expect("empty CSV").split(',').map(str::to_string).collect();
-    let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
-    for (i, r) in rows.iter().enumerate() {
-        assert_eq!(r.len(), header.len(), "row {i} of {} has {} fields, header {}", path.display(), r.len(), header.len());
-    }
-    (header, rows)
-}
-
-/// Every row as `column -> value`, without the timing columns.
-fn non_timing(path: &Path) -> Vec<BTreeMap<String, String>> {
-    let (header, rows) = read_csv(path);
-    rows.iter()
-        .map(|r| {
-            header
-                .iter()
-                .zip(r)
-                .filter(|(h, _)| !TIMING.contains(&h.as_str()))
-                .map(|(h, v)| (h.clone(), v.clone()))
-                .collect()
-        })
-        .collect()
-}
-
 fn column(path: &Path, name: &str) -> Vec<String> {
     let (header, rows) = read_csv(path);
     let i = header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {header:?}"));
     rows.iter().map(|r| r[i].clone()).collect()
-}
-
-/// The exact bytes of a tensor (little-endian, by dtype).
-fn tensor_bytes(t: &Tensor) -> Vec<u8> {
-    let flat = t.flatten_all().unwrap();
-    match t.dtype() {
-        DType::F32 => flat.to_vec1::<f32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-        DType::F64 => flat.to_vec1::<f64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-        DType::I64 => flat.to_vec1::<i64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-        DType::U32 => flat.to_vec1::<u32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-        DType::U8 => flat.to_vec1::<u8>().unwrap(),
-        other => panic!("unexpected dtype {other:?}"),
-    }
-}
-
-/// name -> (dtype, shape, bytes) of every tensor of a checkpoint.
-fn checkpoint_bits(path: &Path) -> BTreeMap<String, (DType, Vec<usize>, Vec<u8>)> {
-    let ck = checkpoint::load(path).unwrap_or_else(|e| panic!("load {}: {e}", path.display()));
-    ck.names()
-        .map(|n| {
-            let t = ck.get(n).unwrap();
-            (n.to_string(), (t.dtype(), t.dims().to_vec(), tensor_bytes(t)))
-        })
-        .collect()
 }
 
 fn assert_same_checkpoints(a: &Path, b: &Path) {
@@ -581,7 +525,7 @@ fn act_and_evaluate_run_the_trained_policy() {
         assert_eq!(a.len(), 1);
         assert!(a[0].is_finite() && (-3.0..=3.0).contains(&a[0]), "action {a:?}");
         let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 10), &Device::Cpu).unwrap();
-        let d = agent.primary.policy.deterministic(&o).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let d = agent.primary.actor.policy.deterministic(&o).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(a, [d[0] as f64], "act vs the policy's deterministic forward");
         let m = manual_action(&ck, &obs);
         assert!((a[0] - m).abs() < 1e-4, "act {} vs manual {m}", a[0]);

@@ -11,9 +11,11 @@
 //! `reproduce_fig1` treat all methods alike and write the same
 //! `progress.csv` columns.
 
+pub mod lac;
 pub mod nlbac;
 pub mod on_policy;
 pub mod registry;
+pub mod sac;
 
 use std::path::Path;
 
@@ -61,5 +63,52 @@ pub trait Controller {
     /// Steps taken by a backup controller in the current episode (0 if none).
     fn backup_steps(&self) -> usize {
         0
+    }
+}
+
+/// Per-episode sums of the signals every method logs: the leading
+/// `progress.csv` columns.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EpisodeTotals {
+    /// Environment steps in the episode.
+    pub steps: usize,
+    /// Summed reward.
+    pub reward: f64,
+    /// Summed violation counts.
+    pub violations: u64,
+    /// Summed safety cost.
+    pub safety_cost: f64,
+    /// Summed Lyapunov stage cost.
+    pub lyapunov_cost: f64,
+    /// Steps ending in the goal region.
+    pub reached: u64,
+}
+
+impl EpisodeTotals {
+    /// Add one environment step.
+    pub fn add(&mut self, step: &Step) {
+        self.steps += 1;
+        self.reward += step.reward;
+        self.violations += step.violations as u64;
+        self.safety_cost += step.safety_cost;
+        self.lyapunov_cost += step.lyapunov_cost;
+        self.reached += step.reached as u64;
+    }
+
+    /// A row with the leading columns `episode, steps, total_steps, updates,
+    /// reward, violations, safety_cost, lyapunov_cost, reached, backup_steps`.
+    pub fn leading_row(&self, episode: u64, total_steps: u64, updates: u64, backup_steps: usize) -> Row {
+        let mut row = Row::default();
+        row.push("episode", episode)
+            .push("steps", self.steps)
+            .push("total_steps", total_steps)
+            .push("updates", updates)
+            .push("reward", self.reward)
+            .push("violations", self.violations)
+            .push("safety_cost", self.safety_cost)
+            .push("lyapunov_cost", self.lyapunov_cost)
+            .push("reached", self.reached)
+            .push("backup_steps", backup_steps);
+        row
     }
 }

@@ -165,11 +165,11 @@ fn agent_before(rec: &Record, k: usize) -> Result<NlbacAgent> {
             .collect();
         agent.network(ours)?.import(&format!("record {prefix}"), &group)?;
     }
-    agent.primary.log_alpha.set(&rec.tensor(&format!("{snap}.log_alpha"))?.to_dtype(DType::F32)?.reshape(1)?)?;
-    agent.backup.log_alpha.set(&rec.tensor(&format!("{snap}.backup_log_alpha"))?.to_dtype(DType::F32)?.reshape(1)?)?;
+    agent.primary.actor.log_alpha.set(&rec.tensor(&format!("{snap}.log_alpha"))?.to_dtype(DType::F32)?.reshape(1)?)?;
+    agent.backup.actor.log_alpha.set(&rec.tensor(&format!("{snap}.backup_log_alpha"))?.to_dtype(DType::F32)?.reshape(1)?)?;
     let scalars = format!("/snapshots_scalars/{snap}");
-    agent.primary.alpha = rec.f64_at(&format!("{scalars}/alpha"))? as f32;
-    agent.backup.alpha = rec.f64_at(&format!("{scalars}/backup_alpha"))? as f32;
+    agent.primary.actor.alpha = rec.f64_at(&format!("{scalars}/alpha"))? as f32;
+    agent.backup.actor.alpha = rec.f64_at(&format!("{scalars}/backup_alpha"))? as f32;
     agent.penalty.0 = rec.f64_at(&format!("{scalars}/augmented_term"))?;
     agent.primary.lagrangian.set_values(&rec.list_at(&format!("{scalars}/lambda_values"))?)?;
     agent.backup.lagrangian.set_values(&rec.list_at(&format!("{scalars}/backup_lambda_values"))?)?;

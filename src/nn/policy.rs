@@ -75,6 +75,17 @@ impl TanhGaussianPolicy {
         })
     }
 
+    /// A deep copy with its own parameter storage (EMA target policies).
+    pub fn duplicate(&self) -> Result<Self> {
+        Ok(Self {
+            trunk: self.trunk.duplicate()?,
+            mean: self.mean.duplicate()?,
+            log_std: self.log_std.duplicate()?,
+            action_scale: self.action_scale,
+            action_bias: self.action_bias,
+        })
+    }
+
     /// Observation width.
     pub fn obs_dim(&self) -> usize {
         self.trunk.in_dim()

@@ -2,7 +2,15 @@
 //! tensor pool and self-removing temporary directories.
 #![allow(dead_code)] // each test binary uses its own subset
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Tensor};
+use nlbac::checkpoint;
+
+/// The `progress.csv` columns that hold wall-clock measurements.
+pub const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
+
 
 /// Set `RAYON_NUM_THREADS=1` once, unless already set: Candle's pool spins idle
 /// threads at these sizes, which makes short runs several times slower on a busy
@@ -46,3 +54,62 @@ impl Drop for TempDir {
         let _ = std::fs::remove_dir_all(&self.0);
     }
 }
+
+/// `(header, rows)` of a CSV file without quoting.
+pub fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().expect("empty CSV").split(',').map(str::to_string).collect();
+    let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r.len(), header.len(), "row {i} of {} has {} fields, header {}", path.display(), r.len(), header.len());
+    }
+    (header, rows)
+}
+
+/// Every row as `column -> value`, without the timing columns.
+pub fn non_timing(path: &Path) -> Vec<BTreeMap<String, String>> {
+    let (header, rows) = read_csv(path);
+    rows.iter()
+        .map(|r| {
+            header
+                .iter()
+                .zip(r)
+                .filter(|(h, _)| !TIMING.contains(&h.as_str()))
+                .map(|(h, v)| (h.clone(), v.clone()))
+                .collect()
+        })
+        .collect()
+}
+
+/// A numeric column of a CSV file.
+pub fn column_f64(path: &Path, name: &str) -> Vec<f64> {
+    let (header, rows) = read_csv(path);
+    let i = header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {header:?}"));
+    rows.iter().map(|r| r[i].parse().unwrap_or_else(|e| panic!("{name} = {}: {e}", r[i]))).collect()
+}
+
+/// The exact bytes of a tensor (little-endian, by dtype).
+pub fn tensor_bytes(t: &Tensor) -> Vec<u8> {
+    let flat = t.flatten_all().unwrap();
+    match t.dtype() {
+        DType::F32 => flat.to_vec1::<f32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::F64 => flat.to_vec1::<f64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::I64 => flat.to_vec1::<i64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::U32 => flat.to_vec1::<u32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        DType::U8 => flat.to_vec1::<u8>().unwrap(),
+        other => panic!("unexpected dtype {other:?}"),
+    }
+}
+
+/// name -> (dtype, shape, bytes) of every tensor of a checkpoint.
+pub fn checkpoint_bits(path: &Path) -> BTreeMap<String, (DType, Vec<usize>, Vec<u8>)> {
+    let ck = checkpoint::load(path).unwrap_or_else(|e| panic!("load {}: {e}", path.display()));
+    ck.names()
+        .map(|n| {
+            let t = ck.get(n).unwrap();
+            (n.to_string(), (t.dtype(), t.dims().to_vec(), tensor_bytes(t)))
+        })
+        .collect()
+}
+

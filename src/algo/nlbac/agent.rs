@@ -12,14 +12,16 @@
 //! code serves seeded training and the replay of a recorded update
 //! (`nlbac check-update`).
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor};
 
 use super::config::NlbacConfig;
 use crate::buffer::Batch;
 use crate::constraint::{Constraint, ConstraintBatch, ConstraintKind};
 use crate::error::{NlbacError, Result};
 use crate::lagrange::{AugmentedLagrangian, Penalty};
-use crate::nn::{soft_update, Init, Mlp, Parameterized, TanhGaussianPolicy, TwinQ};
+use crate::algo::sac::{context, finite, named, scalar, SacActor, SacActorConfig, SacCritic};
+use crate::algo::sac::critic::mse;
+use crate::nn::{soft_update, Init, Mlp, TanhGaussianPolicy};
 use crate::ode::NeuralOde;
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::{standard_normal_f32, SeedRng};
@@ -127,16 +129,11 @@ pub struct UpdateRecord {
     pub penalty: f64,
 }
 
-/// One SAC controller: its policy, optimizer and temperature.
+/// One constrained SAC controller: the shared SAC actor (policy, optimizer,
+/// temperature) and its augmented Lagrangian.
 pub struct Controller {
-    /// The policy network.
-    pub policy: TanhGaussianPolicy,
-    pub(crate) policy_opt: Adam,
-    /// `log alpha` (shape `[1]`).
-    pub log_alpha: Var,
-    pub(crate) alpha_opt: Adam,
-    /// The temperature used by the next update (`initial_alpha` before the first).
-    pub alpha: f32,
+    /// Policy and temperature (`alpha` is `initial_alpha` before the first update).
+    pub actor: SacActor,
     pub(crate) lagrangian: AugmentedLagrangian,
     /// Indices into the agent's constraint list that this controller keeps.
     pub(crate) constraint_ids: Vec<usize>,
@@ -150,10 +147,8 @@ pub struct NlbacAgent {
     pub primary: Controller,
     /// The backup controller (safety constraints only).
     pub backup: Controller,
-    /// Twin critics, shared by both controllers.
-    pub critic: TwinQ,
-    pub(crate) critic_target: TwinQ,
-    pub(crate) critic_opt: Adam,
+    /// Twin critics with their target and optimizer, shared by both controllers.
+    pub critic: SacCritic,
     /// The Lyapunov network `L(z)`.
     pub lyapunov: Mlp,
     pub(crate) lyapunov_target: Mlp,
@@ -167,26 +162,6 @@ pub struct NlbacAgent {
     /// The global update counter.
     pub updates: u64,
     obs_scale: Tensor,
-}
-
-fn named(prefix: &str, net: &dyn Parameterized) -> Vec<(String, Var)> {
-    net.named_vars().into_iter().map(|(n, v)| (format!("{prefix}.{n}"), v)).collect()
-}
-
-fn finite(value: f32, update: u64, net: &str, loss: &str) -> Result<f32> {
-    if value.is_finite() {
-        Ok(value)
-    } else {
-        Err(NlbacError::NonFinite(format!("update {update}, network `{net}`: loss `{loss}` = {value}")))
-    }
-}
-
-fn scalar(t: &Tensor) -> Result<f32> {
-    Ok(t.to_dtype(DType::F32)?.to_scalar::<f32>()?)
-}
-
-fn mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    Ok((a - b)?.sqr()?.mean_all()?)
 }
 
 impl NlbacAgent {
@@ -204,8 +179,7 @@ impl NlbacAgent {
         }
         let init = Init::XavierUniform { gain: cfg.init_gain };
         let (o, a, h) = (spec.obs_dim, spec.act_dim, cfg.hidden);
-        let critic = TwinQ::new(o, a, h, init, rng)?;
-        let critic_target = critic.duplicate()?;
+        let critic = SacCritic::new(o, a, h, init, cfg.critic_lr, rng)?;
         let lyap_names = ["linear1", "linear2", "linear3"];
         let lyapunov = Mlp::new(&lyap_names, &[spec.lyapunov_dim, h, h, 1], init, rng)?;
         let lyapunov_target = lyapunov.duplicate()?;
@@ -215,24 +189,24 @@ impl NlbacAgent {
 
         let all: Vec<usize> = (0..constraints.len()).collect();
         let safety: Vec<usize> = all.iter().copied().filter(|&i| constraints[i].kind() == ConstraintKind::Safety).collect();
+        let actor_cfg = SacActorConfig {
+            policy_lr: cfg.policy_lr,
+            alpha_lr: cfg.alpha_lr,
+            log_alpha_init: 0.0,
+            initial_alpha: cfg.initial_alpha,
+        };
         let controller = |policy: TanhGaussianPolicy, ids: Vec<usize>, tag: &str| -> Result<Controller> {
-            let log_alpha = Var::from_tensor(&Tensor::zeros(1, DType::F32, &Device::Cpu)?)?;
             let kinds = ids.iter().map(|&i| constraints[i].kind()).collect();
             Ok(Controller {
-                policy_opt: Adam::new(named(tag, &policy), AdamConfig::with_lr(cfg.policy_lr)),
-                alpha_opt: Adam::new(vec![(format!("{tag}_log_alpha"), log_alpha.clone())], AdamConfig::with_lr(cfg.alpha_lr)),
-                log_alpha,
-                alpha: cfg.initial_alpha as f32,
+                actor: SacActor::new(policy, tag, actor_cfg)?,
                 lagrangian: AugmentedLagrangian::new(kinds, &cfg.lagrangian),
                 constraint_ids: ids,
-                policy,
             })
         };
         let primary = controller(policy_p, all, "policy")?;
         let backup = controller(policy_b, safety, "backup_policy")?;
         let scale: Vec<f32> = spec.obs_scale.iter().map(|&s| s as f32).collect();
         Ok(Self {
-            critic_opt: Adam::new(named("critic", &critic), AdamConfig::with_lr(cfg.critic_lr)),
             lyapunov_opt: Adam::new(named("lyapunov", &lyapunov), AdamConfig::with_lr(cfg.lyapunov_lr)),
             node_opt: Adam::new(named("node", &node), AdamConfig::with_lr(cfg.node_lr)),
             penalty: Penalty(cfg.lagrangian.penalty_init),
@@ -242,7 +216,6 @@ impl NlbacAgent {
             primary,
             backup,
             critic,
-            critic_target,
             lyapunov,
             lyapunov_target,
             node,
@@ -319,30 +292,23 @@ impl NlbacAgent {
         };
 
         // 2. Targets (no gradient).
-        let next = self.primary.policy.sample(&b.next_obs, &noise.target)?;
-        let q_next = self.critic_target.min_q(&b.next_obs, &next.action)?;
-        let soft_v = (q_next - next.log_prob.affine(self.primary.alpha as f64, 0.0)?)?;
+        let next = self.primary.actor.policy.sample(&b.next_obs, &noise.target)?;
+        let y_q = self.critic.soft_target(&b.reward, &b.mask, gamma, &b.next_obs, &next.action, &next.log_prob, self.primary.actor.alpha)?;
         let discount = b.mask.affine(gamma, 0.0)?;
-        let y_q = (&b.reward + (&discount * soft_v)?)?.detach();
         let l_next = self.lyapunov_target.forward(&b.next_lyapunov_input)?;
         let y_l = (&b.lyapunov_cost + (&discount * l_next)?)?.detach();
 
         // 3. Critic step, then the Lyapunov step.
-        let (q1, q2) = self.critic.forward(&b.obs, &b.action)?;
-        let qf1 = mse(&q1, &y_q)?;
-        let qf2 = mse(&q2, &y_q)?;
-        let qf1_loss = finite(scalar(&qf1)?, k, "critic", "qf1")?;
-        let qf2_loss = finite(scalar(&qf2)?, k, "critic", "qf2")?;
-        self.critic_opt.step(&(qf1 + qf2)?.backward()?).map_err(|e| context(k, "critic", e))?;
+        let (qf1_loss, qf2_loss) = self.critic.step(&b.obs, &b.action, &y_q, k)?;
         let lf = mse(&self.lyapunov.forward(&b.lyapunov_input)?, &y_l)?;
         let lyapunov_loss = finite(scalar(&lf)?, k, "lyapunov", "lf")?;
         self.lyapunov_opt.step(&lf.backward()?).map_err(|e| context(k, "lyapunov", e))?;
 
         // 4. Reparameterised samples and SAC parts with the updated critic.
-        let pi = self.primary.policy.sample(&b.obs, &noise.primary)?;
-        let pi_b = self.backup.policy.sample(&b.obs, &noise.backup)?;
-        let sac_p = self.sac_loss(&b.obs, &pi.action, &pi.log_prob, self.primary.alpha)?;
-        let sac_b = self.sac_loss(&b.obs, &pi_b.action, &pi_b.log_prob, self.backup.alpha)?;
+        let pi = self.primary.actor.policy.sample(&b.obs, &noise.primary)?;
+        let pi_b = self.backup.actor.policy.sample(&b.obs, &noise.backup)?;
+        let sac_p = self.critic.policy_loss(&b.obs, &pi.action, &pi.log_prob, self.primary.actor.alpha)?;
+        let sac_b = self.critic.policy_loss(&b.obs, &pi_b.action, &pi_b.log_prob, self.backup.actor.alpha)?;
 
         // 5. Constraint parts: primary, then backup (the penalty grows in each).
         let x = self.obs_to_state(&b.obs)?;
@@ -354,16 +320,16 @@ impl NlbacAgent {
         let sac_b_value = finite(scalar(&sac_b)?, k, "backup_policy", "backup_policy_loss_1")?;
         let (loss_p, cons_p_value) = with_constraint(sac_p, cons_p, k, "policy")?;
         let (loss_b, cons_b_value) = with_constraint(sac_b, cons_b, k, "backup_policy")?;
-        self.primary.policy_opt.step(&loss_p.backward()?).map_err(|e| context(k, "policy", e))?;
-        self.backup.policy_opt.step(&loss_b.backward()?).map_err(|e| context(k, "backup_policy", e))?;
+        self.primary.actor.policy_step(&loss_p, k, "policy")?;
+        self.backup.actor.policy_step(&loss_b, k, "backup_policy")?;
 
         // 7. Temperatures, primary then backup.
         let target_entropy = self.cfg.target_entropy;
-        let alpha_loss_p = temperature_step(&mut self.primary, &pi.log_prob, target_entropy, k, "log_alpha")?;
-        let alpha_loss_b = temperature_step(&mut self.backup, &pi_b.log_prob, target_entropy, k, "backup_log_alpha")?;
+        let alpha_loss_p = self.primary.actor.temperature_step(&pi.log_prob, target_entropy, k, "log_alpha")?;
+        let alpha_loss_b = self.backup.actor.temperature_step(&pi_b.log_prob, target_entropy, k, "backup_log_alpha")?;
 
         // 8. Targets.
-        soft_update(&self.critic_target, &self.critic, self.cfg.tau)?;
+        self.critic.update_target(self.cfg.tau)?;
         soft_update(&self.lyapunov_target, &self.lyapunov, self.cfg.tau)?;
         self.updates += 1;
 
@@ -385,15 +351,10 @@ impl NlbacAgent {
                 alpha_loss: alpha_loss_b,
                 ..rec_b
             },
-            alpha: self.primary.alpha,
-            backup_alpha: self.backup.alpha,
+            alpha: self.primary.actor.alpha,
+            backup_alpha: self.backup.actor.alpha,
             penalty: self.penalty.0,
         })
-    }
-
-    fn sac_loss(&self, obs: &Tensor, action: &Tensor, log_prob: &Tensor, alpha: f32) -> Result<Tensor> {
-        let q = self.critic.min_q_frozen(obs, action)?;
-        Ok((log_prob.affine(alpha as f64, 0.0)? - q)?.mean_all()?)
     }
 
     /// Roll the NODE out from the measured state `x` with the controller's
@@ -425,7 +386,7 @@ impl NlbacAgent {
         let obs_scale = &self.obs_scale;
         let mut policy = |j: usize, xj: &Tensor| -> Result<Tensor> {
             let obs = xj.detach().broadcast_div(obs_scale)?;
-            Ok(ctrl.policy.sample(&obs, &rollout_noise[j - 1])?.action.detach())
+            Ok(ctrl.actor.policy.sample(&obs, &rollout_noise[j - 1])?.action.detach())
         };
         let (states, actions) = self.node.rollout(x, action, &times, &mut policy)?;
         let cbatch = ConstraintBatch {
@@ -460,14 +421,6 @@ impl NlbacAgent {
     }
 }
 
-/// Prefix a non-finite error with the update and the network; other errors pass through.
-fn context(update: u64, net: &str, e: NlbacError) -> NlbacError {
-    match e {
-        NlbacError::NonFinite(m) => NlbacError::NonFinite(format!("update {update}, network `{net}`: {m}")),
-        other => other,
-    }
-}
-
 /// `sac + constraint`, checking the constraint part is finite.
 fn with_constraint(sac: Tensor, cons: Option<Tensor>, k: u64, net: &str) -> Result<(Tensor, Option<f32>)> {
     match cons {
@@ -477,15 +430,4 @@ fn with_constraint(sac: Tensor, cons: Option<Tensor>, k: u64, net: &str) -> Resu
             Ok(((sac + c)?, Some(v)))
         }
     }
-}
-
-/// `-mean(log_alpha * (log_pi + H).detach())`, one Adam step, then
-/// `alpha = exp(log_alpha)`. Returns the loss.
-fn temperature_step(ctrl: &mut Controller, log_prob: &Tensor, target_entropy: f64, k: u64, name: &str) -> Result<f32> {
-    let signal = log_prob.detach().affine(1.0, target_entropy)?;
-    let loss = ctrl.log_alpha.as_tensor().broadcast_mul(&signal)?.mean_all()?.neg()?;
-    let value = finite(scalar(&loss)?, k, name, "alpha_loss")?;
-    ctrl.alpha_opt.step(&loss.backward()?).map_err(|e| context(k, name, e))?;
-    ctrl.alpha = ctrl.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0];
-    Ok(value)
 }

@@ -39,8 +39,8 @@ impl<A: Borrow<NlbacAgent>> Controller for NlbacController<A> {
             return Err(NlbacError::shape("observation", dim, obs.len()));
         }
         let policy = match self.switch.acting() {
-            Acting::Primary => &agent.primary.policy,
-            Acting::Backup => &agent.backup.policy,
+            Acting::Primary => &agent.primary.actor.policy,
+            Acting::Backup => &agent.backup.actor.policy,
         };
         let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &Device::Cpu)?;
         let a = if stochastic {

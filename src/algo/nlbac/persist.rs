@@ -23,10 +23,10 @@ use crate::nn::Parameterized;
 impl NlbacAgent {
     fn networks(&self) -> Vec<(&'static str, &dyn Parameterized)> {
         vec![
-            ("policy", &self.primary.policy as &dyn Parameterized),
-            ("backup_policy", &self.backup.policy),
-            ("critic", &self.critic),
-            ("critic_target", &self.critic_target),
+            ("policy", &self.primary.actor.policy as &dyn Parameterized),
+            ("backup_policy", &self.backup.actor.policy),
+            ("critic", &self.critic.q),
+            ("critic_target", &self.critic.target),
             ("lyapunov", &self.lyapunov),
             ("lyapunov_target", &self.lyapunov_target),
             ("node", &self.node),
@@ -46,13 +46,13 @@ impl NlbacAgent {
     /// `critic`, `policy_log_alpha`, ...).
     pub fn optimizer(&mut self, prefix: &str) -> Result<&mut crate::optim::Adam> {
         let opt = match prefix {
-            "critic" => &mut self.critic_opt,
+            "critic" => &mut self.critic.opt,
             "lyapunov" => &mut self.lyapunov_opt,
             "node" => &mut self.node_opt,
-            "policy" => &mut self.primary.policy_opt,
-            "backup_policy" => &mut self.backup.policy_opt,
-            "policy_log_alpha" => &mut self.primary.alpha_opt,
-            "backup_policy_log_alpha" => &mut self.backup.alpha_opt,
+            "policy" => &mut self.primary.actor.policy_opt,
+            "backup_policy" => &mut self.backup.actor.policy_opt,
+            "policy_log_alpha" => &mut self.primary.actor.alpha_opt,
+            "backup_policy_log_alpha" => &mut self.backup.actor.alpha_opt,
             other => return Err(NlbacError::InvalidArgument(format!("NLBAC has no optimizer `{other}`"))),
         };
         Ok(opt)
@@ -78,16 +78,16 @@ impl NlbacAgent {
         for (prefix, net) in self.networks() {
             out.extend(net.export(prefix));
         }
-        out.push(("log_alpha".into(), self.primary.log_alpha.as_tensor().clone()));
-        out.push(("backup_log_alpha".into(), self.backup.log_alpha.as_tensor().clone()));
+        out.push(("log_alpha".into(), self.primary.actor.log_alpha.as_tensor().clone()));
+        out.push(("backup_log_alpha".into(), self.backup.actor.log_alpha.as_tensor().clone()));
         for opt in [
-            &self.critic_opt,
+            &self.critic.opt,
             &self.lyapunov_opt,
             &self.node_opt,
-            &self.primary.policy_opt,
-            &self.backup.policy_opt,
-            &self.primary.alpha_opt,
-            &self.backup.alpha_opt,
+            &self.primary.actor.policy_opt,
+            &self.backup.actor.policy_opt,
+            &self.primary.actor.alpha_opt,
+            &self.backup.actor.alpha_opt,
         ] {
             out.extend(opt.export("optim")?);
         }
@@ -99,8 +99,8 @@ impl NlbacAgent {
         json!({
             "updates": self.updates,
             "penalty": self.penalty.0,
-            "alpha": self.primary.alpha,
-            "backup_alpha": self.backup.alpha,
+            "alpha": self.primary.actor.alpha,
+            "backup_alpha": self.backup.actor.alpha,
             "multipliers": self.primary.lagrangian.values(),
             "backup_multipliers": self.backup.lagrangian.values(),
             "constraints": self.constraints.iter().map(|c| c.name().to_string()).collect::<Vec<_>>(),
@@ -122,16 +122,16 @@ impl NlbacAgent {
         self.import_networks(ck)?;
         let path = ck.path.clone();
         let lookup = |name: &str, shape: &[usize]| ck.tensor(name, shape);
-        self.primary.log_alpha.set(&lookup("log_alpha", &[1])?)?;
-        self.backup.log_alpha.set(&lookup("backup_log_alpha", &[1])?)?;
+        self.primary.actor.log_alpha.set(&lookup("log_alpha", &[1])?)?;
+        self.backup.actor.log_alpha.set(&lookup("backup_log_alpha", &[1])?)?;
         for opt in [
-            &mut self.critic_opt,
+            &mut self.critic.opt,
             &mut self.lyapunov_opt,
             &mut self.node_opt,
-            &mut self.primary.policy_opt,
-            &mut self.backup.policy_opt,
-            &mut self.primary.alpha_opt,
-            &mut self.backup.alpha_opt,
+            &mut self.primary.actor.policy_opt,
+            &mut self.backup.actor.policy_opt,
+            &mut self.primary.actor.alpha_opt,
+            &mut self.backup.actor.alpha_opt,
         ] {
             opt.import("optim", &lookup)?;
         }
@@ -160,8 +160,8 @@ impl NlbacAgent {
         }
         self.updates = state.get("updates").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "agent state lacks `updates`"))?;
         self.penalty.0 = num("penalty")?;
-        self.primary.alpha = num("alpha")? as f32;
-        self.backup.alpha = num("backup_alpha")? as f32;
+        self.primary.actor.alpha = num("alpha")? as f32;
+        self.backup.actor.alpha = num("backup_alpha")? as f32;
         self.primary.lagrangian.set_values(&list("multipliers")?)?;
         self.backup.lagrangian.set_values(&list("backup_multipliers")?)?;
         Ok(())

@@ -200,8 +200,8 @@ impl NlbacTrainer {
         let obs_t = Tensor::from_vec(obs32, (1, spec.obs_dim), &Device::Cpu)?;
         let eps = Tensor::from_vec(standard_normal_f32(&mut self.rng, spec.act_dim), (1, spec.act_dim), &Device::Cpu)?;
         let policy = match acting {
-            Acting::Primary => &self.agent.primary.policy,
-            Acting::Backup => &self.agent.backup.policy,
+            Acting::Primary => &self.agent.primary.actor.policy,
+            Acting::Backup => &self.agent.backup.actor.policy,
         };
         let a = policy.sample(&obs_t, &eps)?.action.flatten_all()?.to_vec1::<f32>()?;
         if let Some(bad) = a.iter().find(|v| !v.is_finite()) {
@@ -284,8 +284,8 @@ impl NlbacTrainer {
             .push("lyapunov_cost", lyapunov_cost)
             .push("reached", reached)
             .push("backup_steps", self.switch.backup_steps())
-            .push("alpha", self.agent.primary.alpha)
-            .push("backup_alpha", self.agent.backup.alpha)
+            .push("alpha", self.agent.primary.actor.alpha)
+            .push("backup_alpha", self.agent.backup.actor.alpha)
             .push("penalty", self.agent.penalty.0);
         for (n, v) in names.iter().zip(self.agent.primary.lagrangian.values()) {
             row.push(format!("lambda_{n}"), v);

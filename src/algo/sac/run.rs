@@ -1,0 +1,340 @@
+//! The off-policy episode loop shared by SAC-RCBF and LAC: one
+//! [`OffPolicyRun`] drives any [`OffPolicyAgent`] with one replay memory,
+//! checkpoints at episode boundaries and exact resumption.
+//!
+//! Each environment step, in order: the agent's scheduled updates
+//! ([`OffPolicyAgent::updates_before_step`], each drawing its batch from the
+//! memory), the action ([`OffPolicyAgent::act`]: what the memory stores and
+//! what the env receives, which differ when a safety layer or an action
+//! scaling sits between them), the env step, the agent's look at the
+//! transition ([`OffPolicyAgent::observe`]), and the store with the agent's
+//! bootstrap mask. After the episode, [`OffPolicyAgent::end_episode`] runs
+//! (learning-rate schedules, model refits).
+//!
+//! Randomness: one [`SeedRng`] per run, seeded by the run seed, draws the
+//! initial weights, then env resets, actions and update batches/noise in
+//! program order. The checkpoint stores its exact state; the replay memory
+//! goes to the side file `memory.safetensors`, written first, so a
+//! checkpoint on disk always has its memory and a resumed run continues bit
+//! for bit.
+//!
+//! `progress.csv` columns: the shared leading columns (see
+//! [`crate::algo::EpisodeRecord`]), the agent's state columns, the episode
+//! means of its update metrics (NaN without updates), then
+//! `updates_per_second, wall_seconds`.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::Tensor;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE};
+use crate::algo::{Controller, EpisodeRecord, EpisodeTotals, TrainingRun};
+use crate::buffer::{ReplayMemory, Transition, TransitionDims};
+use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
+use crate::env::{Env, Step};
+use crate::error::{NlbacError, Result};
+use crate::rng::{seeded, SeedRng};
+
+/// What the agent sees when it acts.
+#[derive(Clone, Copy, Debug)]
+pub struct ActContext<'a> {
+    /// The observation (scaled state).
+    pub obs: &'a [f64],
+    /// The unscaled state (SI units).
+    pub state: &'a [f64],
+    /// The env's time in seconds.
+    pub t: f64,
+    /// Environment steps before this one, over all episodes.
+    pub total_steps: u64,
+}
+
+/// The action of one step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepAction {
+    /// What the replay memory stores (f32, the networks' action space).
+    pub stored: Vec<f32>,
+    /// What the environment receives (inside its action box).
+    pub env: Vec<f64>,
+}
+
+/// An off-policy agent the shared loop can drive.
+pub trait OffPolicyAgent: Sized {
+    /// The algorithm name (checkpoints, `--algo`).
+    const ALGO: &'static str;
+    /// The update metrics, averaged over an episode into `progress.csv`.
+    const METRICS: &'static [&'static str];
+    /// Hyperparameters (`deny_unknown_fields`).
+    type Config: Clone + std::fmt::Debug + PartialEq + Default + Serialize + DeserializeOwned;
+
+    /// Check a config; errors name the bad field.
+    fn validate(cfg: &Self::Config) -> Result<()>;
+    /// Replay capacity of a config.
+    fn replay_capacity(cfg: &Self::Config) -> usize;
+    /// A fresh agent for `env`, weights drawn from `rng`.
+    fn new(cfg: Self::Config, env: &dyn Env, rng: &mut SeedRng) -> Result<Self>;
+    /// The config.
+    fn config(&self) -> &Self::Config;
+    /// Updates done so far.
+    fn updates(&self) -> u64;
+    /// Updates to run before acting at the step with global index
+    /// `total_steps` (0-based), the memory holding `memory_len` transitions.
+    fn updates_before_step(&self, total_steps: u64, memory_len: usize) -> usize;
+    /// One update on batches drawn from `memory` with `rng`; returns values
+    /// for [`Self::METRICS`], in order.
+    fn update(&mut self, memory: &ReplayMemory, rng: &mut SeedRng) -> Result<Vec<f64>>;
+    /// The action at `ctx`, drawn with `rng`.
+    fn act(&mut self, ctx: &ActContext, rng: &mut SeedRng) -> Result<StepAction>;
+    /// See the transition that `action` produced from `ctx`.
+    fn observe(&mut self, ctx: &ActContext, action: &StepAction, step: &Step) -> Result<()>;
+    /// The bootstrap mask stored with `step` (0 cuts the bootstrap).
+    fn mask(&self, step: &Step) -> f32;
+    /// After episode `episode` (0-based) ended at `total_steps`.
+    fn end_episode(&mut self, episode: u64, total_steps: u64) -> Result<()>;
+    /// `(column, value)` pairs of the agent's state after an episode.
+    fn state_columns(&mut self) -> Vec<(String, f64)>;
+    /// Every tensor of the training state.
+    fn export_tensors(&self) -> Result<Vec<(String, Tensor)>>;
+    /// The scalar training state (exact JSON numbers).
+    fn scalar_state(&self) -> Value;
+    /// Restore what [`Self::export_tensors`] and [`Self::scalar_state`] wrote.
+    fn import_all(&mut self, ck: &Checkpoint, state: &Value) -> Result<()>;
+    /// The trained controller (evaluation, `nlbac act`).
+    fn into_controller(self) -> Result<Box<dyn Controller>>;
+}
+
+/// A training run of one off-policy agent.
+pub struct OffPolicyRun<A: OffPolicyAgent> {
+    /// The agent.
+    pub agent: A,
+    env: Box<dyn Env>,
+    env_name: String,
+    memory: ReplayMemory,
+    dims: TransitionDims,
+    rng: SeedRng,
+    seed: u64,
+    total_steps: u64,
+    episode: u64,
+    wall_before: f64,
+    started: Instant,
+}
+
+/// The replay widths for `env`.
+fn dims(env: &dyn Env) -> TransitionDims {
+    let s = env.spec();
+    TransitionDims { obs: s.obs_dim, act: s.act_dim, lyapunov: s.lyapunov_dim }
+}
+
+impl<A: OffPolicyAgent> OffPolicyRun<A> {
+    /// A fresh run on `env`, seeded by `seed`.
+    pub fn new(cfg: A::Config, env: Box<dyn Env>, seed: u64) -> Result<Self> {
+        A::validate(&cfg)?;
+        let mut rng = seeded(seed);
+        let capacity = A::replay_capacity(&cfg);
+        let agent = A::new(cfg, env.as_ref(), &mut rng)?;
+        let dims = dims(env.as_ref());
+        Ok(Self {
+            agent,
+            env_name: env.spec().name.to_string(),
+            env,
+            memory: ReplayMemory::new(dims, capacity),
+            dims,
+            rng,
+            seed,
+            total_steps: 0,
+            episode: 0,
+            wall_before: 0.0,
+            started: Instant::now(),
+        })
+    }
+
+    /// Seconds of training so far, including earlier sessions of a resumed run.
+    pub fn wall_seconds(&self) -> f64 {
+        self.wall_before + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Environment steps so far.
+    pub fn total_steps(&self) -> u64 {
+        self.total_steps
+    }
+
+    /// The replay memory.
+    pub fn memory(&self) -> &ReplayMemory {
+        &self.memory
+    }
+
+    /// Run one training episode; `on_step(step_in_episode, updates_so_far)`
+    /// is called after every environment step.
+    pub fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
+        let dt = self.env.spec().dt;
+        let started = Instant::now();
+        let updates_before = self.agent.updates();
+        let mut sums: BTreeMap<&'static str, (f64, u64)> = BTreeMap::new();
+        let mut totals = EpisodeTotals::default();
+        let mut obs = self.env.reset(&mut self.rng)?;
+        let mut state = self.env.state().to_vec();
+        loop {
+            for _ in 0..self.agent.updates_before_step(self.total_steps, self.memory.len()) {
+                let values = self.agent.update(&self.memory, &mut self.rng)?;
+                for (name, v) in A::METRICS.iter().zip(values) {
+                    let e = sums.entry(name).or_insert((0.0, 0));
+                    e.0 += v;
+                    e.1 += 1;
+                }
+            }
+            let k = totals.steps as f64;
+            let ctx = ActContext { obs: &obs, state: &state, t: self.env.time(), total_steps: self.total_steps };
+            let action = self.agent.act(&ctx, &mut self.rng)?;
+            let stored = action.stored.iter().map(|&v| v as f64);
+            if let Some(bad) = action.env.iter().copied().chain(stored).find(|v| !v.is_finite()) {
+                return Err(NlbacError::NonFinite(format!("episode {}: the agent produced action {bad}", self.episode)));
+            }
+            let step = self.env.step(&action.env)?;
+            self.agent.observe(&ctx, &action, &step)?;
+            let mut transition = Transition::from_step(&obs, &action.stored, &step, k, dt);
+            transition.mask = self.agent.mask(&step);
+            self.memory.push(&transition)?;
+            totals.add(&step);
+            self.total_steps += 1;
+            on_step(totals.steps, self.agent.updates());
+            obs = step.obs;
+            state = step.state;
+            if step.done || step.terminated {
+                break;
+            }
+        }
+        let episode = self.episode;
+        self.episode += 1;
+        self.agent.end_episode(episode, self.total_steps)?;
+        let updates = self.agent.updates();
+        let mut row = totals.leading_row(episode, self.total_steps, updates, 0);
+        for (name, v) in self.agent.state_columns() {
+            row.push(name, v);
+        }
+        for name in A::METRICS {
+            row.push(*name, sums.get(name).map_or(f64::NAN, |(s, n)| s / *n as f64));
+        }
+        let secs = started.elapsed().as_secs_f64();
+        row.push("updates_per_second", format!("{:.1}", (updates - updates_before) as f64 / secs.max(1e-9)));
+        row.push("wall_seconds", format!("{:.3}", self.wall_seconds()));
+        Ok(EpisodeRecord { row, reward: totals.reward, violations: totals.violations })
+    }
+
+    fn meta(&self) -> Result<CheckpointMeta> {
+        let mut meta = CheckpointMeta::new(A::ALGO, &self.env_name, self.seed);
+        meta.episode = self.episode;
+        meta.step = self.total_steps;
+        meta.config = serde_json::to_value(self.agent.config()).map_err(|e| NlbacError::json("config", e))?;
+        Ok(meta)
+    }
+
+    /// Write the memory side file, then the checkpoint, into `dir` (each atomically).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let mut meta = self.meta()?;
+        self.memory.save(&dir.join(MEMORY_FILE), &meta)?;
+        meta.state = json!({
+            "agent": self.agent.scalar_state(),
+            "total_steps": self.total_steps,
+            "episode": self.episode,
+            "rng": crate::rng::state_json(&self.rng),
+            "wall_seconds": self.wall_seconds(),
+        });
+        checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
+    }
+
+    /// Continue the run saved in `dir`; `cfg` must equal the saved config.
+    pub fn resume(cfg: A::Config, env: Box<dyn Env>, dir: &Path) -> Result<Self> {
+        let path = dir.join(CHECKPOINT_FILE);
+        let ck = checkpoint::load(&path)?;
+        ck.expect_kind(A::ALGO, env.spec().name)?;
+        let saved: A::Config = serde_json::from_value(ck.meta.config.clone())
+            .map_err(|e| NlbacError::checkpoint(&path, format!("its {} config does not parse: {e}", A::ALGO)))?;
+        if saved != cfg {
+            return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
+        }
+        let mut run = Self::new(cfg, env, ck.meta.seed)?;
+        let state = &ck.meta.state;
+        let need = |k: &str| state.get(k).ok_or_else(|| NlbacError::checkpoint(&path, format!("state lacks `{k}`")));
+        let count = |k: &str| need(k).and_then(|v| v.as_u64().ok_or_else(|| NlbacError::checkpoint(&path, format!("state `{k}` is not a count"))));
+        run.agent.import_all(&ck, need("agent")?)?;
+        run.rng = crate::rng::restore_state(need("rng")?, &path.display().to_string())?;
+        run.total_steps = count("total_steps")?;
+        run.episode = count("episode")?;
+        run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
+        let side_path = dir.join(MEMORY_FILE);
+        let side = checkpoint::read_metadata_only(&side_path)?;
+        if (side.episode, side.step) != (ck.meta.episode, ck.meta.step) {
+            return Err(NlbacError::checkpoint(
+                side_path,
+                format!(
+                    "was written at episode {} step {}, the checkpoint at episode {} step {} (a save was interrupted); restart the run with --force",
+                    side.episode, side.step, ck.meta.episode, ck.meta.step
+                ),
+            ));
+        }
+        run.memory = ReplayMemory::load(&side_path, run.dims, A::replay_capacity(run.agent.config()))?;
+        Ok(run)
+    }
+}
+
+impl<A: OffPolicyAgent> TrainingRun for OffPolicyRun<A> {
+    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
+        OffPolicyRun::run_episode(self, on_step)
+    }
+
+    fn episodes_done(&self) -> u64 {
+        self.episode
+    }
+
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        OffPolicyRun::save(self, dir)
+    }
+}
+
+/// `A`'s config from a resolved JSON value (validated).
+pub fn parse_config<A: OffPolicyAgent>(config: &Value) -> Result<A::Config> {
+    let cfg: A::Config = serde_json::from_value(config.clone()).map_err(|e| NlbacError::json(format!("{} config", A::ALGO), e))?;
+    A::validate(&cfg)?;
+    Ok(cfg)
+}
+
+/// `A`'s full config as JSON: the defaults, overridden by the JSON `text`
+/// (`(text, context for errors)`) if given.
+pub fn resolve_config<A: OffPolicyAgent>(text: Option<(&str, &str)>) -> Result<Value> {
+    let cfg: A::Config = match text {
+        Some((t, ctx)) => serde_json::from_str(t).map_err(|e| NlbacError::json(ctx, e))?,
+        None => A::Config::default(),
+    };
+    A::validate(&cfg)?;
+    serde_json::to_value(cfg).map_err(|e| NlbacError::json(format!("{} config", A::ALGO), e))
+}
+
+/// A fresh run of `A` on the environment named `env`.
+pub fn start_run<A: OffPolicyAgent + 'static>(config: &Value, env: &str, seed: u64) -> Result<Box<dyn TrainingRun>> {
+    Ok(Box::new(OffPolicyRun::<A>::new(parse_config::<A>(config)?, crate::env::make_env(env)?, seed)?))
+}
+
+/// Continue the run of `A` saved in `dir`.
+pub fn resume_run<A: OffPolicyAgent + 'static>(config: &Value, env: &str, dir: &Path) -> Result<Box<dyn TrainingRun>> {
+    Ok(Box::new(OffPolicyRun::<A>::resume(parse_config::<A>(config)?, crate::env::make_env(env)?, dir)?))
+}
+
+/// The trained controller of an `A` checkpoint, and its environment.
+pub fn load_controller<A: OffPolicyAgent>(ck: &Checkpoint) -> Result<(Box<dyn Controller>, Box<dyn Env>)> {
+    ck.expect_kind(A::ALGO, &ck.meta.env)?;
+    let cfg = parse_config::<A>(&ck.meta.config)
+        .map_err(|e| NlbacError::checkpoint(&ck.path, format!("its {} config does not parse: {e}", A::ALGO)))?;
+    let env = crate::env::make_env(&ck.meta.env)?;
+    let mut agent = A::new(cfg, env.as_ref(), &mut seeded(0))?;
+    let state = ck.meta.state.get("agent").ok_or_else(|| NlbacError::checkpoint(&ck.path, "metadata state lacks `agent`"))?;
+    agent.import_all(ck, state)?;
+    Ok((agent.into_controller()?, env))
+}
