@@ -48,6 +48,7 @@ pub mod lagrange;
 pub mod nn;
 pub mod ode;
 pub mod optim;
+pub mod rcbf;
 pub mod record;
 pub mod report;
 pub mod rng;

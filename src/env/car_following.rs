@@ -125,6 +125,13 @@ pub fn reset_state(eps: f64) -> [f64; STATE_DIM] {
 /// step is `x + dt * (f + e_7 u)`: `f = [v1, a1, v2, a2, v3, a3, v4, 0, v5, a5]`.
 /// `t` is the time in seconds before the step.
 pub fn drift(state: &[f64; STATE_DIM], t: f64) -> [f64; STATE_DIM] {
+    drift_with_gain(state, t, UNKNOWN_GAIN)
+}
+
+/// The drift with the accelerations multiplied by `gain` instead of the
+/// unknown 1.1: `gain = 1` is the *nominal* model a model-based safety
+/// layer is given (`../shared/spec/baselines.md` §3.2).
+pub fn drift_with_gain(state: &[f64; STATE_DIM], t: f64, gain: f64) -> [f64; STATE_DIM] {
     let p = [state[0], state[2], state[4], state[6], state[8]];
     let v = [state[1], state[3], state[5], state[7], state[9]];
     let mut vd = [V_NOMINAL; 5];
@@ -146,7 +153,7 @@ pub fn drift(state: &[f64; STATE_DIM], t: f64) -> [f64; STATE_DIM] {
     let mut f = [0.0; STATE_DIM];
     for i in 0..5 {
         f[2 * i] = v[i];
-        f[2 * i + 1] = a[i] * UNKNOWN_GAIN;
+        f[2 * i + 1] = a[i] * gain;
     }
     f
 }

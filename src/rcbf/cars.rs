@@ -1,0 +1,158 @@
+//! SAC-RCBF's robust CBF-QP for car following, re-derived for the NLBAC
+//! environment (`../shared/spec/baselines.md` §3.2, §3.4).
+//!
+//! The nominal model is the env's drift with gain 1 instead of the unknown
+//! 1.1 ([`drift_with_gain`]): `v_des = 3` (car 1: `3 - 4 sin t`), brake
+//! thresholds 6.5 and 13, car 4 a double integrator with input gain
+//! `g = 1`. (The original QP hard-codes `v_des = 30`, thresholds 6 and
+//! `g = 50` for its own env; left as is, its barrier would be loosened by
+//! ~10^3 here.) The disturbance label of a transition is
+//! `d = (x' - x - dt (f(x, t) + g u)) / dt`, in units of `dx/dt`.
+//!
+//! Barriers on the gaps to car 3 (ahead) and car 5 (behind), radius `r`:
+//! ```text
+//! h1 = ((p3 - p4)^2 - r^2) / 2,  dh1 = (p4 - p3)(v4 - v3),
+//! Lf2h1 = (v4 - v3)^2 + (p4 - p3)(a4 - a3),  LgLfh1 = (p4 - p3) g,
+//! R1 = |p3 - p4| (sigma_v3 + sigma_v4)                    (robust term, GP std only)
+//! ```
+//! (`h2` likewise with car 5), enforced as the exponential CBF with a double
+//! pole at `-gamma_b`: `Lf2h - R + 2 gamma_b dh + gamma_b^2 h + LgLfh (u_nom + u_c) + c_eps eps >= 0`.
+//! With the actuator rows `u_min <= u_nom + u_c <= u_max` (no slack, so the
+//! QP is always feasible) this is [`super::qp`]'s problem; the filtered
+//! action is `clamp(u_nom + u_c, u_min, u_max)`.
+
+use serde::{Deserialize, Serialize};
+
+use super::qp::{self, QpRow, QpSolution};
+use crate::env::car_following::{drift_with_gain, STATE_DIM};
+use crate::error::{NlbacError, Result};
+
+/// The CBF-QP constants.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CbfQpConfig {
+    /// Pole `gamma_b` (1/s) of the exponential CBF `ddh + 2 gamma_b dh + gamma_b^2 h >= 0`.
+    pub gamma_b: f64,
+    /// Collision radius `r` (m) in `h = (gap^2 - r^2) / 2`.
+    pub radius: f64,
+    /// Objective weight of the action correction, `P[0, 0]`.
+    pub weight_action: f64,
+    /// Objective weight of the slack, `P[1, 1]`.
+    pub weight_slack: f64,
+    /// Coefficient of the slack in each barrier row.
+    pub slack_coef: f64,
+}
+
+impl CbfQpConfig {
+    /// The original constants (`diff_cbf_qp.py`, README `--gamma_b 20`),
+    /// tuned for the SAC-RCBF env (`g = 50`, `v ~ 30` m/s).
+    pub fn original() -> Self {
+        Self { gamma_b: 20.0, radius: 3.5, weight_action: 0.1, weight_slack: 10.0, slack_coef: 200.0 }
+    }
+
+    /// Our constants for the NLBAC env (`g = 1`, `v ~ 3` m/s, `|u| <= 3`).
+    ///
+    /// - `gamma_b = 1`: with `gamma_b = 20` the barrier only binds ~0.05 s
+    ///   before contact, when `|u| <= 3` m/s^2 can no longer close a 2 m/s
+    ///   relative speed; a pole of 1/s starts braking about a second ahead,
+    ///   which the actuator can deliver (the spec suggests 0.5-2).
+    /// - `radius = 3.0` m: half a metre above the violation gap 2.5 m, and
+    ///   below the ~3.5 m that car 5 leaves behind car 4 when car 4 sits in
+    ///   the rewarded band (car 5 brakes at 13 m from car 3, 13 - 9.5 = 3.5):
+    ///   a larger radius would make the reward unreachable.
+    /// - `weight_slack = 1e4`, `slack_coef = 1`: relaxing a barrier row by 1
+    ///   through the slack costs `weight_slack / slack_coef^2 / 2 = 5e3`,
+    ///   through the action about `0.1 / 2 / |LgLfh|^2 ~ 5e-4` at a 9.5 m
+    ///   gap. The slack is then used only when the actuator limits make the
+    ///   barrier infeasible. With the original 10 / 200^2 the slack was ~31x
+    ///   cheaper than the action at `g = 1` and the filter mostly relaxed
+    ///   the constraint (§3.4's probe: eps ~ 0.7, an unsafe relaxation of 140).
+    pub fn retuned() -> Self {
+        Self { gamma_b: 1.0, radius: 3.0, weight_action: 0.1, weight_slack: 1e4, slack_coef: 1.0 }
+    }
+
+    /// Check the constants; the error names the bad one.
+    pub fn validate(&self) -> Result<()> {
+        for (name, v) in [
+            ("gamma_b", self.gamma_b),
+            ("radius", self.radius),
+            ("weight_action", self.weight_action),
+            ("weight_slack", self.weight_slack),
+            ("slack_coef", self.slack_coef),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(NlbacError::Config(format!("cbf_qp `{name}` = {v}: must be a positive number")));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Default for CbfQpConfig {
+    fn default() -> Self {
+        Self::retuned()
+    }
+}
+
+/// The state as a fixed-size array (errors on a wrong length).
+pub fn state_array(state: &[f64]) -> Result<[f64; STATE_DIM]> {
+    state.try_into().map_err(|_| NlbacError::shape("car-following state", STATE_DIM, state.len()))
+}
+
+/// The nominal drift `f(x, t)` and the input column `g` (`g[v4] = 1`).
+pub fn nominal(state: &[f64; STATE_DIM], t: f64) -> ([f64; STATE_DIM], [f64; STATE_DIM]) {
+    let mut g = [0.0; STATE_DIM];
+    g[crate::env::car_following::INPUT_INDEX] = 1.0;
+    (drift_with_gain(state, t, 1.0), g)
+}
+
+/// The disturbance label `(x' - x - dt (f(x, t) + g u)) / dt` of one
+/// transition (`t` the time before the step, seconds).
+pub fn disturbance_label(state: &[f64], u: f64, next_state: &[f64], t: f64, dt: f64) -> Result<[f64; STATE_DIM]> {
+    let x = state_array(state)?;
+    let xn = state_array(next_state)?;
+    let (f, g) = nominal(&x, t);
+    let mut d = [0.0; STATE_DIM];
+    for i in 0..STATE_DIM {
+        d[i] = (xn[i] - x[i] - dt * (f[i] + g[i] * u)) / dt;
+    }
+    Ok(d)
+}
+
+/// The four QP rows at `state` with disturbance stds `sigma` (length 10):
+/// barrier to car 3, barrier to car 5, then `u_c <= u_max - u_nom` and
+/// `-u_c <= u_nom - u_min`.
+pub fn qp_rows(cfg: &CbfQpConfig, state: &[f64], sigma: &[f64], u_min: f64, u_max: f64) -> Result<[QpRow; 4]> {
+    let x = state_array(state)?;
+    if sigma.len() != STATE_DIM {
+        return Err(NlbacError::shape("disturbance std", STATE_DIM, sigma.len()));
+    }
+    let (f, g) = nominal(&x, 0.0);
+    let gain = g[7];
+    let (p4, v4, a4) = (x[6], x[7], f[7]);
+    let barrier = |p: f64, v: f64, a: f64, sigma_other: f64| -> QpRow {
+        let h = 0.5 * ((p - p4) * (p - p4) - cfg.radius * cfg.radius);
+        let dh = (p4 - p) * (v4 - v);
+        let lf2h = (v4 - v) * (v4 - v) + (p4 - p) * (a4 - a);
+        let lglfh = (p4 - p) * gain;
+        let robust = (p - p4).abs() * (sigma_other + sigma[7]);
+        QpRow {
+            g: [-lglfh, -cfg.slack_coef],
+            h0: lf2h - robust + 2.0 * cfg.gamma_b * dh + cfg.gamma_b * cfg.gamma_b * h,
+            hu: lglfh,
+        }
+    };
+    Ok([
+        barrier(x[4], x[5], f[5], sigma[5]),
+        barrier(x[8], x[9], f[9], sigma[9]),
+        QpRow { g: [1.0, 0.0], h0: u_max, hu: -1.0 },
+        QpRow { g: [-1.0, 0.0], h0: -u_min, hu: 1.0 },
+    ])
+}
+
+/// The filtered action `clamp(u_nom + u_c, u_min, u_max)` and the QP solution.
+pub fn filter(cfg: &CbfQpConfig, state: &[f64], sigma: &[f64], u_nom: f64, u_min: f64, u_max: f64) -> Result<(f64, QpSolution)> {
+    let rows = qp_rows(cfg, state, sigma, u_min, u_max)?;
+    let sol = qp::solve([cfg.weight_action, cfg.weight_slack], &rows, u_nom)?;
+    Ok(((u_nom + sol.z[0]).clamp(u_min, u_max), sol))
+}

@@ -1,0 +1,191 @@
+//! The safety layer as SAC-RCBF runs it: the GP disturbance model, the ring
+//! buffer of its labels with the original's refit schedule, and the CBF-QP.
+//!
+//! Labels `(x, d)` ([`super::cars::disturbance_label`]) are collected on
+//! every `label_every`-th environment step of the first `label_episodes`
+//! episodes into a ring buffer of `capacity`; after every `capacity / 10`
+//! appended labels the GPs are rebuilt from scratch on the whole buffer
+//! (`../shared/spec/baselines.md` §3.3). Before the first fit the model is
+//! the prior (mean 0, std [`super::gp::MAX_STD`]).
+//!
+//! A checkpoint holds the buffer, the last fit's training data and its
+//! fitted noises (`<prefix>.data.*`, `<prefix>.fit.*`), so a restored layer
+//! predicts exactly what the saved one did, and evaluation rebuilds the
+//! filter from the file alone.
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use super::cars::{self, CbfQpConfig};
+use super::gp::{DisturbanceGp, MAX_STD};
+use super::qp::QpSolution;
+use crate::checkpoint::Checkpoint;
+use crate::env::car_following::STATE_DIM;
+use crate::error::{NlbacError, Result};
+
+/// The safety layer's settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetyLayerConfig {
+    /// The CBF-QP constants (ours by default; see [`CbfQpConfig::retuned`]).
+    pub qp: CbfQpConfig,
+    /// GP label ring-buffer size (`gp_model_size`; 2000 as Mod-RL-RCBF).
+    pub gp_capacity: usize,
+    /// A label every this many environment steps (the original: 2).
+    pub label_every: u64,
+    /// Labels are collected during the first this many episodes (`gp_max_episodes`, 100).
+    pub label_episodes: u64,
+}
+
+impl Default for SafetyLayerConfig {
+    fn default() -> Self {
+        Self { qp: CbfQpConfig::retuned(), gp_capacity: 2000, label_every: 2, label_episodes: 100 }
+    }
+}
+
+impl SafetyLayerConfig {
+    /// Check the settings; the error names the bad field.
+    pub fn validate(&self) -> Result<()> {
+        self.qp.validate()?;
+        if self.gp_capacity < 20 || self.label_every == 0 {
+            return Err(NlbacError::Config("safety `gp_capacity` must be >= 20 and `label_every` >= 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// The GP, its labels and the QP.
+#[derive(Clone, Debug)]
+pub struct SafetyLayer {
+    cfg: SafetyLayerConfig,
+    gp: DisturbanceGp,
+    inputs: Vec<f64>,
+    targets: Vec<f64>,
+    len: usize,
+    position: usize,
+    since_fit: usize,
+    u_min: f64,
+    u_max: f64,
+    fits: u64,
+}
+
+impl SafetyLayer {
+    /// A layer with no labels (the GP prior) for the action box `[u_min, u_max]`.
+    pub fn new(cfg: SafetyLayerConfig, u_min: f64, u_max: f64) -> Result<Self> {
+        cfg.validate()?;
+        let n = cfg.gp_capacity * STATE_DIM;
+        Ok(Self {
+            gp: DisturbanceGp::new(MAX_STD.to_vec()),
+            inputs: vec![0.0; n],
+            targets: vec![0.0; n],
+            len: 0,
+            position: 0,
+            since_fit: 0,
+            u_min,
+            u_max,
+            fits: 0,
+            cfg,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &SafetyLayerConfig {
+        &self.cfg
+    }
+
+    /// The GP.
+    pub fn gp(&self) -> &DisturbanceGp {
+        &self.gp
+    }
+
+    /// Refits so far.
+    pub fn fits(&self) -> u64 {
+        self.fits
+    }
+
+    /// The filtered action at the unscaled `state` for the nominal `u_nom`,
+    /// and the QP solution (its active set and affine coefficients).
+    pub fn filter(&self, state: &[f64], u_nom: f64) -> Result<(f64, QpSolution)> {
+        let sigma = self.gp.predict(state)?.std;
+        cars::filter(&self.cfg.qp, state, &sigma, u_nom, self.u_min, self.u_max)
+    }
+
+    /// Whether a label is due at global step `total_steps` of episode `episode`.
+    pub fn label_due(&self, episode: u64, total_steps: u64) -> bool {
+        episode < self.cfg.label_episodes && total_steps.is_multiple_of(self.cfg.label_every)
+    }
+
+    /// Append the label of one transition; refits when due. Returns whether it refitted.
+    pub fn add_label(&mut self, state: &[f64], u: f64, next_state: &[f64], t: f64, dt: f64) -> Result<bool> {
+        let d = cars::disturbance_label(state, u, next_state, t, dt)?;
+        let at = self.position * STATE_DIM;
+        self.inputs[at..at + STATE_DIM].copy_from_slice(state);
+        self.targets[at..at + STATE_DIM].copy_from_slice(&d);
+        self.position = (self.position + 1) % self.cfg.gp_capacity;
+        self.len = (self.len + 1).min(self.cfg.gp_capacity);
+        self.since_fit += 1;
+        if self.since_fit >= self.cfg.gp_capacity / 10 && self.len >= 2 {
+            let n = self.len * STATE_DIM;
+            let (x, y) = (self.inputs[..n].to_vec(), self.targets[..n].to_vec());
+            self.gp.fit(&x, &y, None)?;
+            self.since_fit = 0;
+            self.fits += 1;
+            return Ok(true);
+        }
+        Ok(false)
+    }
+
+    /// The layer's tensors under `prefix` (f64).
+    pub fn export(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
+        let dev = Device::Cpu;
+        let n = self.len * STATE_DIM;
+        let mut out = vec![
+            (format!("{prefix}.data.inputs"), Tensor::from_vec(self.inputs[..n].to_vec(), (self.len, STATE_DIM), &dev)?),
+            (format!("{prefix}.data.targets"), Tensor::from_vec(self.targets[..n].to_vec(), (self.len, STATE_DIM), &dev)?),
+        ];
+        if let (Some((x, y)), Some(h)) = (self.gp.training_data(), self.gp.hyper()) {
+            let m = x.len() / STATE_DIM;
+            out.push((format!("{prefix}.fit.inputs"), Tensor::from_vec(x.to_vec(), (m, STATE_DIM), &dev)?));
+            out.push((format!("{prefix}.fit.targets"), Tensor::from_vec(y.to_vec(), (m, STATE_DIM), &dev)?));
+            out.push((format!("{prefix}.fit.noise"), Tensor::from_vec(h.noise.clone(), STATE_DIM, &dev)?));
+        }
+        Ok(out)
+    }
+
+    /// The layer's scalar state.
+    pub fn scalar_state(&self) -> Value {
+        json!({ "len": self.len, "position": self.position, "since_fit": self.since_fit, "fits": self.fits })
+    }
+
+    /// Restore what [`Self::export`] and [`Self::scalar_state`] wrote.
+    pub fn import(&mut self, ck: &Checkpoint, prefix: &str, state: &Value) -> Result<()> {
+        let path = &ck.path;
+        let count = |k: &str| {
+            state.get(k).and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(path, format!("safety layer state lacks `{k}`")))
+        };
+        let (len, position) = (count("len")? as usize, count("position")? as usize);
+        if len > self.cfg.gp_capacity || position >= self.cfg.gp_capacity {
+            return Err(NlbacError::checkpoint(path, format!("safety layer holds {len} labels at {position}, capacity {}", self.cfg.gp_capacity)));
+        }
+        let values = |name: &str, shape: &[usize]| -> Result<Vec<f64>> {
+            Ok(ck.tensor(&format!("{prefix}.{name}"), shape)?.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+        };
+        let n = len * STATE_DIM;
+        self.inputs[..n].copy_from_slice(&values("data.inputs", &[len, STATE_DIM])?);
+        self.targets[..n].copy_from_slice(&values("data.targets", &[len, STATE_DIM])?);
+        self.len = len;
+        self.position = position;
+        self.since_fit = count("since_fit")? as usize;
+        self.fits = count("fits")?;
+        self.gp = DisturbanceGp::new(MAX_STD.to_vec());
+        if let Some(t) = ck.get(&format!("{prefix}.fit.inputs")) {
+            let m = t.dims().first().copied().unwrap_or(0);
+            let x = values("fit.inputs", &[m, STATE_DIM])?;
+            let y = values("fit.targets", &[m, STATE_DIM])?;
+            let noise = values("fit.noise", &[STATE_DIM])?;
+            self.gp.fit(&x, &y, Some(&noise)).map_err(|e| NlbacError::checkpoint(path, format!("its GP does not refit: {e}")))?;
+        }
+        Ok(())
+    }
+}
