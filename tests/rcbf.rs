@@ -132,10 +132,10 @@ fn barriers_brake_when_closing_and_leave_safe_actions_alone() {
     let cfg = CbfQpConfig::retuned();
     let sigma = MAX_STD;
     // Far from both cars, driving level: the policy's action passes unchanged.
-    let (u, sol) = cars::filter(&cfg, &car_state(9.5, 0.0, 4.0, 0.0), &sigma, 1.0, -3.0, 3.0).unwrap();
+    let (u, sol) = cars::filter(&cfg, &car_state(9.5, 0.0, 5.5, 0.0), &sigma, 1.0, -3.0, 3.0).unwrap();
     assert_eq!((u, sol.active), (1.0, 0));
-    // Closing on car 3 fast at 3.5 m: accelerating is replaced by braking.
-    let (u, sol) = cars::filter(&cfg, &car_state(3.5, 2.0, 8.0, 0.0), &sigma, 2.0, -3.0, 3.0).unwrap();
+    // Closing on car 3 fast at 5.5 m: accelerating is replaced by braking.
+    let (u, sol) = cars::filter(&cfg, &car_state(5.5, 2.0, 8.0, 0.0), &sigma, 2.0, -3.0, 3.0).unwrap();
     assert!(u < 0.0 && sol.active & 1 == 1, "u {u}, active {:04b}", sol.active);
     // Whatever the nominal action, the filtered one satisfies both barrier
     // rows without slack when the box allows it.

@@ -15,6 +15,7 @@ pub mod lac;
 pub mod nlbac;
 pub mod on_policy;
 pub mod registry;
+pub mod sac_rcbf;
 pub mod sac;
 
 use std::path::Path;

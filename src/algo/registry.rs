@@ -11,6 +11,7 @@ use super::nlbac::{NlbacAgent, NlbacConfig, NlbacController, NlbacTrainer};
 use super::lac::{LacAgent, LAC};
 use super::on_policy::{self, Cpo, PpoLag, TrpoLag, CPO, PPO_LAG, TRPO_LAG};
 use super::sac::run as off_policy;
+use super::sac_rcbf::{SacRcbfAgent, SAC_RCBF};
 use super::{Controller, TrainingRun};
 use crate::checkpoint;
 use crate::env::{make_env, Env};
@@ -18,7 +19,7 @@ use crate::error::{NlbacError, Result};
 use crate::rng::seeded;
 
 /// The algorithms `nlbac train` knows.
-pub const ALGOS: &[&str] = &[NLBAC, LAC, PPO_LAG, TRPO_LAG, CPO];
+pub const ALGOS: &[&str] = &[NLBAC, SAC_RCBF, LAC, PPO_LAG, TRPO_LAG, CPO];
 
 fn unknown(algo: &str) -> NlbacError {
     NlbacError::InvalidArgument(format!("unknown algorithm `{algo}`; known: {}", ALGOS.join(", ")))
@@ -49,6 +50,7 @@ pub fn resolve_config(algo: &str, file: Option<&Path>) -> Result<Value> {
         TRPO_LAG => on_policy::resolve_config::<TrpoLag>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         CPO => on_policy::resolve_config::<Cpo>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         LAC => off_policy::resolve_config::<LacAgent>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
+        SAC_RCBF => off_policy::resolve_config::<SacRcbfAgent>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         other => Err(unknown(other)),
     }
 }
@@ -61,6 +63,7 @@ pub fn start_run(algo: &str, env: &str, config: &Value, seed: u64) -> Result<Box
         TRPO_LAG => on_policy::start_run::<TrpoLag>(config, env, seed),
         CPO => on_policy::start_run::<Cpo>(config, env, seed),
         LAC => off_policy::start_run::<LacAgent>(config, env, seed),
+        SAC_RCBF => off_policy::start_run::<SacRcbfAgent>(config, env, seed),
         other => Err(unknown(other)),
     }
 }
@@ -77,6 +80,7 @@ pub fn resume_run(algo: &str, env: &str, config: &Value, dir: &Path) -> Result<B
         TRPO_LAG => on_policy::resume_run::<TrpoLag>(config, env, dir),
         CPO => on_policy::resume_run::<Cpo>(config, env, dir),
         LAC => off_policy::resume_run::<LacAgent>(config, env, dir),
+        SAC_RCBF => off_policy::resume_run::<SacRcbfAgent>(config, env, dir),
         other => Err(unknown(other)),
     }
 }
@@ -99,6 +103,7 @@ pub fn load_controller(path: &Path) -> Result<(Box<dyn Controller>, Box<dyn Env>
         TRPO_LAG => on_policy::load_controller::<TrpoLag>(&checkpoint::load(path)?),
         CPO => on_policy::load_controller::<Cpo>(&checkpoint::load(path)?),
         LAC => off_policy::load_controller::<LacAgent>(&checkpoint::load(path)?),
+        SAC_RCBF => off_policy::load_controller::<SacRcbfAgent>(&checkpoint::load(path)?),
         other => Err(NlbacError::checkpoint(path, format!("holds algorithm `{other}`, which this build cannot run; known: {}", ALGOS.join(", ")))),
     }
 }

@@ -50,25 +50,30 @@ impl CbfQpConfig {
         Self { gamma_b: 20.0, radius: 3.5, weight_action: 0.1, weight_slack: 10.0, slack_coef: 200.0 }
     }
 
-    /// Our constants for the NLBAC env (`g = 1`, `v ~ 3` m/s, `|u| <= 3`).
+    /// Our constants for the NLBAC env (`g = 1`, `v ~ 3` m/s, `|u| <= 3`),
+    /// chosen from the filter-only sweep `cargo run --release --example
+    /// rcbf_constants` (`paper/rcbf_constants.md`): no learning, the GP at
+    /// its prior, 20 episodes per cell.
     ///
-    /// - `gamma_b = 1`: with `gamma_b = 20` the barrier only binds ~0.05 s
-    ///   before contact, when `|u| <= 3` m/s^2 can no longer close a 2 m/s
-    ///   relative speed; a pole of 1/s starts braking about a second ahead,
-    ///   which the actuator can deliver (the spec suggests 0.5-2).
-    /// - `radius = 3.0` m: half a metre above the violation gap 2.5 m, and
-    ///   below the ~3.5 m that car 5 leaves behind car 4 when car 4 sits in
-    ///   the rewarded band (car 5 brakes at 13 m from car 3, 13 - 9.5 = 3.5):
-    ///   a larger radius would make the reward unreachable.
     /// - `weight_slack = 1e4`, `slack_coef = 1`: relaxing a barrier row by 1
     ///   through the slack costs `weight_slack / slack_coef^2 / 2 = 5e3`,
     ///   through the action about `0.1 / 2 / |LgLfh|^2 ~ 5e-4` at a 9.5 m
-    ///   gap. The slack is then used only when the actuator limits make the
-    ///   barrier infeasible. With the original 10 / 200^2 the slack was ~31x
-    ///   cheaper than the action at `g = 1` and the filter mostly relaxed
-    ///   the constraint (§3.4's probe: eps ~ 0.7, an unsafe relaxation of 140).
+    ///   gap, so the slack is used only when the actuator limits make the
+    ///   barriers infeasible. With the original 10 / 200^2 the slack is ~31x
+    ///   cheaper than the action at `g = 1` and the filter mostly relaxes
+    ///   the constraint (§3.4).
+    /// - `gamma_b = 4`: cars 2, 3 and 5 brake with `k = 20` behind a
+    ///   threshold, so the nominal `a3`, `a5` (inside `Lf2h`) swing by tens
+    ///   of m/s^2 within a step; a small pole lets those swings decide the
+    ///   row (and makes it infeasible), a large one (20) lets the gap close
+    ///   within a few steps. In the sweep, 4 is the only pole with 0
+    ///   violations under random and zero nominal actions at radius 4.5.
+    /// - `radius = 4.5` m: NLBAC's own CBF margin; 3-3.5 m leaves 10-17
+    ///   violations per episode at `gamma_b = 4`, and 4.5 m still lets a
+    ///   simple gap tracker earn 146 reward per episode through the filter
+    ///   (132 without it): the rewarded band stays reachable.
     pub fn retuned() -> Self {
-        Self { gamma_b: 1.0, radius: 3.0, weight_action: 0.1, weight_slack: 1e4, slack_coef: 1.0 }
+        Self { gamma_b: 4.0, radius: 4.5, weight_action: 0.1, weight_slack: 1e4, slack_coef: 1.0 }
     }
 
     /// Check the constants; the error names the bad one.

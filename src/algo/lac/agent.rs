@@ -30,7 +30,7 @@ use serde_json::{json, Value};
 
 use super::config::LacConfig;
 use crate::algo::sac::run::{ActContext, OffPolicyAgent, StepAction};
-use crate::algo::sac::{context, finite, scalar, SacActor, SacActorConfig};
+use crate::algo::sac::{context, finite, import_policy, scalar, SacActor, SacActorConfig};
 use crate::algo::sac::critic::mse;
 use crate::algo::sac::controller::PolicyController;
 use crate::algo::Controller;
@@ -365,10 +365,4 @@ impl OffPolicyAgent for LacAgent {
     fn into_controller(self) -> Result<Box<dyn Controller>> {
         Ok(Box::new(PolicyController::new(self.actor.policy, self.action_low, self.action_high, -1.0, 1.0, None)?))
     }
-}
-
-/// Load the policy under `prefix` of `ck` into `policy`.
-pub fn import_policy(policy: &TanhGaussianPolicy, ck: &Checkpoint, prefix: &str) -> Result<()> {
-    let group: BTreeMap<String, Tensor> = ck.group(prefix);
-    policy.import(&format!("{}: {prefix}", ck.path.display()), &group)
 }

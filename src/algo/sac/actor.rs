@@ -10,8 +10,11 @@
 //! their reference quirk; LAC starts at `alpha = exp(log_alpha) = 2`) and is
 //! refreshed to `exp(log_alpha)` after every temperature step.
 
+use std::collections::BTreeMap;
+
 use candle_core::{DType, Device, Tensor, Var};
 
+use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};
 use crate::nn::{Parameterized, TanhGaussianPolicy};
 use crate::optim::{Adam, AdamConfig};
@@ -110,4 +113,10 @@ impl SacActor {
     pub fn optimizers_mut(&mut self) -> [&mut Adam; 2] {
         [&mut self.policy_opt, &mut self.alpha_opt]
     }
+}
+
+/// Load the policy under `prefix` of `ck` into `policy`.
+pub fn import_policy(policy: &TanhGaussianPolicy, ck: &Checkpoint, prefix: &str) -> Result<()> {
+    let group: BTreeMap<String, Tensor> = ck.group(prefix);
+    policy.import(&format!("{}: {prefix}", ck.path.display()), &group)
 }

@@ -20,6 +20,6 @@ pub mod controller;
 pub mod critic;
 pub mod run;
 
-pub use actor::{context, finite, named, scalar, SacActor, SacActorConfig};
+pub use actor::{context, finite, import_policy, named, scalar, SacActor, SacActorConfig};
 pub use critic::SacCritic;
 pub use run::{OffPolicyAgent, OffPolicyRun};

@@ -1,0 +1,304 @@
+//! The SAC-RCBF agent: the shared SAC actor and twin critics
+//! ([`crate::algo::sac`]) with the robust CBF-QP safety layer
+//! ([`crate::rcbf::SafetyLayer`]) between the policy and the env.
+//!
+//! Acting: the nominal action `u_nom` (the policy's sample, uniform during
+//! the first `start_steps`) goes through the QP at the measured state; the
+//! env receives and the memory stores the filtered action (as the original
+//! SAC-RCBF repo stores the final, safe action). Every `label_every`-th
+//! step of the first `label_episodes` episodes adds a GP label.
+//!
+//! One update on a batch `(s, a, r, s', m)`:
+//! ```text
+//! a' ~ pi(s'),  at' = QP(s', a') in `diff` mode (values only), a' otherwise
+//! y  = r + gamma m (min_j Qbar_j(s', at') - alpha log pi(a'|s'))
+//! J_Q = MSE(Q1(s, a), y) + MSE(Q2(s, a), y)
+//! a_pi ~ pi(s) (reparameterised);  at = clamp(c0 + (1 + c1) a_pi) in `diff` mode, a_pi otherwise
+//! J_pi = mean(alpha log pi(a_pi|s) - min_j Q_j(s, at))
+//! ```
+//! then the temperature step and the Polyak update. In `diff` mode
+//! `u_c = c0 + c1 u_nom` is the QP solution with its active set held fixed
+//! ([`crate::rcbf::qp`]), so the gradient through the QP is exact wherever
+//! the active set is locally constant.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use serde_json::{json, Value};
+
+use super::config::{RcbfMode, SacRcbfConfig};
+use crate::algo::sac::controller::{ActionFilter, PolicyController};
+use crate::algo::sac::run::{ActContext, OffPolicyAgent, StepAction};
+use crate::algo::sac::{import_policy, SacActor, SacActorConfig, SacCritic};
+use crate::algo::Controller;
+use crate::buffer::ReplayMemory;
+use crate::checkpoint::Checkpoint;
+use crate::env::{Env, Step};
+use crate::error::{NlbacError, Result};
+use crate::nn::{Init, Parameterized, TanhGaussianPolicy};
+use crate::rcbf::SafetyLayer;
+use crate::rng::{standard_normal_f32, SeedRng};
+
+/// The algorithm name.
+pub const SAC_RCBF: &str = "sac-rcbf";
+
+/// Checkpoint prefix of the safety layer.
+const SAFETY: &str = "safety";
+
+/// The SAC-RCBF agent.
+pub struct SacRcbfAgent {
+    cfg: SacRcbfConfig,
+    /// The actor (policy on the action box, temperature).
+    pub actor: SacActor,
+    /// Twin critics with their target.
+    pub critic: SacCritic,
+    /// The GP and the QP.
+    pub safety: SafetyLayer,
+    obs_scale: Vec<f64>,
+    act_dim: usize,
+    low: f64,
+    high: f64,
+    dt: f64,
+    updates: u64,
+    episode: u64,
+    /// Acting steps of the current episode where the QP changed the action.
+    interventions: u64,
+}
+
+impl ActionFilter for SafetyLayer {
+    fn filter(&self, state: &[f64], action: &[f64]) -> Result<Vec<f64>> {
+        match action {
+            [u] => Ok(vec![SafetyLayer::filter(self, state, *u)?.0]),
+            other => Err(NlbacError::shape("SAC-RCBF action", 1, other.len())),
+        }
+    }
+}
+
+impl SacRcbfAgent {
+    fn noise(&self, rng: &mut SeedRng, rows: usize) -> Result<Tensor> {
+        Ok(Tensor::from_vec(standard_normal_f32(rng, rows * self.act_dim), (rows, self.act_dim), &Device::Cpu)?)
+    }
+
+    /// Unscaled states of a batch of observations `(B, obs_dim)`.
+    fn states(&self, obs: &Tensor) -> Result<Vec<Vec<f64>>> {
+        Ok(obs
+            .to_vec2::<f32>()?
+            .into_iter()
+            .map(|row| row.iter().zip(&self.obs_scale).map(|(&o, s)| o as f64 * s).collect())
+            .collect())
+    }
+
+    /// The QP's `(c0, 1 + c1)` at every row of `obs` for the actions
+    /// `action (B, 1)`, as `(B, 1)` f32 tensors (detached), and the fraction
+    /// of rows where the QP is active.
+    fn qp_affine(&self, obs: &Tensor, action: &Tensor) -> Result<(Tensor, Tensor, f64)> {
+        let states = self.states(obs)?;
+        let u: Vec<f32> = action.flatten_all()?.to_vec1::<f32>()?;
+        let (mut c0, mut slope) = (Vec::with_capacity(u.len()), Vec::with_capacity(u.len()));
+        let mut active = 0usize;
+        for (s, &un) in states.iter().zip(&u) {
+            let (_, sol) = self.safety.filter(s, un as f64)?;
+            active += (sol.active != 0) as usize;
+            c0.push(sol.c0 as f32);
+            slope.push((1.0 + sol.c1) as f32);
+        }
+        let b = u.len();
+        let dev = &Device::Cpu;
+        Ok((Tensor::from_vec(c0, (b, 1), dev)?, Tensor::from_vec(slope, (b, 1), dev)?, active as f64 / b.max(1) as f64))
+    }
+
+    /// `clamp(c0 + slope * a, low, high)`: the filtered action as a
+    /// differentiable function of `a` with the active set held fixed.
+    fn filtered(&self, action: &Tensor, c0: &Tensor, slope: &Tensor) -> Result<Tensor> {
+        Ok((action * slope)?.add(c0)?.clamp(self.low, self.high)?)
+    }
+}
+
+impl OffPolicyAgent for SacRcbfAgent {
+    const ALGO: &'static str = SAC_RCBF;
+    const METRICS: &'static [&'static str] = &["loss_qf1", "loss_qf2", "loss_policy", "loss_alpha", "qp_active_fraction"];
+    type Config = SacRcbfConfig;
+
+    fn validate(cfg: &SacRcbfConfig) -> Result<()> {
+        cfg.validate()
+    }
+
+    fn replay_capacity(cfg: &SacRcbfConfig) -> usize {
+        cfg.replay_capacity
+    }
+
+    fn new(cfg: SacRcbfConfig, env: &dyn Env, rng: &mut SeedRng) -> Result<Self> {
+        cfg.validate()?;
+        let spec = env.spec();
+        let (low, high) = match (spec.action_low.as_slice(), spec.action_high.as_slice()) {
+            ([l], [h]) => (*l, *h),
+            _ => return Err(NlbacError::InvalidArgument(format!("env `{}`: SAC-RCBF's QP has one action", spec.name))),
+        };
+        if spec.state_dim != crate::env::car_following::STATE_DIM || spec.name != crate::env::car_following::NAME {
+            return Err(NlbacError::InvalidArgument(format!("SAC-RCBF's barriers are derived for car following, not `{}`", spec.name)));
+        }
+        let init = Init::XavierUniform { gain: cfg.init_gain };
+        let critic = SacCritic::new(spec.obs_dim, spec.act_dim, cfg.hidden, init, cfg.lr, rng)?;
+        let policy = TanhGaussianPolicy::new(spec.obs_dim, spec.act_dim, cfg.hidden, low, high, init, rng)?;
+        let actor = SacActor::new(
+            policy,
+            "policy",
+            SacActorConfig { policy_lr: cfg.lr, alpha_lr: cfg.lr, log_alpha_init: 0.0, initial_alpha: cfg.initial_alpha },
+        )?;
+        Ok(Self {
+            safety: SafetyLayer::new(cfg.safety.clone(), low, high)?,
+            obs_scale: env.obs_to_state(&vec![1.0; spec.obs_dim]),
+            act_dim: spec.act_dim,
+            low,
+            high,
+            dt: spec.dt,
+            actor,
+            critic,
+            updates: 0,
+            episode: 0,
+            interventions: 0,
+            cfg,
+        })
+    }
+
+    fn config(&self) -> &SacRcbfConfig {
+        &self.cfg
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn updates_before_step(&self, _total_steps: u64, memory_len: usize) -> usize {
+        if memory_len > self.cfg.batch_size {
+            self.cfg.updates_per_step
+        } else {
+            0
+        }
+    }
+
+    fn update(&mut self, memory: &ReplayMemory, rng: &mut SeedRng) -> Result<Vec<f64>> {
+        let k = self.updates;
+        let rows = self.cfg.batch_size;
+        let b = memory.gather(&memory.sample_indices(rng, rows)?)?;
+        let (eps_next, eps_now) = (self.noise(rng, rows)?, self.noise(rng, rows)?);
+        let diff = self.cfg.mode == RcbfMode::Diff;
+
+        let next = self.actor.policy.sample(&b.next_obs, &eps_next)?;
+        let next_action = if diff {
+            let (c0, slope, _) = self.qp_affine(&b.next_obs, &next.action)?;
+            self.filtered(&next.action, &c0, &slope)?.detach()
+        } else {
+            next.action.clone()
+        };
+        let y = self.critic.soft_target(&b.reward, &b.mask, self.cfg.gamma, &b.next_obs, &next_action, &next.log_prob, self.actor.alpha)?;
+        let (qf1, qf2) = self.critic.step(&b.obs, &b.action, &y, k)?;
+
+        let pi = self.actor.policy.sample(&b.obs, &eps_now)?;
+        let (acted, active_fraction) = if diff {
+            let (c0, slope, fraction) = self.qp_affine(&b.obs, &pi.action)?;
+            (self.filtered(&pi.action, &c0, &slope)?, fraction)
+        } else {
+            (pi.action.clone(), f64::NAN)
+        };
+        let policy_loss = self.critic.policy_loss(&b.obs, &acted, &pi.log_prob, self.actor.alpha)?;
+        let policy_value = crate::algo::sac::finite(crate::algo::sac::scalar(&policy_loss)?, k, "policy", "loss_policy")?;
+        self.actor.policy_step(&policy_loss, k, "policy")?;
+        let alpha_loss = self.actor.temperature_step(&pi.log_prob, self.cfg.target_entropy, k, "log_alpha")?;
+        self.critic.update_target(self.cfg.tau)?;
+        self.updates += 1;
+        Ok(vec![qf1 as f64, qf2 as f64, policy_value as f64, alpha_loss as f64, active_fraction])
+    }
+
+    fn act(&mut self, ctx: &ActContext, rng: &mut SeedRng) -> Result<StepAction> {
+        let u_nom = if ctx.total_steps < self.cfg.start_steps {
+            rng.random_range(self.low..self.high)
+        } else {
+            let obs = Tensor::from_vec(ctx.obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, ctx.obs.len()), &Device::Cpu)?;
+            let eps = self.noise(rng, 1)?;
+            self.actor.policy.sample(&obs, &eps)?.action.flatten_all()?.to_vec1::<f32>()?[0] as f64
+        };
+        let (u, sol) = self.safety.filter(ctx.state, u_nom)?;
+        self.interventions += (sol.active != 0) as u64;
+        Ok(StepAction { stored: vec![u as f32], env: vec![u] })
+    }
+
+    fn observe(&mut self, ctx: &ActContext, action: &StepAction, step: &Step) -> Result<()> {
+        if self.safety.label_due(self.episode, ctx.total_steps) {
+            self.safety.add_label(ctx.state, action.env[0], &step.state, ctx.t, self.dt)?;
+        }
+        Ok(())
+    }
+
+    fn mask(&self, step: &Step) -> f32 {
+        if step.terminated {
+            0.0
+        } else {
+            1.0
+        }
+    }
+
+    fn end_episode(&mut self, episode: u64, _total_steps: u64) -> Result<()> {
+        self.episode = episode + 1;
+        Ok(())
+    }
+
+    fn state_columns(&mut self) -> Vec<(String, f64)> {
+        let interventions = std::mem::take(&mut self.interventions);
+        let noise = |d: usize| self.safety.gp().hyper().map_or(f64::NAN, |h| h.noise[d]);
+        vec![
+            ("alpha".into(), self.actor.alpha as f64),
+            ("qp_interventions".into(), interventions as f64),
+            ("gp_fits".into(), self.safety.fits() as f64),
+            ("gp_points".into(), self.safety.gp().len() as f64),
+            ("gp_noise_v3".into(), noise(5)),
+            ("gp_noise_v4".into(), noise(7)),
+        ]
+    }
+
+    fn export_tensors(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out = self.actor.policy.export("policy");
+        out.extend(self.critic.q.export("critic"));
+        out.extend(self.critic.target.export("critic_target"));
+        out.push(("log_alpha".into(), self.actor.log_alpha.as_tensor().clone()));
+        for opt in [&self.critic.opt, &self.actor.policy_opt, &self.actor.alpha_opt] {
+            out.extend(opt.export("optim")?);
+        }
+        out.extend(self.safety.export(SAFETY)?);
+        Ok(out)
+    }
+
+    fn scalar_state(&self) -> Value {
+        json!({
+            "updates": self.updates,
+            "episode": self.episode,
+            "alpha": self.actor.alpha,
+            "safety": self.safety.scalar_state(),
+        })
+    }
+
+    fn import_all(&mut self, ck: &Checkpoint, state: &Value) -> Result<()> {
+        let path = ck.path.clone();
+        import_policy(&self.actor.policy, ck, "policy")?;
+        for (prefix, net) in [("critic", &self.critic.q), ("critic_target", &self.critic.target)] {
+            let group: BTreeMap<String, Tensor> = ck.group(prefix);
+            net.import(&format!("{}: {prefix}", path.display()), &group)?;
+        }
+        self.actor.log_alpha.set(&ck.tensor("log_alpha", &[1])?)?;
+        let lookup = |name: &str, shape: &[usize]| ck.tensor(name, shape);
+        for opt in [&mut self.critic.opt, &mut self.actor.policy_opt, &mut self.actor.alpha_opt] {
+            opt.import("optim", &lookup)?;
+        }
+        let missing = |k: &str| NlbacError::checkpoint(&path, format!("agent state lacks `{k}`"));
+        self.updates = state.get("updates").and_then(Value::as_u64).ok_or_else(|| missing("updates"))?;
+        self.episode = state.get("episode").and_then(Value::as_u64).ok_or_else(|| missing("episode"))?;
+        self.actor.alpha = state.get("alpha").and_then(Value::as_f64).ok_or_else(|| missing("alpha"))? as f32;
+        self.safety.import(ck, SAFETY, state.get("safety").ok_or_else(|| missing("safety"))?)
+    }
+
+    fn into_controller(self) -> Result<Box<dyn Controller>> {
+        let filter: Box<dyn ActionFilter> = Box::new(self.safety);
+        Ok(Box::new(PolicyController::new(self.actor.policy, vec![self.low], vec![self.high], self.low, self.high, Some((filter, self.obs_scale)))?))
+    }
+}

@@ -1,0 +1,135 @@
+//! SAC-RCBF (`nlbac::algo::sac_rcbf`) through `nlbac train`: both modes run
+//! and write the shared columns; the safety layer's GP refits on schedule;
+//! same seed, same numbers; resume is bit for bit (GP data included); the
+//! checkpoint rebuilds the safety layer for `eval`/`act`; typos are named.
+
+mod common;
+use common::{checkpoint_bits, column_f64, non_timing, read_csv, TempDir};
+use std::path::Path;
+
+use nlbac::algo::registry::{load_controller, resolve_config, ALGOS};
+use nlbac::checkpoint;
+use nlbac::cli::eval::evaluate;
+use nlbac::cli::train::{run_train, TrainOptions};
+use nlbac::rcbf::cars;
+use nlbac::rcbf::layer::{SafetyLayer, SafetyLayerConfig};
+use nlbac::rng::seeded;
+
+/// Tiny nets, updates from step 65, 150 random steps, a GP refit every 20 labels.
+const TINY: &str = r#"{"batch_size": 64, "hidden": 16, "start_steps": 150, "safety": {"gp_capacity": 200, "label_every": 2, "label_episodes": 100, "qp": {"gamma_b": 4.0, "radius": 4.5, "weight_action": 0.1, "weight_slack": 1e4, "slack_coef": 1.0}}}"#;
+
+fn opts(out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
+    TrainOptions {
+        algo: "sac-rcbf".into(),
+        env: "car-following".into(),
+        seed: 4,
+        episodes,
+        out: out.to_path_buf(),
+        config: Some(config.to_path_buf()),
+        resume: false,
+        force: false,
+        checkpoint_every,
+        progress: false,
+    }
+}
+
+#[test]
+fn both_modes_train_refit_the_gp_and_repeat_exactly() {
+    let dir = TempDir::new("modes");
+    for mode in ["baseline", "diff"] {
+        let cfg = dir.file(&format!("{mode}.json"), &TINY.replacen('{', &format!(r#"{{"mode": "{mode}", "#), 1));
+        let out = dir.path().join(mode);
+        assert_eq!(run_train(&opts(&out, &cfg, 2, 100)).unwrap(), 2);
+        let csv = out.join("progress.csv");
+        let (header, rows) = read_csv(&csv);
+        assert_eq!(&header[..3], &["episode", "steps", "total_steps"]);
+        assert_eq!(&header[header.len() - 2..], &["updates_per_second", "wall_seconds"]);
+        assert_eq!(rows.len(), 2);
+        // Updates start once the memory exceeds 64: before steps 65..600.
+        assert_eq!(column_f64(&csv, "updates"), vec![235.0, 535.0]);
+        // 300 labels in 600 steps, a refit every 20: 7 in episode 0 (150 labels), 15 after both.
+        assert_eq!(column_f64(&csv, "gp_fits"), vec![7.0, 15.0]);
+        assert_eq!(column_f64(&csv, "gp_points"), vec![140.0, 200.0]);
+        for v in column_f64(&csv, "loss_qf1") {
+            assert!(v.is_finite() && v >= 0.0);
+        }
+        let active = column_f64(&csv, "qp_active_fraction");
+        if mode == "diff" {
+            assert!(active.iter().all(|f| (0.0..=1.0).contains(f)), "{active:?}");
+        } else {
+            assert!(active.iter().all(|f| f.is_nan()), "baseline mode never runs the QP in updates");
+        }
+        let again = dir.path().join(format!("{mode}_again"));
+        assert_eq!(run_train(&opts(&again, &cfg, 2, 100)).unwrap(), 2);
+        assert_eq!(non_timing(&csv), non_timing(&again.join("progress.csv")), "{mode}: same seed, same numbers");
+    }
+}
+
+#[test]
+fn resume_is_bit_identical_and_the_checkpoint_rebuilds_the_filter() {
+    let dir = TempDir::new("resume");
+    let cfg = dir.file("tiny.json", TINY);
+    let full = dir.path().join("full");
+    assert_eq!(run_train(&opts(&full, &cfg, 3, 100)).unwrap(), 3);
+    let part = dir.path().join("part");
+    assert_eq!(run_train(&opts(&part, &cfg, 1, 1)).unwrap(), 1);
+    let mut o = opts(&part, &cfg, 3, 1);
+    o.resume = true;
+    assert_eq!(run_train(&o).unwrap(), 3);
+    assert_eq!(non_timing(&full.join("progress.csv")), non_timing(&part.join("progress.csv")));
+    let path = full.join("checkpoint.safetensors");
+    assert_eq!(checkpoint_bits(&path), checkpoint_bits(&part.join("checkpoint.safetensors")));
+
+    let ck = checkpoint::load(&path).unwrap();
+    for (name, shape) in [
+        ("policy.linear1.weight", vec![16, 10]),
+        ("critic.linear4.weight", vec![16, 11]),
+        ("critic_target.linear6.bias", vec![1]),
+        ("safety.data.inputs", vec![200, 10]),
+        ("safety.fit.targets", vec![200, 10]),
+        ("safety.fit.noise", vec![10]),
+    ] {
+        ck.tensor(name, &shape).unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+    // The restored layer filters exactly as one refitted from the saved data.
+    let mut layer = SafetyLayer::new(serde_json::from_value::<SafetyLayerConfig>(ck.meta.config["safety"].clone()).unwrap(), -3.0, 3.0).unwrap();
+    layer.import(&ck, "safety", &ck.meta.state["agent"]["safety"]).unwrap();
+    let noise = ck.tensor("safety.fit.noise", &[10]).unwrap().to_vec1::<f64>().unwrap();
+    assert_eq!(layer.gp().hyper().unwrap().noise, noise);
+    let state = [42.0, 3.0, 34.0, 3.0, 22.5, 3.0, 18.0, 5.0, 12.0, 3.0];
+    let (u, sol) = layer.filter(&state, 2.0).unwrap();
+    let sigma = layer.gp().predict(&state).unwrap().std;
+    assert_eq!((u, sol), cars::filter(&layer.config().qp, &state, &sigma, 2.0, -3.0, 3.0).unwrap());
+    assert!(u < 2.0, "closing at 2 m/s on car 3 at 4.5 m: the filter brakes ({u})");
+
+    // eval and act run the filtered policy from the file alone.
+    let (mut controller, _) = load_controller(&path).unwrap();
+    let obs: Vec<f64> = state.iter().enumerate().map(|(i, v)| if i % 2 == 0 { v / 100.0 } else { v / 30.0 }).collect();
+    let a = controller.act(&obs, false, &mut seeded(0)).unwrap();
+    assert!(a[0] <= 2.0 && a[0].abs() <= 3.0);
+    let mut out = Vec::new();
+    let summary = evaluate(&path, 2, 0, false, &mut out).unwrap();
+    assert!(summary["summary"]["reward_mean"].as_f64().unwrap().is_finite());
+}
+
+#[test]
+fn registry_defaults_and_named_typos() {
+    assert!(ALGOS.contains(&"sac-rcbf"));
+    let cfg = resolve_config("sac-rcbf", None).unwrap();
+    assert_eq!(cfg["mode"], "baseline");
+    assert_eq!(cfg["batch_size"], 256);
+    assert_eq!(cfg["start_steps"], 5000);
+    assert_eq!(cfg["safety"]["gp_capacity"], 2000);
+    assert_eq!(cfg["safety"]["qp"]["gamma_b"], 4.0);
+    let dir = TempDir::new("typos");
+    for (text, needle) in [
+        (r#"{"mode": "full"}"#, "full"),
+        (r#"{"safety": {"qp": {"gamma": 1.0}}}"#, "gamma"),
+        (r#"{"safety": {"qp": {"gamma_b": -1.0, "radius": 4.5, "weight_action": 0.1, "weight_slack": 1e4, "slack_coef": 1.0}}}"#, "gamma_b"),
+        (r#"{"lr": 0}"#, "lr"),
+    ] {
+        let p = dir.file("bad.json", text);
+        let err = resolve_config("sac-rcbf", Some(&p)).unwrap_err().to_string();
+        assert!(err.contains(needle), "{text}: {err}");
+    }
+}
