@@ -2,7 +2,8 @@
 //! 256 (critic, Lyapunov net, both policies through two NODE steps, targets;
 //! no NODE training step), a NODE training step on 32768 samples (forward,
 //! backward, Adam), a policy sample at batch 1 (the acting path), replay
-//! sampling and one environment step.
+//! sampling, one epoch of MBPPO-Lag's dynamics-ensemble fit and one
+//! ensemble sample, and one environment step.
 //!
 //! `RAYON_NUM_THREADS=1 cargo run --release --example bench -- [--reps N] [--only NAME]`
 //! prints the median and the interquartile range of each, in milliseconds.
@@ -14,6 +15,7 @@ use nlbac::algo::nlbac::train::{agent_spec, default_constraints};
 use nlbac::algo::nlbac::{NlbacAgent, NlbacConfig, UpdateInputs, UpdateNoise};
 use nlbac::buffer::{ReplayMemory, Transition, TransitionDims};
 use nlbac::env::{make_env, Env};
+use nlbac::model::{Ensemble, EnsembleConfig};
 use nlbac::rng::{seeded, standard_normal_f32, SeedRng};
 use rand::Rng;
 
@@ -94,6 +96,17 @@ fn main() -> nlbac::Result<()> {
             let idx = memory.sample_indices(&mut rng, 256)?;
             memory.gather(&idx).map(|_| ())
         })?;
+    }
+    if run("ensemble") {
+        // MBPPO-Lag's dynamics ensemble at the original size (8 members, 4 x 200):
+        // one epoch of a fit on 3200 rows (2560 train = 10 minibatches of 256,
+        // 640 holdout), and one imagined step of 20 parallel rollouts.
+        let ecfg = EnsembleConfig { max_epochs_per_fit: 1, ..EnsembleConfig::default() };
+        let mut model = Ensemble::new(&ecfg, 12, 10, &mut rng)?;
+        let x: Vec<f32> = (0..3200 * 12).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+        let y: Vec<f32> = (0..3200 * 10).map(|_| rng.random_range(-0.1..0.1f32)).collect();
+        time("ensemble fit, 1 epoch (2560 train + 640 holdout rows)", reps.min(10), || model.fit(&x, &y, &mut rng).map(|_| ()))?;
+        time("ensemble sample (20 rows, all 8 members)", reps * 10, || model.sample(&x[..20 * 12], &mut rng).map(|_| ()))?;
     }
     if run("env") {
         env.reset(&mut rng)?;

@@ -17,6 +17,7 @@
 //! - [`rng`]: the seeded generator every random draw comes from.
 //! - [`constraint`]: the `Constraint` trait (`g <= 0` satisfied), high-order CBFs, CLFs.
 //! - [`lagrange`]: multipliers (augmented Lagrangian, gradient ascent).
+//! - [`model`]: learned dynamics models (the probabilistic ensemble of MBPPO-Lag).
 //! - [`buffer`]: column-wise replay memories with Rust-side batch gathering.
 //! - [`algo`]: NLBAC (agent, update, switching rule, trainer).
 //! - [`record`]: `progress.csv` rows.
@@ -45,6 +46,7 @@ pub mod constraint;
 pub mod env;
 pub mod error;
 pub mod lagrange;
+pub mod model;
 pub mod nn;
 pub mod ode;
 pub mod optim;

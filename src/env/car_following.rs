@@ -33,6 +33,7 @@
 
 use rand_distr::{Distribution, Normal};
 
+use super::signals::{check_vector, Signals, TransitionSignals};
 use super::{Env, EnvSpec, Step};
 use crate::{NlbacError, Result};
 
@@ -151,15 +152,8 @@ pub fn drift(state: &[f64; STATE_DIM], t: f64) -> [f64; STATE_DIM] {
     f
 }
 
-/// The signals of a new state and the action that led to it.
-struct Signals {
-    reward: f64,
-    lyapunov_cost: f64,
-    safety_cost: f64,
-    violations: u32,
-    reached: bool,
-}
-
+/// The signals of a new state and the action `u` that led to it (shared by
+/// [`Env::step`] and [`TransitionSignals::signals`], so both agree bit for bit).
 fn signals(state: &[f64; STATE_DIM], u: f64) -> Signals {
     let d = gap_3_4(state);
     let lyapunov_cost = (d - D_DESIRED).abs();
@@ -182,6 +176,20 @@ fn signals(state: &[f64; STATE_DIM], u: f64) -> Signals {
         safety_cost,
         violations,
         reached,
+    }
+}
+
+impl TransitionSignals for CarFollowing {
+    /// Depends on `next_state` and `action[0]` only; `state` is checked for
+    /// shape and finiteness but does not enter (car following measures every
+    /// signal after the step).
+    fn signals(&self, state: &[f64], action: &[f64], next_state: &[f64]) -> Result<Signals> {
+        check_vector("car-following transition state", state, STATE_DIM)?;
+        check_vector("car-following transition action", action, ACT_DIM)?;
+        check_vector("car-following transition next_state", next_state, STATE_DIM)?;
+        let mut next = [0.0; STATE_DIM];
+        next.copy_from_slice(next_state);
+        Ok(signals(&next, action[0]))
     }
 }
 

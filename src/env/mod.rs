@@ -10,8 +10,9 @@
 //! The only environment so far is [`CarFollowing`], the paper's "Simulated
 //! Car Following" task reproduced bit for bit in `f64` (see
 //! [`car_following`]). [`make_env`] builds an environment from its CLI name,
-//! and [`replay`] steps an environment through a recorded action sequence
-//! (the `nlbac replay` sub-command).
+//! [`replay`] steps an environment through a recorded action sequence
+//! (the `nlbac replay` sub-command), and [`signals`] computes reward and
+//! costs of a predicted transition in closed form (for learned models).
 //!
 //! Conventions shared by all environments:
 //! - states are unscaled (SI units: metres, m/s) and `f64`;
@@ -22,7 +23,9 @@
 
 pub mod car_following;
 pub mod replay;
+pub mod signals;
 
+pub use signals::{make_signals, Signals, TransitionSignals};
 pub use car_following::{
     gap_3_4, gap_4_5, lyapunov_input, CarFollowing, D_DESIRED, POS_SCALE, VEL_SCALE, VIOLATION_GAP,
 };

@@ -30,6 +30,16 @@ pub enum CostSignal {
     Violations,
 }
 
+impl CostSignal {
+    /// This signal's value, given a step's safety cost and violation count.
+    pub fn pick(self, safety_cost: f64, violations: u32) -> f64 {
+        match self {
+            CostSignal::SafetyCost => safety_cost,
+            CostSignal::Violations => violations as f64,
+        }
+    }
+}
+
 /// The part shared by all three methods: data collection, GAE, networks,
 /// value fitting and the constraint `J_c <= cost_limit`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

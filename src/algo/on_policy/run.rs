@@ -41,7 +41,8 @@ use super::config::CostSignal;
 use super::nets::{OnPolicyNets, ValueFit};
 use crate::algo::{EpisodeRecord, TrainingRun};
 use crate::checkpoint::{self, CheckpointMeta};
-use crate::env::Env;
+use crate::env::{Env, Step};
+use crate::nn::gaussian::DiagGaussianPolicy;
 use crate::error::{NlbacError, Result};
 use crate::record::Row;
 use crate::rng::{seeded, standard_normal_f32, SeedRng};
@@ -128,46 +129,19 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
     pub fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
         let core = A::core(&self.cfg).clone();
         let episode_start = Instant::now();
-        let act_dim = self.action_low.len();
-        let obs_dim = self.buffer.obs_dim();
-        let mut obs = self.env.reset(&mut self.rng)?;
-        let (mut reward, mut violations, mut safety_cost, mut lyapunov_cost, mut reached, mut cost) = (0.0, 0u64, 0.0, 0.0, 0u64, 0.0);
-        let mut steps = 0usize;
-        loop {
-            let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-            let obs_t = Tensor::from_vec(obs32.clone(), (1, obs_dim), &Device::Cpu)?;
-            let eps = Tensor::from_vec(standard_normal_f32(&mut self.rng, act_dim), (1, act_dim), &Device::Cpu)?;
-            let raw = self.nets.policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
-            if let Some(bad) = raw.iter().find(|v| !v.is_finite()) {
-                return Err(NlbacError::NonFinite(format!("episode {}: the policy produced action {bad}", self.episode)));
-            }
-            let action: Vec<f64> = raw
-                .iter()
-                .zip(self.action_low.iter().zip(&self.action_high))
-                .map(|(&a, (&lo, &hi))| (a as f64).clamp(lo, hi))
-                .collect();
-            let step = self.env.step(&action)?;
-            let c = match core.cost_signal {
-                CostSignal::SafetyCost => step.safety_cost,
-                CostSignal::Violations => step.violations as f64,
-            };
-            self.buffer.push(&obs32, &raw, step.reward, c)?;
-            reward += step.reward;
-            violations += step.violations as u64;
-            safety_cost += step.safety_cost;
-            lyapunov_cost += step.lyapunov_cost;
-            reached += step.reached as u64;
-            cost += c;
-            self.total_steps += 1;
-            steps += 1;
-            on_step(steps, self.updates);
-            obs = step.obs;
-            if step.done || step.terminated {
-                let last: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-                self.buffer.finish_path(&last, !step.terminated)?;
-                break;
-            }
-        }
+        let updates = self.updates;
+        let totals = collect_episode(
+            &self.nets.policy,
+            self.env.as_mut(),
+            &mut self.rng,
+            &mut self.buffer,
+            core.cost_signal,
+            (&self.action_low, &self.action_high),
+            self.episode,
+            &mut |k| on_step(k, updates),
+            &mut |_| Ok(()),
+        )?;
+        self.total_steps += totals.steps as u64;
 
         let mut update: Option<(f64, Vec<f64>, ValueFit)> = None;
         if self.buffer.len() >= core.epoch_steps {
@@ -181,18 +155,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
 
         let episode = self.episode;
         self.episode += 1;
-        let mut row = Row::default();
-        row.push("episode", episode)
-            .push("steps", steps)
-            .push("total_steps", self.total_steps)
-            .push("updates", self.updates)
-            .push("reward", reward)
-            .push("violations", violations)
-            .push("safety_cost", safety_cost)
-            .push("lyapunov_cost", lyapunov_cost)
-            .push("reached", reached)
-            .push("backup_steps", 0)
-            .push("cost", cost);
+        let mut row = totals.leading_row(episode, self.total_steps, self.updates);
         for (name, v) in A::STATE_COLUMNS.iter().zip(self.actor.state_values()) {
             row.push(*name, v);
         }
@@ -214,7 +177,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         let done_updates = if update.is_some() { 1.0 } else { 0.0 };
         row.push("updates_per_second", format!("{:.3}", done_updates / secs.max(1e-9)));
         row.push("wall_seconds", format!("{:.3}", self.wall_seconds()));
-        Ok(EpisodeRecord { row, reward, violations })
+        Ok(EpisodeRecord { row, reward: totals.reward, violations: totals.violations })
     }
 
     /// Write the checkpoint into `dir` (atomically).
@@ -263,6 +226,114 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         run.buffer.import(&ck, ROLLOUT, rollout)?;
         Ok(run)
     }
+}
+
+/// The sums of one real episode (the leading `progress.csv` columns).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EpisodeTotals {
+    /// Steps taken.
+    pub steps: usize,
+    /// Summed reward.
+    pub reward: f64,
+    /// Summed violation count.
+    pub violations: u64,
+    /// Summed safety cost.
+    pub safety_cost: f64,
+    /// Summed Lyapunov cost.
+    pub lyapunov_cost: f64,
+    /// Steps in the goal region.
+    pub reached: u64,
+    /// Summed cost signal (what the constraint sees).
+    pub cost: f64,
+}
+
+impl EpisodeTotals {
+    /// The row's leading columns `episode, steps, total_steps, updates,
+    /// reward, violations, safety_cost, lyapunov_cost, reached, backup_steps`
+    /// (always 0) and `cost`.
+    pub fn leading_row(&self, episode: u64, total_steps: u64, updates: u64) -> Row {
+        let mut row = Row::default();
+        row.push("episode", episode)
+            .push("steps", self.steps)
+            .push("total_steps", total_steps)
+            .push("updates", updates)
+            .push("reward", self.reward)
+            .push("violations", self.violations)
+            .push("safety_cost", self.safety_cost)
+            .push("lyapunov_cost", self.lyapunov_cost)
+            .push("reached", self.reached)
+            .push("backup_steps", 0)
+            .push("cost", self.cost);
+        row
+    }
+}
+
+/// One real transition, as model-based methods record it.
+pub struct RealTransition<'a> {
+    /// The unscaled state the action was taken in.
+    pub state: &'a [f64],
+    /// The time before the step, seconds.
+    pub time: f64,
+    /// The action the env received (clipped to the box).
+    pub action: &'a [f64],
+    /// What the step returned (the new state included).
+    pub step: &'a Step,
+}
+
+/// Run one real episode of `policy` in `env` (see the module docs for the
+/// sampling, clipping and cost conventions), storing every step in `buffer`
+/// and finishing its path. `episode` names the episode in errors; `on_step`
+/// gets the step count after every step, `on_transition` every transition.
+#[allow(clippy::too_many_arguments)]
+pub fn collect_episode(
+    policy: &DiagGaussianPolicy,
+    env: &mut dyn Env,
+    rng: &mut SeedRng,
+    buffer: &mut RolloutBuffer,
+    cost_signal: CostSignal,
+    (low, high): (&[f64], &[f64]),
+    episode: u64,
+    on_step: &mut dyn FnMut(usize),
+    on_transition: &mut dyn FnMut(&RealTransition) -> Result<()>,
+) -> Result<EpisodeTotals> {
+    let act_dim = low.len();
+    let obs_dim = buffer.obs_dim();
+    let mut obs = env.reset(rng)?;
+    let mut t = EpisodeTotals::default();
+    loop {
+        let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+        let obs_t = Tensor::from_vec(obs32.clone(), (1, obs_dim), &Device::Cpu)?;
+        let eps = Tensor::from_vec(standard_normal_f32(rng, act_dim), (1, act_dim), &Device::Cpu)?;
+        let raw = policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
+        if let Some(bad) = raw.iter().find(|v| !v.is_finite()) {
+            return Err(NlbacError::NonFinite(format!("episode {episode}: the policy produced action {bad}")));
+        }
+        let action = clip_action(&raw, low, high);
+        let (state, time) = (env.state().to_vec(), env.time());
+        let step = env.step(&action)?;
+        on_transition(&RealTransition { state: &state, time, action: &action, step: &step })?;
+        let c = cost_signal.pick(step.safety_cost, step.violations);
+        buffer.push(&obs32, &raw, step.reward, c)?;
+        t.reward += step.reward;
+        t.violations += step.violations as u64;
+        t.safety_cost += step.safety_cost;
+        t.lyapunov_cost += step.lyapunov_cost;
+        t.reached += step.reached as u64;
+        t.cost += c;
+        t.steps += 1;
+        on_step(t.steps);
+        obs = step.obs;
+        if step.done || step.terminated {
+            let last: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+            buffer.finish_path(&last, !step.terminated)?;
+            return Ok(t);
+        }
+    }
+}
+
+/// The raw policy sample clipped to the box `[low, high]`, in f64.
+pub fn clip_action(raw: &[f32], low: &[f64], high: &[f64]) -> Vec<f64> {
+    raw.iter().zip(low.iter().zip(high)).map(|(&a, (&lo, &hi))| (a as f64).clamp(lo, hi)).collect()
 }
 
 impl<A: ActorUpdate> TrainingRun for OnPolicyRun<A> {
