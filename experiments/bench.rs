@@ -15,7 +15,7 @@ use nlbac::algo::nlbac::train::{agent_spec, default_constraints};
 use nlbac::algo::nlbac::{NlbacAgent, NlbacConfig, UpdateInputs, UpdateNoise};
 use nlbac::buffer::{ReplayMemory, Transition, TransitionDims};
 use nlbac::env::{make_env, Env};
-use nlbac::model::{Ensemble, EnsembleConfig};
+use nlbac::model::{Ensemble, EnsembleConfig, Members};
 use nlbac::rng::{seeded, standard_normal_f32, SeedRng};
 use rand::Rng;
 
@@ -106,7 +106,7 @@ fn main() -> nlbac::Result<()> {
         let x: Vec<f32> = (0..3200 * 12).map(|_| rng.random_range(-1.0..1.0f32)).collect();
         let y: Vec<f32> = (0..3200 * 10).map(|_| rng.random_range(-0.1..0.1f32)).collect();
         time("ensemble fit, 1 epoch (2560 train + 640 holdout rows)", reps.min(10), || model.fit(&x, &y, &mut rng).map(|_| ()))?;
-        time("ensemble sample (20 rows, all 8 members)", reps * 10, || model.sample(&x[..20 * 12], &mut rng).map(|_| ()))?;
+        time("ensemble sample (20 rows, all 8 members)", reps * 10, || model.sample(&x[..20 * 12], Members::RandomElite, &mut rng).map(|_| ()))?;
     }
     if run("env") {
         env.reset(&mut rng)?;

@@ -2,6 +2,7 @@
 //!
 //! - [`nlbac`]: the paper's method (Algorithm 2).
 //! - [`on_policy`]: PPO-Lagrangian, TRPO-Lagrangian and CPO on one shared core.
+//! - [`mbppo_lag`]: MBPPO-Lagrangian, PPO-Lag on a learned dynamics ensemble.
 //! - [`registry`]: algorithm names -> configs, fresh runs, resumed runs and
 //!   trained controllers loaded from checkpoints.
 //!
@@ -11,6 +12,7 @@
 //! `reproduce_fig1` treat all methods alike and write the same
 //! `progress.csv` columns.
 
+pub mod mbppo_lag;
 pub mod nlbac;
 pub mod on_policy;
 pub mod registry;

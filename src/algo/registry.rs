@@ -8,6 +8,7 @@ use serde_json::Value;
 
 use super::nlbac::train::{agent_spec, default_constraints, ALGO as NLBAC};
 use super::nlbac::{NlbacAgent, NlbacConfig, NlbacController, NlbacTrainer};
+use super::mbppo_lag::{self, MBPPO_LAG};
 use super::on_policy::{self, Cpo, PpoLag, TrpoLag, CPO, PPO_LAG, TRPO_LAG};
 use super::{Controller, TrainingRun};
 use crate::checkpoint;
@@ -16,7 +17,7 @@ use crate::error::{NlbacError, Result};
 use crate::rng::seeded;
 
 /// The algorithms `nlbac train` knows.
-pub const ALGOS: &[&str] = &[NLBAC, PPO_LAG, TRPO_LAG, CPO];
+pub const ALGOS: &[&str] = &[NLBAC, PPO_LAG, TRPO_LAG, CPO, MBPPO_LAG];
 
 fn unknown(algo: &str) -> NlbacError {
     NlbacError::InvalidArgument(format!("unknown algorithm `{algo}`; known: {}", ALGOS.join(", ")))
@@ -46,6 +47,7 @@ pub fn resolve_config(algo: &str, file: Option<&Path>) -> Result<Value> {
         PPO_LAG => on_policy::resolve_config::<PpoLag>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         TRPO_LAG => on_policy::resolve_config::<TrpoLag>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         CPO => on_policy::resolve_config::<Cpo>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
+        MBPPO_LAG => mbppo_lag::resolve_config(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         other => Err(unknown(other)),
     }
 }
@@ -57,6 +59,7 @@ pub fn start_run(algo: &str, env: &str, config: &Value, seed: u64) -> Result<Box
         PPO_LAG => on_policy::start_run::<PpoLag>(config, env, seed),
         TRPO_LAG => on_policy::start_run::<TrpoLag>(config, env, seed),
         CPO => on_policy::start_run::<Cpo>(config, env, seed),
+        MBPPO_LAG => mbppo_lag::start_run(config, env, seed),
         other => Err(unknown(other)),
     }
 }
@@ -72,6 +75,7 @@ pub fn resume_run(algo: &str, env: &str, config: &Value, dir: &Path) -> Result<B
         PPO_LAG => on_policy::resume_run::<PpoLag>(config, env, dir),
         TRPO_LAG => on_policy::resume_run::<TrpoLag>(config, env, dir),
         CPO => on_policy::resume_run::<Cpo>(config, env, dir),
+        MBPPO_LAG => mbppo_lag::resume_run(config, env, dir),
         other => Err(unknown(other)),
     }
 }
@@ -93,6 +97,7 @@ pub fn load_controller(path: &Path) -> Result<(Box<dyn Controller>, Box<dyn Env>
         PPO_LAG => on_policy::load_controller::<PpoLag>(&checkpoint::load(path)?),
         TRPO_LAG => on_policy::load_controller::<TrpoLag>(&checkpoint::load(path)?),
         CPO => on_policy::load_controller::<Cpo>(&checkpoint::load(path)?),
+        MBPPO_LAG => mbppo_lag::load_controller(&checkpoint::load(path)?),
         other => Err(NlbacError::checkpoint(path, format!("holds algorithm `{other}`, which this build cannot run; known: {}", ALGOS.join(", ")))),
     }
 }

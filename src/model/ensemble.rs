@@ -252,6 +252,15 @@ impl FitReport {
     }
 }
 
+/// Which member predicts each row of [`Ensemble::sample`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Members<'a> {
+    /// A uniformly drawn elite per row (imagined training rollouts).
+    RandomElite,
+    /// `m[r]` for row `r` (validation rollouts, one member each).
+    Fixed(&'a [usize]),
+}
+
 struct Layer {
     /// `(E, in, out)`.
     weight: Var,
@@ -529,16 +538,21 @@ impl Ensemble {
         })
     }
 
-    /// Sample next-step targets for raw inputs `x (B, in)` (row-major): for
-    /// each row an elite drawn uniformly from `rng`, then
-    /// `mu + exp(lv / 2) eps` with `eps ~ N(0, I)` from `rng`. Returns
-    /// `(B, d)` row-major. All members are evaluated (one batched forward);
-    /// each row uses its drawn elite's output.
-    pub fn sample(&self, x: &[f32], rng: &mut SeedRng) -> Result<Vec<f32>> {
+    /// Sample next-step targets for raw inputs `x (B, in)` (row-major):
+    /// row `r` uses member `members.member(r)` (an elite drawn uniformly from
+    /// `rng`, or a fixed member), then `mu + exp(lv / 2) eps` with
+    /// `eps ~ N(0, I)` from `rng`. Returns `(B, d)` row-major. All members are
+    /// evaluated in one batched forward; each row keeps its member's output.
+    pub fn sample(&self, x: &[f32], members: Members, rng: &mut SeedRng) -> Result<Vec<f32>> {
         if x.len() % self.in_dim != 0 {
             return Err(NlbacError::shape("ensemble sample inputs", format!("a multiple of {}", self.in_dim), x.len()));
         }
         let b = x.len() / self.in_dim;
+        if let Members::Fixed(m) = members {
+            if m.len() != b || m.iter().any(|&k| k >= self.cfg.members) {
+                return Err(NlbacError::InvalidArgument(format!("ensemble sample: members {m:?} for {b} rows of {} members", self.cfg.members)));
+            }
+        }
         let all: Vec<usize> = (0..b).collect();
         let rows: Vec<&[usize]> = vec![&all; self.cfg.members];
         let (mu, lv) = self.forward(&self.gather(x, &rows)?)?;
@@ -547,7 +561,10 @@ impl Ensemble {
         let d = self.out_dim;
         let mut out = Vec::with_capacity(b * d);
         for r in 0..b {
-            let k = self.elites[rng.random_range(0..self.elites.len())];
+            let k = match members {
+                Members::RandomElite => self.elites[rng.random_range(0..self.elites.len())],
+                Members::Fixed(m) => m[r],
+            };
             let eps = standard_normal_f32(rng, d);
             let base = (k * b + r) * d;
             for j in 0..d {
@@ -558,23 +575,6 @@ impl Ensemble {
             return Err(NlbacError::NonFinite(format!("ensemble sample row {} dim {} is {}", i / d, i % d, out[i])));
         }
         Ok(out)
-    }
-
-    /// Like [`Ensemble::sample`] but every row uses member `k` (validation rollouts).
-    pub fn sample_member(&self, k: usize, x: &[f32], rng: &mut SeedRng) -> Result<Vec<f32>> {
-        if x.len() % self.in_dim != 0 {
-            return Err(NlbacError::shape("ensemble sample inputs", format!("a multiple of {}", self.in_dim), x.len()));
-        }
-        let b = x.len() / self.in_dim;
-        let mut xs = x.to_vec();
-        for row in xs.chunks_mut(self.in_dim) {
-            self.scaler.apply(row);
-        }
-        let (mu, lv) = self.forward_member(k, &Tensor::from_vec(xs, (b, self.in_dim), &Device::Cpu)?)?;
-        let mu = mu.flatten_all()?.to_vec1::<f32>()?;
-        let lv = lv.flatten_all()?.to_vec1::<f32>()?;
-        let eps = standard_normal_f32(rng, mu.len());
-        Ok(mu.iter().zip(&lv).zip(&eps).map(|((m, l), e)| m + (0.5 * l).exp() * e).collect())
     }
 
     /// Weights (`prefix.layer{l}.weight (E, in, out)`, `.bias (E, 1, out)`),

@@ -8,4 +8,4 @@
 
 pub mod ensemble;
 
-pub use ensemble::{select_elites, EarlyStopping, Ensemble, EnsembleConfig, FitReport, Scaler};
+pub use ensemble::{select_elites, EarlyStopping, Ensemble, EnsembleConfig, FitReport, Members, Scaler};

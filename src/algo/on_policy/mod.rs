@@ -89,7 +89,12 @@ pub fn load_controller<A: ActorUpdate>(ck: &Checkpoint) -> Result<(Box<dyn Contr
     ck.expect_kind(A::ALGO, &ck.meta.env)?;
     let cfg: A::Config = serde_json::from_value(ck.meta.config.clone())
         .map_err(|e| NlbacError::checkpoint(&ck.path, format!("its {} config does not parse: {e}", A::ALGO)))?;
-    let core = A::core(&cfg);
+    policy_controller(ck, A::core(&cfg))
+}
+
+/// The Gaussian policy (`pi.*`, widths from `core`) stored in `ck` as a
+/// controller, and its environment; any method built on [`OnPolicyNets`](nets::OnPolicyNets).
+pub fn policy_controller(ck: &Checkpoint, core: &OnPolicyConfig) -> Result<(Box<dyn Controller>, Box<dyn Env>)> {
     let env = make_env(&ck.meta.env)?;
     let spec = env.spec().clone();
     let init = Init::XavierUniform { gain: core.init_gain };
