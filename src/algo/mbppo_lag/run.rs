@@ -132,6 +132,13 @@ fn trainable(nets: &OnPolicyNets) -> Vec<candle_core::Var> {
     vars
 }
 
+/// How many validation returns beat the previous validation's, member by
+/// member (strictly higher; the validation rule keeps the update when this
+/// reaches `validation_min_improved`).
+pub fn improved_count(returns: &[f64], previous: &[f64]) -> usize {
+    returns.iter().zip(previous).filter(|(new, old)| new > old).count()
+}
+
 fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
@@ -234,7 +241,7 @@ impl MbppoLagRun {
             let val = imagination.rollouts(&self.nets.policy, &self.model, elites.len(), Members::Fixed(&elites), &mut seeded(validation_seed), None)?;
             imagine_seconds += t2.elapsed().as_secs_f64();
             if let Some(base) = &baseline {
-                let improved = val.returns.iter().zip(base).filter(|(new, old)| new > old).count();
+                let improved = improved_count(&val.returns, base);
                 improved_last = improved as f64;
                 if improved < self.cfg.validation_min_improved {
                     restore(&self.nets, &saved)?;

@@ -1,0 +1,398 @@
+//! MBPPO-Lagrangian (`nlbac::algo::mbppo_lag`) and its dynamics ensemble
+//! (`nlbac::model::ensemble`): closed-form signals equal `step`'s on real
+//! transitions; the ensemble fits a known linear system, its batched forward
+//! equals the per-member forward, early stopping stops and the elites are
+//! the lowest holdout MSEs; and short `nlbac train` runs (tiny nets, one- or
+//! two-episode epochs) are deterministic, write the common columns, resume
+//! bit for bit, checkpoint the ensemble with its scaler, evaluate, and reject
+//! bad configs by name.
+
+mod common;
+use common::{single_threaded, TempDir};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use nlbac::algo::mbppo_lag::run::improved_count;
+use nlbac::algo::registry::{resolve_config, ALGOS};
+use nlbac::checkpoint;
+use nlbac::cli::eval::evaluate;
+use nlbac::cli::train::{run_train, TrainOptions};
+use nlbac::env::{make_env, make_signals};
+use nlbac::model::{select_elites, EarlyStopping, Ensemble, EnsembleConfig, Members};
+use nlbac::rng::seeded;
+use rand::Rng;
+
+const TIMING: [&str; 2] = ["updates_per_second", "wall_seconds"];
+/// Columns holding wall times (differ between identical runs).
+const SECONDS: [&str; 5] = ["wall_seconds", "updates_per_second", "model_fit_seconds", "imagine_seconds", "update_seconds"];
+const COMMON: [&str; 10] =
+    ["episode", "steps", "total_steps", "updates", "reward", "violations", "safety_cost", "lyapunov_cost", "reached", "backup_steps"];
+
+// ---------------------------------------------------------------------------
+// Signals of a transition
+// ---------------------------------------------------------------------------
+
+#[test]
+fn closed_form_signals_equal_what_step_returns_on_real_transitions() {
+    let mut env = make_env("car-following").unwrap();
+    let sig = make_signals("car-following").unwrap();
+    let mut rng = seeded(3);
+    let (mut violated, mut reached, mut steps) = (0, 0, 0);
+    for episode in 0..6 {
+        env.reset(&mut rng).unwrap();
+        loop {
+            // Alternate strategies so that gaps close (violations) and pass 9.5 (goal).
+            let u = match episode % 3 {
+                0 => rng.random_range(-3.0..3.0),
+                1 => 3.0,
+                _ => -3.0,
+            };
+            let before = env.state().to_vec();
+            let step = env.step(&[u]).unwrap();
+            let s = sig.signals(&before, &[u], &step.state).unwrap();
+            assert_eq!(s.reward.to_bits(), step.reward.to_bits());
+            assert_eq!(s.safety_cost.to_bits(), step.safety_cost.to_bits());
+            assert_eq!(s.lyapunov_cost.to_bits(), step.lyapunov_cost.to_bits());
+            assert_eq!((s.violations, s.reached), (step.violations, step.reached));
+            violated += (step.violations > 0) as usize;
+            reached += step.reached as usize;
+            steps += 1;
+            if step.done {
+                break;
+            }
+        }
+    }
+    assert!(violated > 10 && reached > 10 && violated < steps, "the episodes must cover violations ({violated}) and the goal ({reached})");
+    assert!(sig.signals(&[0.0; 9], &[0.0], &[0.0; 10]).is_err(), "a short state is an error");
+    let err = sig.signals(&[0.0; 10], &[f64::NAN], &[0.0; 10]).unwrap_err().to_string();
+    assert!(err.contains("action"), "{err}");
+}
+
+// ---------------------------------------------------------------------------
+// The ensemble
+// ---------------------------------------------------------------------------
+
+fn small(members: usize, elites: usize, hidden: usize, max_epochs: usize) -> EnsembleConfig {
+    EnsembleConfig { members, elites, hidden: vec![hidden, hidden], weight_decay: vec![0.0, 0.0, 0.0], max_epochs_per_fit: max_epochs, ..EnsembleConfig::default() }
+}
+
+#[test]
+fn a_single_member_fits_a_known_linear_system() {
+    single_threaded();
+    let mut rng = seeded(1);
+    // y = A x + b, x in R^3, y in R^2, inputs far from standardised (the scaler must handle it).
+    let a = [[0.5, -1.0, 0.25], [2.0, 0.0, -0.5]];
+    let b = [0.1, -0.2];
+    let n = 3000;
+    let x: Vec<f32> = (0..n * 3).map(|i| rng.random_range(-1.0..1.0f32) * [10.0, 1.0, 0.1][i % 3] + 5.0).collect();
+    let mut y: Vec<f32> = Vec::with_capacity(n * 2);
+    for r in 0..n {
+        for j in 0..2 {
+            y.push(((0..3).map(|k| a[j][k] * x[r * 3 + k] as f64).sum::<f64>() + b[j]) as f32);
+        }
+    }
+    let var_y = {
+        let m = y.iter().map(|&v| v as f64).sum::<f64>() / y.len() as f64;
+        y.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / y.len() as f64
+    };
+    let cfg = EnsembleConfig { patience: 20, ..small(1, 1, 32, 150) };
+    let mut model = Ensemble::new(&cfg, 3, 2, &mut rng).unwrap();
+    let rep = model.fit(&x, &y, &mut rng).unwrap();
+    assert_eq!((rep.train_rows, rep.holdout_rows), (2400, 600));
+    assert!(rep.holdout_mse[0] < 1e-2 * var_y, "holdout MSE {} vs target variance {var_y}", rep.holdout_mse[0]);
+    // The scaler was fit on the training split: means near 5, stds near 10/sqrt(3), ...
+    assert!((model.scaler().mean[0] - 5.0).abs() < 0.5 && (model.scaler().std[0] - 5.77).abs() < 0.3, "{:?}", model.scaler());
+    // Fresh points: the mean prediction (noise-free: the learned variance is tiny) is close.
+    let q = [7.0f32, 4.5, 5.05];
+    let want: Vec<f64> = (0..2).map(|j| (0..3).map(|k| a[j][k] * q[k] as f64).sum::<f64>() + b[j]).collect();
+    let got = model.sample(&q, Members::Fixed(&[0]), &mut rng).unwrap();
+    for j in 0..2 {
+        assert!((got[j] as f64 - want[j]).abs() < 0.15, "prediction {got:?} vs {want:?}");
+    }
+}
+
+#[test]
+fn the_batched_forward_equals_the_per_member_forward_and_bounds_the_log_variance() {
+    single_threaded();
+    let mut rng = seeded(2);
+    let cfg = EnsembleConfig { hidden: vec![16, 16, 16], weight_decay: vec![1e-4; 4], ..small(5, 3, 16, 1) };
+    let model = Ensemble::new(&cfg, 4, 3, &mut rng).unwrap();
+    let (e, b) = (5, 7);
+    // Large inputs push the raw log-variance far past both bounds.
+    let x: Vec<f32> = (0..e * b * 4).map(|_| rng.random_range(-3000.0..3000.0f32)).collect();
+    let xt = Tensor::from_vec(x.clone(), (e, b, 4), &Device::Cpu).unwrap();
+    let (mu, lv) = model.forward(&xt).unwrap();
+    assert_eq!(mu.dims(), &[e, b, 3]);
+    for k in 0..e {
+        let xk = xt.get(k).unwrap();
+        let (mk, lk) = model.forward_member(k, &xk).unwrap();
+        for (batched, single) in [(&mu, &mk), (&lv, &lk)] {
+            let p = batched.get(k).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let q = single.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (u, v) in p.iter().zip(&q) {
+                assert!((u - v).abs() <= 1e-5 * (1.0 + v.abs()), "member {k}: {u} vs {v}");
+            }
+        }
+    }
+    let lvs = lv.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // Soft bounds: the upper one can be exceeded by softplus's tail, log(1 + e^-(0.5 + 10)) = 2.8e-5.
+    assert!(lvs.iter().all(|&v| (-10.0..=0.5 + 3e-5).contains(&v)), "log-variance out of the soft bounds");
+    assert!(lvs.iter().any(|&v| v > 0.45) && lvs.iter().any(|&v| v < -9.9), "inputs this large reach both bounds' regions: {lvs:?}");
+    assert!(model.forward(&Tensor::zeros((4, b, 4), DType::F32, &Device::Cpu).unwrap()).is_err(), "wrong member count");
+}
+
+#[test]
+fn early_stopping_stops_after_more_than_patience_epochs_without_relative_improvement() {
+    let mut s = EarlyStopping::new(2, 2, 0.01);
+    assert!(!s.update(&[1.0, 1.0])); // first epoch always improves
+    assert!(!s.update(&[0.995, 0.999])); // < 1 %: no improvement (1)
+    assert!(!s.update(&[0.98, 1.0])); // member 0 improves by 2 %: reset
+    assert!(!s.update(&[0.979, 0.995])); // (1)
+    assert!(!s.update(&[0.979, 0.995])); // (2)
+    assert!(s.update(&[0.979, 0.995]), "the third epoch without improvement exceeds patience 2");
+
+    // A fit on pure noise stops by the rule long before its cap.
+    single_threaded();
+    let mut rng = seeded(4);
+    let x: Vec<f32> = (0..500 * 2).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+    let y: Vec<f32> = (0..500).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+    let mut model = Ensemble::new(&small(2, 1, 8, 500), 2, 1, &mut rng).unwrap();
+    let rep = model.fit(&x, &y, &mut rng).unwrap();
+    assert!(rep.stopped_early && rep.epochs >= 6 && rep.epochs < 500, "{rep:?}");
+    // With a cap below that, the cap ends it.
+    let mut capped = Ensemble::new(&small(2, 1, 8, 3), 2, 1, &mut rng).unwrap();
+    let rep = capped.fit(&x, &y, &mut rng).unwrap();
+    assert!(!rep.stopped_early && rep.epochs == 3, "{rep:?}");
+}
+
+#[test]
+fn elites_are_the_members_with_the_lowest_holdout_mse() {
+    assert_eq!(select_elites(&[0.5, 0.1, 0.3, 0.2, 0.9], 3), vec![1, 3, 2]);
+    assert_eq!(select_elites(&[0.2, 0.2, 0.1], 2), vec![2, 0], "ties go to the lower index");
+    single_threaded();
+    let mut rng = seeded(5);
+    let x: Vec<f32> = (0..400 * 2).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+    let y: Vec<f32> = (0..400).map(|r| x[2 * r] - 0.5 * x[2 * r + 1]).collect();
+    let mut model = Ensemble::new(&small(6, 4, 8, 4), 2, 1, &mut rng).unwrap();
+    let rep = model.fit(&x, &y, &mut rng).unwrap();
+    let mut sorted = rep.holdout_mse.clone();
+    sorted.sort_by(f64::total_cmp);
+    assert_eq!(rep.elites.len(), 4);
+    assert_eq!(model.elites(), rep.elites.as_slice());
+    for (i, &k) in rep.elites.iter().enumerate() {
+        assert_eq!(rep.holdout_mse[k], sorted[i], "elite {i} is member {k}");
+    }
+    assert!(rep.holdout_mse.windows(2).any(|w| w[0] != w[1]), "members differ");
+}
+
+#[test]
+fn ensemble_rejects_bad_data_by_name() {
+    let mut rng = seeded(6);
+    let mut model = Ensemble::new(&small(2, 1, 4, 2), 2, 1, &mut rng).unwrap();
+    let e = model.fit(&[1.0, 2.0, 3.0], &[1.0], &mut rng).unwrap_err().to_string();
+    assert!(e.contains("inputs"), "{e}");
+    let e = model.fit(&[1.0, f32::NAN, 3.0, 4.0], &[1.0, 2.0], &mut rng).unwrap_err().to_string();
+    assert!(e.contains("row 0 feature 1"), "{e}");
+    let e = Ensemble::new(&EnsembleConfig { weight_decay: vec![1e-4], ..EnsembleConfig::default() }, 2, 1, &mut rng).err().unwrap().to_string();
+    assert!(e.contains("weight_decay"), "{e}");
+}
+
+#[test]
+fn validation_counts_strict_improvements_member_by_member() {
+    assert_eq!(improved_count(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], &[0.0, 2.0, 4.0, 3.0, 5.5, 5.0]), 3);
+    assert_eq!(improved_count(&[1.0; 6], &[1.0; 6]), 0);
+}
+
+// ---------------------------------------------------------------------------
+// Training runs through `nlbac train`
+// ---------------------------------------------------------------------------
+
+/// A tiny config: 8-wide nets, a 3-member ensemble, 2 imagined rollouts per update.
+fn tiny(real_steps: usize) -> String {
+    format!(
+        r#"{{"agent": {{"core": {{"epoch_steps": 600, "hidden": [8], "vf_iters": 5}}, "ppo": {{"pi_iters": 5}}}},
+            "model": {{"members": 3, "elites": 2, "hidden": [16], "weight_decay": [2.5e-5, 1e-4], "max_epochs_per_fit": 3}},
+            "real_steps_per_epoch": {real_steps}, "max_megaiters": 3, "validation_min_improved": 1}}"#
+    )
+}
+
+fn opts(out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
+    TrainOptions {
+        algo: "mbppo-lag".into(),
+        env: "car-following".into(),
+        seed: 7,
+        episodes,
+        out: out.to_path_buf(),
+        config: Some(config.to_path_buf()),
+        resume: false,
+        force: false,
+        checkpoint_every,
+        progress: false,
+    }
+}
+
+fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(str::to_string).collect();
+    let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
+    (header, rows)
+}
+
+fn non_timing(path: &Path) -> Vec<BTreeMap<String, String>> {
+    let (header, rows) = read_csv(path);
+    rows.iter().map(|r| header.iter().zip(r).filter(|(h, _)| !SECONDS.contains(&h.as_str())).map(|(h, v)| (h.clone(), v.clone())).collect()).collect()
+}
+
+fn column(path: &Path, name: &str) -> Vec<f64> {
+    let (header, rows) = read_csv(path);
+    let i = header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    rows.iter().map(|r| r[i].parse().unwrap()).collect()
+}
+
+fn bits(path: &Path) -> BTreeMap<String, (Vec<usize>, Vec<u8>)> {
+    let ck = checkpoint::load(path).unwrap();
+    ck.names()
+        .map(|n| {
+            let t = ck.get(n).unwrap();
+            let flat = t.flatten_all().unwrap();
+            let bytes: Vec<u8> = match t.dtype() {
+                DType::F32 => flat.to_vec1::<f32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                DType::F64 => flat.to_vec1::<f64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                DType::I64 => flat.to_vec1::<i64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                DType::U8 => flat.to_vec1::<u8>().unwrap(),
+                other => panic!("unexpected dtype {other:?}"),
+            };
+            (n.to_string(), (t.dims().to_vec(), bytes))
+        })
+        .collect()
+}
+
+fn train(dir: &TempDir, name: &str, real_steps: usize, episodes: u64) -> PathBuf {
+    let cfg = dir.file(&format!("{name}.json"), &tiny(real_steps));
+    let out = dir.path().join(name);
+    assert_eq!(run_train(&opts(&out, &cfg, episodes, 100)).unwrap(), episodes);
+    out
+}
+
+#[test]
+fn registry_knows_mbppo_lag_with_its_defaults() {
+    assert!(ALGOS.contains(&"mbppo-lag"));
+    let v = resolve_config("mbppo-lag", None).unwrap();
+    assert_eq!(v["model"]["members"], 8);
+    assert_eq!(v["model"]["elites"], 6);
+    assert_eq!(v["model"]["weight_decay"].as_array().unwrap().len(), 5);
+    assert_eq!(v["agent"]["ppo"]["clip_ratio"], 0.1);
+    assert_eq!(v["agent"]["core"]["cost_limit"], 2.0);
+    assert_eq!(v["horizon"], 300);
+    assert_eq!(v["validation_min_improved"], 4);
+}
+
+#[test]
+fn configs_name_typos_and_bad_values() {
+    let dir = TempDir::new("configs");
+    for (text, needle) in [
+        (r#"{"modle": {}}"#, "modle"),
+        (r#"{"model": {"elites": 9}}"#, "model.elites"),
+        (r#"{"model": {"hidden": [64], "weight_decay": [1e-4]}}"#, "model.weight_decay"),
+        (r#"{"horizon": 280}"#, "agent.core.epoch_steps"),
+        (r#"{"validation_min_improved": 7}"#, "validation_min_improved"),
+        (r#"{"agent": {"ppo": {"clip_ratio": 2.0}}}"#, "agent.ppo.clip_ratio"),
+        (r#"{"time_input": "tau"}"#, "tau"),
+    ] {
+        let p = dir.file("c.json", text);
+        let e = resolve_config("mbppo-lag", Some(&p)).unwrap_err().to_string();
+        assert!(e.contains(needle), "{text}: {e}");
+    }
+    let p = dir.file("c.json", r#"{"real_steps_per_epoch": 450}"#);
+    let e = run_train(&opts(&dir.path().join("bad"), &p, 1, 1)).unwrap_err().to_string();
+    assert!(e.contains("real_steps_per_epoch"), "{e}");
+}
+
+#[test]
+fn smoke_runs_are_deterministic_and_write_the_common_columns() {
+    let dir = TempDir::new("smoke");
+    let a = train(&dir, "a", 300, 2).join("progress.csv");
+    let b = train(&dir, "b", 300, 2).join("progress.csv");
+    assert_eq!(non_timing(&a), non_timing(&b), "same seed and config, same numbers");
+    let (header, _) = read_csv(&a);
+    assert_eq!(&header[..10], &COMMON);
+    assert_eq!(&header[header.len() - 2..], &TIMING);
+    assert_eq!(column(&a, "model_rows"), vec![300.0, 600.0], "the pool grows by every real step");
+    let megaiters = column(&a, "megaiters");
+    let updates = column(&a, "updates");
+    assert!(megaiters.iter().all(|&m| (1.0..=3.0).contains(&m)), "{megaiters:?}");
+    assert_eq!(updates, vec![megaiters[0], megaiters[0] + megaiters[1]]);
+    for (i, (&rev, &imp)) in column(&a, "reverted").iter().zip(&column(&a, "validation_improved")).enumerate() {
+        if rev == 1.0 {
+            assert!(imp < 1.0, "epoch {i}: reverted with {imp} of 2 improved");
+        }
+    }
+    assert!(column(&a, "model_holdout_mse").iter().all(|v| v.is_finite() && *v > 0.0));
+    assert!(column(&a, "model_epochs").iter().all(|&e| e == 3.0), "tiny cap of 3 epochs");
+    assert!(column(&a, "epoch_cost").iter().all(|v| v.is_finite() && *v >= 0.0));
+}
+
+#[test]
+fn resume_mid_epoch_is_bit_identical_to_an_uninterrupted_run() {
+    let dir = TempDir::new("resume");
+    let cfg = dir.file("cfg.json", &tiny(600));
+    let full = dir.path().join("full");
+    assert_eq!(run_train(&opts(&full, &cfg, 3, 100)).unwrap(), 3);
+    let part = dir.path().join("part");
+    assert_eq!(run_train(&opts(&part, &cfg, 1, 1)).unwrap(), 1);
+    let ck = checkpoint::load(&part.join("checkpoint.safetensors")).unwrap();
+    assert_eq!(ck.meta.state["rollout_steps"], 300, "the epoch's first episode is in the checkpoint");
+    assert_eq!(ck.meta.state["pool_rows"], 300);
+    let mut o = opts(&part, &cfg, 3, 1);
+    o.resume = true;
+    assert_eq!(run_train(&o).unwrap(), 3);
+    assert_eq!(non_timing(&full.join("progress.csv")), non_timing(&part.join("progress.csv")));
+    let (a, b) = (full.join("checkpoint.safetensors"), part.join("checkpoint.safetensors"));
+    assert_eq!(bits(&a), bits(&b), "checkpoints differ");
+    let (ca, cb) = (checkpoint::load(&a).unwrap(), checkpoint::load(&b).unwrap());
+    for key in ["rng", "actor", "model", "updates", "outer_epochs", "total_steps", "pool_rows"] {
+        assert_eq!(ca.meta.state[key], cb.meta.state[key], "state {key}");
+    }
+}
+
+#[test]
+fn checkpoint_holds_the_ensemble_and_its_scaler_and_eval_works() {
+    let dir = TempDir::new("checkpoint");
+    let out = train(&dir, "run", 300, 1);
+    let path = out.join("checkpoint.safetensors");
+    let ck = checkpoint::load(&path).unwrap();
+    assert_eq!((ck.meta.algo.as_str(), ck.meta.episode), ("mbppo-lag", 1));
+    for (name, shape) in [
+        ("pi.linear1.weight", vec![8, 10]),
+        ("v.linear1.weight", vec![8, 10]),
+        ("model.layer0.weight", vec![3, 12, 16]),
+        ("model.layer0.bias", vec![3, 1, 16]),
+        ("model.layer1.weight", vec![3, 16, 20]),
+        ("model.scaler.mean", vec![12]),
+        ("model.scaler.std", vec![12]),
+        ("model_optim.layer0.weight.exp_avg", vec![3, 12, 16]),
+        ("optim.pi.log_std.exp_avg", vec![1]),
+    ] {
+        assert_eq!(ck.tensor(name, &shape).unwrap().dtype(), DType::F32, "{name}");
+    }
+    for (name, shape) in [("pool.state", vec![300, 10]), ("pool.next_state", vec![300, 10]), ("pool.action", vec![300, 1]), ("pool.time", vec![300])] {
+        assert_eq!(ck.tensor(name, &shape).unwrap().dtype(), DType::F64, "{name}");
+    }
+    let std = ck.tensor("model.scaler.std", &[12]).unwrap().to_vec1::<f32>().unwrap();
+    assert!(std.iter().all(|&s| s > 0.0) && std.iter().any(|&s| s != 1.0), "a fitted scaler: {std:?}");
+    assert_eq!(ck.meta.state["model"]["fits"], 1);
+
+    let mut text = Vec::new();
+    let summary = evaluate(&path, 2, 0, false, &mut text).unwrap();
+    assert!(summary["summary"]["reward_mean"].as_f64().unwrap().is_finite());
+
+    // A corrupt checkpoint (the scaler removed) is refused by resume, naming the tensor.
+    let kept: Vec<(String, Tensor)> = ck.names().filter(|n| *n != "model.scaler.std").map(|n| (n.to_string(), ck.get(n).unwrap().clone())).collect();
+    checkpoint::save(&path, &ck.meta, &kept).unwrap();
+    let mut o = opts(&out, &dir.path().join("run.json"), 2, 1);
+    o.resume = true;
+    let e = run_train(&o).unwrap_err().to_string();
+    assert!(e.contains("model.scaler.std"), "{e}");
+}
