@@ -420,7 +420,7 @@ impl Ensemble {
     }
 
     fn check_data(&self, x: &[f32], y: &[f32]) -> Result<usize> {
-        if x.len() % self.in_dim != 0 {
+        if !x.len().is_multiple_of(self.in_dim) {
             return Err(NlbacError::shape("ensemble inputs (row-major)", format!("a multiple of {}", self.in_dim), x.len()));
         }
         let n = x.len() / self.in_dim;
@@ -544,7 +544,7 @@ impl Ensemble {
     /// `eps ~ N(0, I)` from `rng`. Returns `(B, d)` row-major. All members are
     /// evaluated in one batched forward; each row keeps its member's output.
     pub fn sample(&self, x: &[f32], members: Members, rng: &mut SeedRng) -> Result<Vec<f32>> {
-        if x.len() % self.in_dim != 0 {
+        if !x.len().is_multiple_of(self.in_dim) {
             return Err(NlbacError::shape("ensemble sample inputs", format!("a multiple of {}", self.in_dim), x.len()));
         }
         let b = x.len() / self.in_dim;

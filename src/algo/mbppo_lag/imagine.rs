@@ -169,7 +169,7 @@ impl Imagination<'_> {
         n: usize,
         members: Members,
         rng: &mut SeedRng,
-        mut buffer: Option<&mut RolloutBuffer>,
+        buffer: Option<&mut RolloutBuffer>,
     ) -> Result<Imagined> {
         let spec = self.env.spec().clone();
         let (sd, od, ad) = (spec.state_dim, spec.obs_dim, spec.act_dim);
@@ -225,7 +225,7 @@ impl Imagination<'_> {
             }
             t += spec.dt;
         }
-        if let Some(buf) = buffer.as_deref_mut() {
+        if let Some(buf) = buffer {
             for r in 0..n {
                 for k in 0..h {
                     let i = r * h + k;

@@ -8,19 +8,19 @@
 //! 1. fit the ensemble on the whole pool (continuing its training);
 //! 2. megaiters `k = 0, 1, ...` (at most `max_megaiters`):
 //!    a. imagine `agent.core.epoch_steps / horizon` rollouts (random elite
-//!       per step); the PPO batch is these, plus at `k = 0` the epoch's real
-//!       episodes if `mix_real`;
+//!    per step); the PPO batch is these, plus at `k = 0` the epoch's real
+//!    episodes if `mix_real`;
 //!    b. `J_c` for the penalty = the mean cost of every imagined rollout of
-//!       this outer epoch so far (reverted megaiters included);
+//!    this outer epoch so far (reverted megaiters included);
 //!    c. the PPO-Lag update ([`PpoLag`]: penalty step, clipped surrogate)
-//!       and the value fit ([`OnPolicyNets::fit_values`]) on that batch;
+//!    and the value fit ([`OnPolicyNets::fit_values`]) on that batch;
 //!    d. validation: one rollout per elite with that elite alone
-//!       ([`Members::Fixed`]), the same start states and noise at every
-//!       validation of the epoch (common random numbers); at `k = 0` it sets
-//!       the baseline; later, if fewer than `validation_min_improved` elites
-//!       see a higher return than at the last validation, `pi`, `V`, `V_c` are
-//!       restored to their values before this megaiter (the penalty and the
-//!       Adam states are not) and the loop ends.
+//!    ([`Members::Fixed`]), the same start states and noise at every
+//!    validation of the epoch (common random numbers); at `k = 0` it sets
+//!    the baseline; later, if fewer than `validation_min_improved` elites
+//!    see a higher return than at the last validation, `pi`, `V`, `V_c` are
+//!    restored to their values before this megaiter (the penalty and the
+//!    Adam states are not) and the loop ends.
 //!
 //! Randomness: one [`SeedRng`] seeded by the run seed draws, in order, the
 //! policy/`V`/`V_c` weights, the ensemble weights, then everything else in
