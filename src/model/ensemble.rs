@@ -9,6 +9,8 @@
 //! ```text
 //! lv = max_lv - softplus(max_lv - raw);   lv = min_lv + softplus(lv - min_lv)
 //! ```
+//! The bounds are soft: `lv` lies in `[min_lv, max_lv + log(1 + e^-(max_lv -
+//! min_lv))]`, the upper end 2.8e-5 above 0.5 with the defaults.
 //! Inputs are standardised by a [`Scaler`] fit on the training split of each
 //! fit; targets (for dynamics: state deltas `s' - s`) are not scaled.
 //!
