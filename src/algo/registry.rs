@@ -9,6 +9,7 @@ use serde_json::Value;
 use super::nlbac::train::{agent_spec, default_constraints, ALGO as NLBAC};
 use super::nlbac::{NlbacAgent, NlbacConfig, NlbacController, NlbacTrainer};
 use super::lac::{LacAgent, LAC};
+use super::mbppo_lag::{self, MBPPO_LAG};
 use super::on_policy::{self, Cpo, PpoLag, TrpoLag, CPO, PPO_LAG, TRPO_LAG};
 use super::sac::run as off_policy;
 use super::sac_rcbf::{SacRcbfAgent, SAC_RCBF};
@@ -19,7 +20,7 @@ use crate::error::{NlbacError, Result};
 use crate::rng::seeded;
 
 /// The algorithms `nlbac train` knows.
-pub const ALGOS: &[&str] = &[NLBAC, SAC_RCBF, LAC, PPO_LAG, TRPO_LAG, CPO];
+pub const ALGOS: &[&str] = &[NLBAC, SAC_RCBF, MBPPO_LAG, LAC, CPO, PPO_LAG, TRPO_LAG];
 
 fn unknown(algo: &str) -> NlbacError {
     NlbacError::InvalidArgument(format!("unknown algorithm `{algo}`; known: {}", ALGOS.join(", ")))
@@ -51,6 +52,7 @@ pub fn resolve_config(algo: &str, file: Option<&Path>) -> Result<Value> {
         CPO => on_policy::resolve_config::<Cpo>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         LAC => off_policy::resolve_config::<LacAgent>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         SAC_RCBF => off_policy::resolve_config::<SacRcbfAgent>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
+        MBPPO_LAG => mbppo_lag::resolve_config(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
         other => Err(unknown(other)),
     }
 }
@@ -64,6 +66,7 @@ pub fn start_run(algo: &str, env: &str, config: &Value, seed: u64) -> Result<Box
         CPO => on_policy::start_run::<Cpo>(config, env, seed),
         LAC => off_policy::start_run::<LacAgent>(config, env, seed),
         SAC_RCBF => off_policy::start_run::<SacRcbfAgent>(config, env, seed),
+        MBPPO_LAG => mbppo_lag::start_run(config, env, seed),
         other => Err(unknown(other)),
     }
 }
@@ -81,6 +84,7 @@ pub fn resume_run(algo: &str, env: &str, config: &Value, dir: &Path) -> Result<B
         CPO => on_policy::resume_run::<Cpo>(config, env, dir),
         LAC => off_policy::resume_run::<LacAgent>(config, env, dir),
         SAC_RCBF => off_policy::resume_run::<SacRcbfAgent>(config, env, dir),
+        MBPPO_LAG => mbppo_lag::resume_run(config, env, dir),
         other => Err(unknown(other)),
     }
 }
@@ -104,6 +108,7 @@ pub fn load_controller(path: &Path) -> Result<(Box<dyn Controller>, Box<dyn Env>
         CPO => on_policy::load_controller::<Cpo>(&checkpoint::load(path)?),
         LAC => off_policy::load_controller::<LacAgent>(&checkpoint::load(path)?),
         SAC_RCBF => off_policy::load_controller::<SacRcbfAgent>(&checkpoint::load(path)?),
+        MBPPO_LAG => mbppo_lag::load_controller(&checkpoint::load(path)?),
         other => Err(NlbacError::checkpoint(path, format!("holds algorithm `{other}`, which this build cannot run; known: {}", ALGOS.join(", ")))),
     }
 }
