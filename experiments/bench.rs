@@ -3,7 +3,9 @@
 //! no NODE training step), a NODE training step on 32768 samples (forward,
 //! backward, Adam), a policy sample at batch 1 (the acting path), replay
 //! sampling, one epoch of MBPPO-Lag's dynamics-ensemble fit and one
-//! ensemble sample, and one environment step.
+//! ensemble sample, an update of LAC and of SAC-RCBF (both modes) at their
+//! default sizes, a SAC-RCBF GP refit on 2000 labels and one filtered
+//! action, and one environment step.
 //!
 //! `RAYON_NUM_THREADS=1 cargo run --release --example bench -- [--reps N] [--only NAME]`
 //! prints the median and the interquartile range of each, in milliseconds.
@@ -15,7 +17,11 @@ use nlbac::algo::nlbac::train::{agent_spec, default_constraints};
 use nlbac::algo::nlbac::{NlbacAgent, NlbacConfig, UpdateInputs, UpdateNoise};
 use nlbac::buffer::{ReplayMemory, Transition, TransitionDims};
 use nlbac::env::{make_env, Env};
+use nlbac::algo::lac::{LacAgent, LacConfig};
+use nlbac::algo::sac::OffPolicyAgent;
+use nlbac::algo::sac_rcbf::{RcbfMode, SacRcbfAgent, SacRcbfConfig};
 use nlbac::model::{Ensemble, EnsembleConfig, Members};
+use nlbac::rcbf::layer::{SafetyLayer, SafetyLayerConfig};
 use nlbac::rng::{seeded, standard_normal_f32, SeedRng};
 use rand::Rng;
 
@@ -107,6 +113,43 @@ fn main() -> nlbac::Result<()> {
         let y: Vec<f32> = (0..3200 * 10).map(|_| rng.random_range(-0.1..0.1f32)).collect();
         time("ensemble fit, 1 epoch (2560 train + 640 holdout rows)", reps.min(10), || model.fit(&x, &y, &mut rng).map(|_| ()))?;
         time("ensemble sample (20 rows, all 8 members)", reps * 10, || model.sample(&x[..20 * 12], Members::RandomElite, &mut rng).map(|_| ()))?;
+    }
+    if run("lac") {
+        let mut lac = LacAgent::new(LacConfig::default(), env.as_ref(), &mut rng)?;
+        time("lac update (batch 256, [64, 64, 16] critic)", reps, || lac.update(&memory, &mut rng).map(|_| ()))?;
+    }
+    if run("sac-rcbf") {
+        for mode in [RcbfMode::Baseline, RcbfMode::Diff] {
+            let mut cfg = SacRcbfConfig { mode, ..SacRcbfConfig::default() };
+            cfg.safety.gp_capacity = 2000;
+            let mut agent = SacRcbfAgent::new(cfg, env.as_ref(), &mut rng)?;
+            let label = match mode {
+                RcbfMode::Baseline => "sac-rcbf update, baseline (batch 256)",
+                RcbfMode::Diff => "sac-rcbf update, diff, GP prior (batch 256)",
+            };
+            time(label, reps, || agent.update(&memory, &mut rng).map(|_| ()))?;
+        }
+        // The GP on 2000 labels of a random-action rollout: one refit
+        // (eigendecomposition + noise fits) and one filtered action.
+        let mut layer = SafetyLayer::new(SafetyLayerConfig { label_every: 1, ..SafetyLayerConfig::default() }, -3.0, 3.0)?;
+        env.reset(&mut rng)?;
+        for _ in 0..1999 {
+            let (x, t) = (env.state().to_vec(), env.time());
+            let u = rng.random_range(-3.0..3.0);
+            let step = env.step(&[u])?;
+            layer.add_label(&x, u, &step.state, t, 0.02)?;
+            if step.done {
+                env.reset(&mut rng)?;
+            }
+        }
+        let (x, t) = (env.state().to_vec(), env.time());
+        let step = env.step(&[0.0])?;
+        let mut refit = layer.clone();
+        time("sac-rcbf GP refit (2000 labels, 10 dims)", reps.min(5), || {
+            refit = layer.clone();
+            refit.add_label(&x, 0.0, &step.state, t, 0.02).map(|_| ())
+        })?;
+        time("sac-rcbf filtered action (GP 2000 + QP)", reps * 10, || refit.filter(&x, 1.0).map(|_| ()))?;
     }
     if run("env") {
         env.reset(&mut rng)?;

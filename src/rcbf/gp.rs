@@ -32,7 +32,7 @@
 //!
 //! Shapes: inputs are states `(n, dim)` row-major; targets `(n, dim)`.
 
-use faer::{Mat, Side};
+use faer::{Col, Mat, Side};
 
 use crate::error::{NlbacError, Result};
 
@@ -233,7 +233,9 @@ impl DisturbanceGp {
         let mut fitted = Vec::with_capacity(dim);
         for d in 0..dim {
             let y: Vec<f64> = (0..n).map(|r| targets[r * dim + d] / sy[d]).collect();
-            let c: Vec<f64> = (0..n).map(|j| (0..n).map(|r| u[(r, j)] * y[r]).sum()).collect();
+            let yc = Col::<f64>::from_fn(n, |r| y[r]);
+            let uty_d = u.transpose() * &yc;
+            let c: Vec<f64> = (0..n).map(|j| uty_d[j]).collect();
             let nv = match noise {
                 Some(v) => v[d],
                 None => fit_noise(&c, &lam, outputscale[d]),
@@ -266,14 +268,9 @@ impl DisturbanceGp {
         };
         let dim = self.dim;
         let zq: Vec<f64> = x.iter().zip(&f.sx_query).map(|(v, s)| v / s).collect();
-        let kq: Vec<f64> = (0..f.n).map(|r| rbf(&zq, &f.z[r * dim..(r + 1) * dim], f.hyper.lengthscale)).collect();
-        // w = U^T k*, shared by every dimension.
-        let w: Vec<f64> = (0..f.n)
-            .map(|j| {
-                let col = f.u.col(j);
-                (0..f.n).map(|r| col[r] * kq[r]).sum()
-            })
-            .collect();
+        let kq = Col::<f64>::from_fn(f.n, |r| rbf(&zq, &f.z[r * dim..(r + 1) * dim], f.hyper.lengthscale));
+        // w = U^T k*, shared by every dimension (one faer matrix-vector product).
+        let w = f.u.transpose() * &kq;
         let mut mean = Vec::with_capacity(dim);
         let mut std = Vec::with_capacity(dim);
         for d in 0..dim {
