@@ -9,6 +9,8 @@
 //! ```
 //! Other flags: `--seeds N`, `--episodes N`, `--methods nlbac,...` (default:
 //! every registered method),
+//! `--report` (redraw `paper/fig1.*` from `experiments/results/` and rewrite
+//! the generated table and claims of `paper/REPRODUCTION.md`, no training),
 //! `--jobs J` (parallel processes, default: the number of cores),
 //! `--shard K/N` (run only every N-th job starting at the K-th, 1-based, for
 //! job arrays), `--results DIR`, `--figure STEM`.
@@ -39,6 +41,7 @@ struct Args {
     jobs: usize,
     shard: (usize, usize),
     plot_only: bool,
+    report: bool,
     reference_check: bool,
     results: PathBuf,
     figure: PathBuf,
@@ -53,7 +56,7 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         }
     };
     let known = [
-        "--full", "--plot-only", "--reference-check", "--seeds", "--episodes", "--methods", "--jobs", "--shard", "--results", "--figure",
+        "--full", "--plot-only", "--reference-check", "--report", "--seeds", "--episodes", "--methods", "--jobs", "--shard", "--results", "--figure",
     ];
     let mut i = 0;
     while i < argv.len() {
@@ -61,11 +64,12 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         if !known.contains(&a) {
             return Err(bad(format!("unknown argument `{a}`; known: {}", known.join(" "))));
         }
-        i += if matches!(a, "--full" | "--plot-only" | "--reference-check") { 1 } else { 2 };
+        i += if matches!(a, "--full" | "--plot-only" | "--reference-check" | "--report") { 1 } else { 2 };
     }
     let has = |f: &str| argv.iter().any(|a| a == f);
     let reference_check = has("--reference-check");
-    let (mut n_seeds, mut episodes) = if has("--full") {
+    let report = has("--report");
+    let (mut n_seeds, mut episodes) = if has("--full") || report {
         (10, 200)
     } else if reference_check { (3, 60) } else { (2, 25) };
     if let Some(v) = value("--seeds")? {
@@ -93,7 +97,7 @@ fn parse_args(argv: &[String]) -> Result<Args> {
             (k, n)
         }
     };
-    let full = has("--full");
+    let full = has("--full") || report;
     let default_figure = if reference_check {
         "paper/reference_check"
     } else if full {
@@ -110,7 +114,8 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         methods,
         jobs: jobs.max(1),
         shard,
-        plot_only: has("--plot-only"),
+        plot_only: has("--plot-only") || report,
+        report,
         reference_check,
         results: PathBuf::from(value("--results")?.unwrap_or_else(|| default_results.into())),
         figure: PathBuf::from(value("--figure")?.unwrap_or_else(|| default_figure.into())),
@@ -350,5 +355,10 @@ fn orchestrate(argv: &[String]) -> Result<()> {
     let text = serde_json::to_string_pretty(&meta).map_err(|e| NlbacError::json("figure meta", e))?;
     nlbac::util::write_atomic(&args.figure.with_extension("json"), text.as_bytes())?;
     println!("figure: {}.png / .svg", args.figure.display());
+    if args.report {
+        let report = Path::new("paper/REPRODUCTION.md");
+        nlbac::reproduction::update_report(report, &args.results)?;
+        println!("report: {} (generated block rewritten from {})", report.display(), args.results.display());
+    }
     Ok(())
 }

@@ -53,6 +53,7 @@ pub mod optim;
 pub mod rcbf;
 pub mod record;
 pub mod report;
+pub mod reproduction;
 pub mod rng;
 pub mod util;
 
