@@ -121,6 +121,32 @@ impl CheckpointMeta {
             state: serde_json::Value::Null,
         }
     }
+
+    /// Metadata of a training run at `episode` / `step` with its `config`.
+    pub fn for_run(algo: &str, env: &str, seed: u64, episode: u64, step: u64, config: &impl serde::Serialize) -> Result<Self> {
+        let mut meta = Self::new(algo, env, seed);
+        meta.episode = episode;
+        meta.step = step;
+        meta.config = serde_json::to_value(config).map_err(|e| NlbacError::json("config", e))?;
+        Ok(meta)
+    }
+}
+
+/// Check that the side file `side` (e.g. a replay memory) was written at the
+/// same episode and step as the checkpoint `ck`: a save interrupted between
+/// the two files leaves them out of step, and resuming would mix states.
+pub fn check_side_file(side: &Path, ck: &CheckpointMeta) -> Result<()> {
+    let meta = read_metadata_only(side)?;
+    if (meta.episode, meta.step) != (ck.episode, ck.step) {
+        return Err(NlbacError::checkpoint(
+            side,
+            format!(
+                "was written at episode {} step {}, the checkpoint at episode {} step {} (a save was interrupted); restart the run with --force",
+                meta.episode, meta.step, ck.episode, ck.step
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// A loaded checkpoint: its metadata and its tensors, keyed by dotted name.

@@ -337,10 +337,7 @@ impl MbppoLagRun {
 
     /// Write the checkpoint into `dir` (atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
-        let mut meta = CheckpointMeta::new(MBPPO_LAG, &self.env_name, self.seed);
-        meta.episode = self.episode;
-        meta.step = self.total_steps;
-        meta.config = serde_json::to_value(&self.cfg).map_err(|e| NlbacError::json("config", e))?;
+        let mut meta = CheckpointMeta::for_run(MBPPO_LAG, &self.env_name, self.seed, self.episode, self.total_steps, &self.cfg)?;
         meta.state = json!({
             "updates": self.updates,
             "outer_epochs": self.outer_epochs,

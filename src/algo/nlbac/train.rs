@@ -319,11 +319,7 @@ impl NlbacTrainer {
     }
 
     fn meta(&self) -> Result<CheckpointMeta> {
-        let mut meta = CheckpointMeta::new(ALGO, &self.env_name, self.seed);
-        meta.episode = self.episode;
-        meta.step = self.total_steps;
-        meta.config = serde_json::to_value(self.agent.config()).map_err(|e| NlbacError::json("config", e))?;
-        Ok(meta)
+        CheckpointMeta::for_run(ALGO, &self.env_name, self.seed, self.episode, self.total_steps, self.agent.config())
     }
 
     /// Write the checkpoint and both memory side files into `dir` (each atomically).
@@ -362,16 +358,7 @@ impl NlbacTrainer {
         let dims = TransitionDims { obs: run.agent.spec().obs_dim, act: run.agent.spec().act_dim, lyapunov: run.agent.spec().lyapunov_dim };
         let capacity = run.agent.config().replay_capacity;
         for file in [MEMORY_FILE, NODE_MEMORY_FILE] {
-            let side = checkpoint::read_metadata_only(&dir.join(file))?;
-            if (side.episode, side.step) != (ck.meta.episode, ck.meta.step) {
-                return Err(NlbacError::checkpoint(
-                    dir.join(file),
-                    format!(
-                        "was written at episode {} step {}, the checkpoint at episode {} step {} (a save was interrupted); restart the run with --force",
-                        side.episode, side.step, ck.meta.episode, ck.meta.step
-                    ),
-                ));
-            }
+            checkpoint::check_side_file(&dir.join(file), &ck.meta)?;
         }
         run.memory = ReplayMemory::load(&dir.join(MEMORY_FILE), dims, capacity)?;
         run.node_memory = ReplayMemory::load(&dir.join(NODE_MEMORY_FILE), dims, capacity)?;

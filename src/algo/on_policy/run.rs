@@ -182,10 +182,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
 
     /// Write the checkpoint into `dir` (atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
-        let mut meta = CheckpointMeta::new(A::ALGO, &self.env_name, self.seed);
-        meta.episode = self.episode;
-        meta.step = self.total_steps;
-        meta.config = serde_json::to_value(&self.cfg).map_err(|e| NlbacError::json("config", e))?;
+        let mut meta = CheckpointMeta::for_run(A::ALGO, &self.env_name, self.seed, self.episode, self.total_steps, &self.cfg)?;
         meta.state = json!({
             "updates": self.updates,
             "total_steps": self.total_steps,

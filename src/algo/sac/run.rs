@@ -225,11 +225,7 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
     }
 
     fn meta(&self) -> Result<CheckpointMeta> {
-        let mut meta = CheckpointMeta::new(A::ALGO, &self.env_name, self.seed);
-        meta.episode = self.episode;
-        meta.step = self.total_steps;
-        meta.config = serde_json::to_value(self.agent.config()).map_err(|e| NlbacError::json("config", e))?;
-        Ok(meta)
+        CheckpointMeta::for_run(A::ALGO, &self.env_name, self.seed, self.episode, self.total_steps, self.agent.config())
     }
 
     /// Write the memory side file, then the checkpoint, into `dir` (each atomically).
@@ -266,16 +262,7 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
         run.episode = count("episode")?;
         run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
         let side_path = dir.join(MEMORY_FILE);
-        let side = checkpoint::read_metadata_only(&side_path)?;
-        if (side.episode, side.step) != (ck.meta.episode, ck.meta.step) {
-            return Err(NlbacError::checkpoint(
-                side_path,
-                format!(
-                    "was written at episode {} step {}, the checkpoint at episode {} step {} (a save was interrupted); restart the run with --force",
-                    side.episode, side.step, ck.meta.episode, ck.meta.step
-                ),
-            ));
-        }
+        checkpoint::check_side_file(&side_path, &ck.meta)?;
         run.memory = ReplayMemory::load(&side_path, run.dims, A::replay_capacity(run.agent.config()))?;
         Ok(run)
     }
