@@ -202,7 +202,7 @@ impl DisturbanceGp {
     /// skips the fit and uses those variances (checkpoint restore).
     pub fn fit(&mut self, inputs: &[f64], targets: &[f64], noise: Option<&[f64]>) -> Result<()> {
         let dim = self.dim;
-        if dim == 0 || inputs.len() % dim != 0 || inputs.len() != targets.len() {
+        if dim == 0 || !inputs.len().is_multiple_of(dim) || inputs.len() != targets.len() {
             return Err(NlbacError::shape("GP data", format!("(n, {dim}) inputs and targets"), format!("{} and {} values", inputs.len(), targets.len())));
         }
         let n = inputs.len() / dim;

@@ -98,7 +98,7 @@ impl LacConfig {
                 return bad(name, "must be a positive number");
             }
         }
-        if !(self.initial_lambda <= 1.0) {
+        if self.initial_lambda > 1.0 {
             return bad("initial_lambda", "must lie in (0, 1]: lambda is clipped to [0, 1]");
         }
         if !(0.0..=1.0).contains(&self.gamma) {
@@ -107,7 +107,7 @@ impl LacConfig {
         if !(self.tau > 0.0 && self.tau <= 1.0) {
             return bad("tau", "must lie in (0, 1]");
         }
-        if !(self.alpha3.is_finite() && self.alpha3 >= 0.0) || !self.target_entropy.is_finite() {
+        if !(self.alpha3.is_finite() && self.alpha3 >= 0.0 && self.target_entropy.is_finite()) {
             return bad("alpha3/target_entropy", "must be finite (alpha3 >= 0)");
         }
         if self.actor_hidden == 0 || self.lyapunov_hidden.is_empty() || self.lyapunov_hidden.contains(&0) {

@@ -293,7 +293,7 @@ impl NlbacAgent {
 
         // 2. Targets (no gradient).
         let next = self.primary.actor.policy.sample(&b.next_obs, &noise.target)?;
-        let y_q = self.critic.soft_target(&b.reward, &b.mask, gamma, &b.next_obs, &next.action, &next.log_prob, self.primary.actor.alpha)?;
+        let y_q = self.critic.soft_target(b, gamma, &next.action, &next.log_prob, self.primary.actor.alpha)?;
         let discount = b.mask.affine(gamma, 0.0)?;
         let l_next = self.lyapunov_target.forward(&b.next_lyapunov_input)?;
         let y_l = (&b.lyapunov_cost + (&discount * l_next)?)?.detach();

@@ -11,6 +11,7 @@
 use candle_core::Tensor;
 
 use super::actor::{context, finite, named, scalar};
+use crate::buffer::Batch;
 use crate::error::Result;
 use crate::nn::{soft_update, Init, TwinQ};
 use crate::optim::{Adam, AdamConfig};
@@ -40,22 +41,14 @@ impl SacCritic {
         Ok(Self { opt: Adam::new(named("critic", &q), AdamConfig::with_lr(lr)), q, target })
     }
 
-    /// The soft Bellman target `y` `(B, 1)` (detached). `reward`, `mask` and
-    /// `next_log_prob` are `(B, 1)`; `next_action` `(B, act_dim)`.
-    pub fn soft_target(
-        &self,
-        reward: &Tensor,
-        mask: &Tensor,
-        gamma: f64,
-        next_obs: &Tensor,
-        next_action: &Tensor,
-        next_log_prob: &Tensor,
-        alpha: f32,
-    ) -> Result<Tensor> {
-        let q_next = self.target.min_q(next_obs, next_action)?;
+    /// The soft Bellman target `y` `(B, 1)` (detached) of the batch `b`
+    /// (its `reward`, `mask` and `next_obs`); `next_action` `(B, act_dim)`
+    /// and `next_log_prob` `(B, 1)` come from the policy at `s'`.
+    pub fn soft_target(&self, b: &Batch, gamma: f64, next_action: &Tensor, next_log_prob: &Tensor, alpha: f32) -> Result<Tensor> {
+        let q_next = self.target.min_q(&b.next_obs, next_action)?;
         let soft_v = (q_next - next_log_prob.affine(alpha as f64, 0.0)?)?;
-        let discount = mask.affine(gamma, 0.0)?;
-        Ok((reward + (&discount * soft_v)?)?.detach())
+        let discount = b.mask.affine(gamma, 0.0)?;
+        Ok((&b.reward + (&discount * soft_v)?)?.detach())
     }
 
     /// One Adam step on `MSE(Q1(s, a), y) + MSE(Q2(s, a), y)`; returns both

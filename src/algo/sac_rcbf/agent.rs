@@ -192,7 +192,7 @@ impl OffPolicyAgent for SacRcbfAgent {
         } else {
             next.action.clone()
         };
-        let y = self.critic.soft_target(&b.reward, &b.mask, self.cfg.gamma, &b.next_obs, &next_action, &next.log_prob, self.actor.alpha)?;
+        let y = self.critic.soft_target(&b, self.cfg.gamma, &next_action, &next.log_prob, self.actor.alpha)?;
         let (qf1, qf2) = self.critic.step(&b.obs, &b.action, &y, k)?;
 
         let pi = self.actor.policy.sample(&b.obs, &eps_now)?;
