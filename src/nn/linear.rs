@@ -81,10 +81,10 @@ pub trait Parameterized {
 }
 
 /// Polyak averaging `target <- (1 - tau) target + tau source`, in f32 with the
-/// reference's operation order (`t * (1 - tau) + s * tau`).
+/// reference's operation order (`t * (1 - tau) + s * tau`), written in place
+/// into the target's storage (no temporaries; [`PolyakInPlace`]).
 pub fn soft_update(target: &dyn Parameterized, source: &dyn Parameterized, tau: f64) -> Result<()> {
-    let keep = (1.0 - tau) as f32;
-    let take = tau as f32;
+    let op = PolyakInPlace { keep: (1.0 - tau) as f32, take: tau as f32 };
     let (targets, sources) = (target.named_vars(), source.named_vars());
     if targets.len() != sources.len() {
         return Err(NlbacError::InvalidArgument(format!(
@@ -101,12 +101,44 @@ pub fn soft_update(target: &dyn Parameterized, source: &dyn Parameterized, tau: 
                 sv.dims()
             )));
         }
-        let t = tv.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-        let s = sv.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-        let mixed: Vec<f32> = t.iter().zip(&s).map(|(a, b)| a * keep + b * take).collect();
-        tv.set(&Tensor::from_vec(mixed, tv.shape(), tv.device())?)?;
+        tv.as_tensor().inplace_op2(sv.as_tensor(), &op)?;
     }
     Ok(())
+}
+
+/// `dst <- dst * keep + src * take` element-wise on contiguous f32 CPU
+/// storage, in place (Candle's `InplaceOp2`).
+struct PolyakInPlace {
+    keep: f32,
+    take: f32,
+}
+
+impl candle_core::InplaceOp2 for PolyakInPlace {
+    fn name(&self) -> &'static str {
+        "polyak-in-place"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_layout: &candle_core::Layout,
+        src: &candle_core::CpuStorage,
+        src_layout: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use candle_core::CpuStorage;
+        let (Some((d0, d1)), Some((s0, s1))) = (dst_layout.contiguous_offsets(), src_layout.contiguous_offsets()) else {
+            candle_core::bail!("polyak-in-place needs contiguous tensors")
+        };
+        match (dst, src) {
+            (CpuStorage::F32(d), CpuStorage::F32(s)) if d1 - d0 == s1 - s0 => {
+                for (t, v) in d[d0..d1].iter_mut().zip(&s[s0..s1]) {
+                    *t = *t * self.keep + v * self.take;
+                }
+                Ok(())
+            }
+            _ => candle_core::bail!("polyak-in-place needs two f32 tensors of one size"),
+        }
+    }
 }
 
 /// A fully connected layer `y = x W^T + b`, `x: (B, in) -> y: (B, out)`.
