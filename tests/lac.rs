@@ -7,7 +7,7 @@
 //! typos are named.
 
 mod common;
-use common::{checkpoint_bits, column_f64, non_timing, read_csv, single_threaded, TempDir};
+use common::{TempDir, checkpoint_bits, column_f64, non_timing, read_csv, single_threaded, train_options};
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -24,18 +24,7 @@ use nlbac::rng::{seeded, standard_normal_f32};
 const TINY: &str = r#"{"batch_size": 32, "min_memory": 300, "train_per_cycle": 5, "lyapunov_hidden": [16, 8], "actor_hidden": 16, "max_global_steps": 900}"#;
 
 fn opts(out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
-    TrainOptions {
-        algo: "lac".into(),
-        env: "car-following".into(),
-        seed: 3,
-        episodes,
-        out: out.to_path_buf(),
-        config: Some(config.to_path_buf()),
-        resume: false,
-        force: false,
-        checkpoint_every,
-        progress: false,
-    }
+    train_options("lac", 3, out, config, episodes, checkpoint_every)
 }
 
 fn train(dir: &TempDir, name: &str, episodes: u64) -> PathBuf {

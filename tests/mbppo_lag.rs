@@ -8,7 +8,7 @@
 //! bad configs by name.
 
 mod common;
-use common::{single_threaded, TempDir};
+use common::{checkpoint_bits as bits, column_f64 as column, read_csv, single_threaded, train_options, TempDir};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -218,55 +218,17 @@ fn tiny(real_steps: usize) -> String {
 }
 
 fn opts(out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
-    TrainOptions {
-        algo: "mbppo-lag".into(),
-        env: "car-following".into(),
-        seed: 7,
-        episodes,
-        out: out.to_path_buf(),
-        config: Some(config.to_path_buf()),
-        resume: false,
-        force: false,
-        checkpoint_every,
-        progress: false,
-    }
+    train_options("mbppo-lag", 7, out, config, episodes, checkpoint_every)
 }
 
-fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<String> = lines.next().unwrap().split(',').map(str::to_string).collect();
-    let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
-    (header, rows)
-}
 
+
+
+
+/// Every row without the columns that measure time (MBPPO-Lag logs three more).
 fn non_timing(path: &Path) -> Vec<BTreeMap<String, String>> {
     let (header, rows) = read_csv(path);
     rows.iter().map(|r| header.iter().zip(r).filter(|(h, _)| !SECONDS.contains(&h.as_str())).map(|(h, v)| (h.clone(), v.clone())).collect()).collect()
-}
-
-fn column(path: &Path, name: &str) -> Vec<f64> {
-    let (header, rows) = read_csv(path);
-    let i = header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
-    rows.iter().map(|r| r[i].parse().unwrap()).collect()
-}
-
-fn bits(path: &Path) -> BTreeMap<String, (Vec<usize>, Vec<u8>)> {
-    let ck = checkpoint::load(path).unwrap();
-    ck.names()
-        .map(|n| {
-            let t = ck.get(n).unwrap();
-            let flat = t.flatten_all().unwrap();
-            let bytes: Vec<u8> = match t.dtype() {
-                DType::F32 => flat.to_vec1::<f32>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-                DType::F64 => flat.to_vec1::<f64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-                DType::I64 => flat.to_vec1::<i64>().unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
-                DType::U8 => flat.to_vec1::<u8>().unwrap(),
-                other => panic!("unexpected dtype {other:?}"),
-            };
-            (n.to_string(), (t.dims().to_vec(), bytes))
-        })
-        .collect()
 }
 
 fn train(dir: &TempDir, name: &str, real_steps: usize, episodes: u64) -> PathBuf {

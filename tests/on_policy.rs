@@ -12,7 +12,7 @@
 //! busy 2-core machine run faster on one thread; results are identical).
 
 mod common;
-use common::{checkpoint_bits, column_f64 as column, non_timing, read_csv, single_threaded, TempDir};
+use common::{TempDir, checkpoint_bits, column_f64 as column, non_timing, read_csv, single_threaded, train_options};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -50,18 +50,7 @@ fn tiny(algo: &str, cost_limit: f64, epoch_steps: usize) -> String {
 }
 
 fn opts(algo: &str, out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
-    TrainOptions {
-        algo: algo.into(),
-        env: "car-following".into(),
-        seed: 5,
-        episodes,
-        out: out.to_path_buf(),
-        config: Some(config.to_path_buf()),
-        resume: false,
-        force: false,
-        checkpoint_every,
-        progress: false,
-    }
+    train_options(algo, 5, out, config, episodes, checkpoint_every)
 }
 
 

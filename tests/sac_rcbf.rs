@@ -4,7 +4,7 @@
 //! checkpoint rebuilds the safety layer for `eval`/`act`; typos are named.
 
 mod common;
-use common::{checkpoint_bits, column_f64, non_timing, read_csv, TempDir};
+use common::{TempDir, checkpoint_bits, column_f64, non_timing, read_csv, train_options};
 use std::path::Path;
 
 use nlbac::algo::registry::{load_controller, resolve_config, ALGOS};
@@ -19,18 +19,7 @@ use nlbac::rng::seeded;
 const TINY: &str = r#"{"batch_size": 64, "hidden": 16, "start_steps": 150, "safety": {"gp_capacity": 200, "label_every": 2, "label_episodes": 100, "qp": {"gamma_b": 4.0, "radius": 4.5, "weight_action": 0.1, "weight_slack": 1e4, "slack_coef": 1.0}}}"#;
 
 fn opts(out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
-    TrainOptions {
-        algo: "sac-rcbf".into(),
-        env: "car-following".into(),
-        seed: 4,
-        episodes,
-        out: out.to_path_buf(),
-        config: Some(config.to_path_buf()),
-        resume: false,
-        force: false,
-        checkpoint_every,
-        progress: false,
-    }
+    train_options("sac-rcbf", 4, out, config, episodes, checkpoint_every)
 }
 
 #[test]

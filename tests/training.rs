@@ -12,7 +12,7 @@
 //! already set it; results are deterministic either way.
 
 mod common;
-use common::{checkpoint_bits, non_timing, read_csv, single_threaded, TempDir};
+use common::{TempDir, checkpoint_bits, non_timing, read_csv, single_threaded, train_options};
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -30,18 +30,7 @@ use serde_json::Value;
 const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "start_steps": 60, "node_batch_cap": 256, "updates_per_step": 1}"#;
 
 fn opts(out: &Path, config: &Path, seed: u64, episodes: u64, checkpoint_every: u64) -> TrainOptions {
-    TrainOptions {
-        algo: "nlbac".into(),
-        env: "car-following".into(),
-        seed,
-        episodes,
-        out: out.to_path_buf(),
-        config: Some(config.to_path_buf()),
-        resume: false,
-        force: false,
-        checkpoint_every,
-        progress: false,
-    }
+    train_options("nlbac", seed, out, config, episodes, checkpoint_every)
 }
 
 fn column(path: &Path, name: &str) -> Vec<String> {

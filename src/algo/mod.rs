@@ -115,3 +115,12 @@ impl EpisodeTotals {
         row
     }
 }
+
+/// One observation as a `(1, dim)` f32 row, the acting path's network
+/// input; errors naming the observation when its length is not `dim`.
+pub fn observation_row(obs: &[f64], dim: usize) -> Result<candle_core::Tensor> {
+    if obs.len() != dim {
+        return Err(crate::error::NlbacError::shape("observation", dim, obs.len()));
+    }
+    Ok(candle_core::Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &candle_core::Device::Cpu)?)
+}

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
 use nlbac::checkpoint;
+use nlbac::cli::train::TrainOptions;
 
 /// The `progress.csv` columns that hold wall-clock measurements.
 pub const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
@@ -113,3 +114,20 @@ pub fn checkpoint_bits(path: &Path) -> BTreeMap<String, (DType, Vec<usize>, Vec<
         .collect()
 }
 
+
+/// `nlbac train` options for a test run of `algo` on car following: a fresh
+/// run (no resume, no force, no progress bar) from the config file `config`.
+pub fn train_options(algo: &str, seed: u64, out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
+    TrainOptions {
+        algo: algo.into(),
+        env: "car-following".into(),
+        seed,
+        episodes,
+        out: out.to_path_buf(),
+        config: Some(config.to_path_buf()),
+        resume: false,
+        force: false,
+        checkpoint_every,
+        progress: false,
+    }
+}

@@ -9,7 +9,7 @@ use super::agent::NlbacAgent;
 use super::switch::{Acting, BackupSwitch, CarFollowingSwitch};
 use crate::algo::Controller;
 use crate::env::Step;
-use crate::error::{NlbacError, Result};
+use crate::error::Result;
 use crate::rng::{standard_normal_f32, SeedRng};
 
 /// The primary and backup policies of an agent (owned or borrowed) with the
@@ -34,15 +34,11 @@ impl<A: Borrow<NlbacAgent>> Controller for NlbacController<A> {
 
     fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>> {
         let agent = self.agent.borrow();
-        let dim = agent.spec().obs_dim;
-        if obs.len() != dim {
-            return Err(NlbacError::shape("observation", dim, obs.len()));
-        }
         let policy = match self.switch.acting() {
             Acting::Primary => &agent.primary.actor.policy,
             Acting::Backup => &agent.backup.actor.policy,
         };
-        let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &Device::Cpu)?;
+        let o = crate::algo::observation_row(obs, agent.spec().obs_dim)?;
         let a = if stochastic {
             let m = agent.spec().act_dim;
             let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;

@@ -41,11 +41,7 @@ impl Controller for OnPolicyController {
     fn reset(&mut self) {}
 
     fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>> {
-        let dim = self.policy.obs_dim();
-        if obs.len() != dim {
-            return Err(NlbacError::shape("observation", dim, obs.len()));
-        }
-        let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &Device::Cpu)?;
+        let o = crate::algo::observation_row(obs, self.policy.obs_dim())?;
         let a = if stochastic {
             let m = self.policy.act_dim();
             let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;
