@@ -124,3 +124,26 @@ pub fn observation_row(obs: &[f64], dim: usize) -> Result<candle_core::Tensor> {
     }
     Ok(candle_core::Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &candle_core::Device::Cpu)?)
 }
+
+/// A config of type `C` from a resolved JSON value, checked by `validate`;
+/// errors name the algorithm `algo`.
+pub fn parse_config_with<C: serde::de::DeserializeOwned>(algo: &str, config: &serde_json::Value, validate: impl Fn(&C) -> Result<()>) -> Result<C> {
+    let cfg: C = serde_json::from_value(config.clone()).map_err(|e| crate::error::NlbacError::json(format!("{algo} config"), e))?;
+    validate(&cfg)?;
+    Ok(cfg)
+}
+
+/// A full config of type `C` as JSON: the defaults, overridden by the JSON
+/// `text` (`(text, context for errors)`) if given, checked by `validate`.
+pub fn resolve_config_with<C: serde::de::DeserializeOwned + serde::Serialize + Default>(
+    algo: &str,
+    text: Option<(&str, &str)>,
+    validate: impl Fn(&C) -> Result<()>,
+) -> Result<serde_json::Value> {
+    let cfg: C = match text {
+        Some((t, ctx)) => serde_json::from_str(t).map_err(|e| crate::error::NlbacError::json(ctx, e))?,
+        None => C::default(),
+    };
+    validate(&cfg)?;
+    serde_json::to_value(cfg).map_err(|e| crate::error::NlbacError::json(format!("{algo} config"), e))
+}

@@ -27,9 +27,7 @@ fn unknown(algo: &str) -> NlbacError {
 }
 
 fn nlbac_config(config: &Value) -> Result<NlbacConfig> {
-    let cfg: NlbacConfig = serde_json::from_value(config.clone()).map_err(|e| NlbacError::json("nlbac config", e))?;
-    cfg.validate()?;
-    Ok(cfg)
+    super::parse_config_with(NLBAC, config, NlbacConfig::validate)
 }
 
 /// The full config of `algo` as JSON: the defaults, overridden by the JSON

@@ -37,20 +37,13 @@ pub const MBPPO_LAG: &str = "mbppo-lag";
 
 /// The config from a resolved JSON value (validated).
 pub fn parse_config(config: &Value) -> Result<MbppoLagConfig> {
-    let cfg: MbppoLagConfig = serde_json::from_value(config.clone()).map_err(|e| NlbacError::json(format!("{MBPPO_LAG} config"), e))?;
-    cfg.validate()?;
-    Ok(cfg)
+    crate::algo::parse_config_with(MBPPO_LAG, config, MbppoLagConfig::validate)
 }
 
 /// The full config as JSON: the defaults, overridden by the JSON `text`
 /// (`(text, context for errors)`) if given.
 pub fn resolve_config(text: Option<(&str, &str)>) -> Result<Value> {
-    let cfg: MbppoLagConfig = match text {
-        Some((t, ctx)) => serde_json::from_str(t).map_err(|e| NlbacError::json(ctx, e))?,
-        None => MbppoLagConfig::default(),
-    };
-    cfg.validate()?;
-    serde_json::to_value(cfg).map_err(|e| NlbacError::json(format!("{MBPPO_LAG} config"), e))
+    crate::algo::resolve_config_with(MBPPO_LAG, text, MbppoLagConfig::validate)
 }
 
 /// A fresh run on the environment named `env`.

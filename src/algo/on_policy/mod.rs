@@ -58,20 +58,13 @@ use crate::rng::seeded;
 
 /// `A`'s config from a resolved JSON value (validated).
 pub fn parse_config<A: ActorUpdate>(config: &Value) -> Result<A::Config> {
-    let cfg: A::Config = serde_json::from_value(config.clone()).map_err(|e| NlbacError::json(format!("{} config", A::ALGO), e))?;
-    A::validate(&cfg)?;
-    Ok(cfg)
+    crate::algo::parse_config_with(A::ALGO, config, A::validate)
 }
 
 /// `A`'s full config as JSON: the defaults, overridden by the JSON `text`
 /// (`(text, context for errors)`) if given.
 pub fn resolve_config<A: ActorUpdate>(text: Option<(&str, &str)>) -> Result<Value> {
-    let cfg: A::Config = match text {
-        Some((t, ctx)) => serde_json::from_str(t).map_err(|e| NlbacError::json(ctx, e))?,
-        None => A::Config::default(),
-    };
-    A::validate(&cfg)?;
-    serde_json::to_value(cfg).map_err(|e| NlbacError::json(format!("{} config", A::ALGO), e))
+    crate::algo::resolve_config_with(A::ALGO, text, A::validate)
 }
 
 /// A fresh run of `A` on the environment named `env`.
