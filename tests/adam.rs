@@ -267,3 +267,60 @@ fn non_finite_step_applies_to_no_parameter() {
     assert_eq!(vals(&b), vec![3.0]);
     assert_eq!(vals(&a), vec![1.0, 2.0], "parameter `a` was updated by a step that returned Err");
 }
+
+/// The update without the sub-normal flush: the formula of `Adam::step` in f32,
+/// written out independently (the oracle for the flush test below).
+fn unflushed_step(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], k: i32, lr: f64) {
+    let step_size = (lr / (1.0 - 0.9f64.powi(k))) as f32;
+    let bc2_sqrt = (1.0 - 0.999f64.powi(k)).sqrt() as f32;
+    let (b1, b2, one_minus_b2) = ((1.0 - 0.9f64) as f32, 0.999f32, (1.0 - 0.999f64) as f32);
+    for i in 0..p.len() {
+        m[i] += b1 * (g[i] - m[i]);
+        v[i] = v[i] * b2 + one_minus_b2 * g[i] * g[i];
+        p[i] += -step_size * (m[i] / (v[i].sqrt() / bc2_sqrt + 1e-8f32));
+    }
+}
+
+#[test]
+fn subnormal_moments_are_flushed_without_changing_parameters() {
+    let lr = 3e-4;
+    let p0 = [0.5f32, -0.03, 1e-3, 2.0, -1.5, 0.25];
+    // Moments just above the sub-normal range for the first three entries
+    // (whose gradient is then 0), ordinary ones for the rest.
+    let m0 = vec![1e-36f32, -1e-36, 3e-37, 0.2, 1e-30, 0.01];
+    let v0 = vec![1.5e-38f32, 2e-38, 1.2e-38, 0.5, 1e-36, 0.02];
+    let start_step = 1000u64;
+    let var = Var::new(&p0, &DEV).unwrap();
+    let mut opt = Adam::new(vec![("p".into(), var.clone())], AdamConfig::with_lr(lr));
+    opt.set_state("p", m0.clone(), v0.clone(), start_step).unwrap();
+    let mut oracle = (p0.to_vec(), m0, v0);
+    let is_subnormal = |x: &f32| *x != 0.0 && x.abs() < f32::MIN_POSITIVE;
+
+    let run = |opt: &mut Adam, oracle: &mut (Vec<f32>, Vec<f32>, Vec<f32>), steps: std::ops::Range<u64>, grad: &dyn Fn(u64) -> [f32; 6]| {
+        for s in steps {
+            let g = grad(s);
+            opt.step(&grads_for(&[(&var, &g)])).unwrap();
+            let (p_ref, m_ref, v_ref) = oracle;
+            unflushed_step(p_ref, m_ref, v_ref, &g, (start_step + s + 1) as i32, lr);
+            let bits = |x: &[f32]| x.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&vals(&var)), bits(p_ref), "parameters differ after step {s}");
+        }
+    };
+    // Phase 1: three dead entries, one with a gradient of 1e-21 (its v is sub-normal).
+    let alive = |s: u64| ((s as f32) * 0.37).sin();
+    run(&mut opt, &mut oracle, 0..600, &|s| [0.0, 0.0, 0.0, alive(s), 1e-21, -alive(s)]);
+    let (_, m_ref, v_ref) = &oracle;
+    let (_, m, v, _) = opt.state().next().unwrap();
+    let (m, v) = (m.to_vec(), v.to_vec());
+    assert!(m_ref.iter().chain(v_ref.iter()).filter(|x| is_subnormal(x)).count() >= 4, "the oracle must reach sub-normal moments: {m_ref:?} {v_ref:?}");
+    assert!(!m.iter().chain(&v).any(is_subnormal), "flushed moments must hold no sub-normal: {m:?} {v:?}");
+    for (ours, theirs) in m.iter().zip(m_ref).chain(v.iter().zip(v_ref)) {
+        assert!(ours == theirs || (is_subnormal(theirs) && *ours == 0.0), "moment {ours} vs unflushed {theirs}");
+    }
+    // Phase 2: every gradient comes back; the moments rejoin the unflushed ones bit for bit.
+    run(&mut opt, &mut oracle, 600..650, &|s| [alive(s), -alive(s), 0.5 * alive(s), alive(s), alive(s), -alive(s)]);
+    let (_, m_ref, v_ref) = &oracle;
+    let (_, m, v, _) = opt.state().next().unwrap();
+    assert_eq!(m, &m_ref[..]);
+    assert_eq!(v, &v_ref[..]);
+}

@@ -9,6 +9,20 @@
 //! ```
 //! with a per-parameter step counter `k`. A parameter whose gradient is absent
 //! from the `GradStore` is skipped, as PyTorch skips parameters with no grad.
+//!
+//! **Sub-normal moments are flushed to zero.** A parameter whose gradient is
+//! exactly 0 for a long time (a dead ReLU unit's weights) has moments that
+//! decay into the f32 sub-normal range (below 1.18e-38) and then stick there:
+//! `k * 2^-149 * 0.999` rounds back to `k * 2^-149` for `k < 500`. Every later
+//! step then does sub-normal arithmetic, which costs a microcode assist per
+//! operation on x86; late in a 200-episode NLBAC run 26-30 % of all moments
+//! were sub-normal and Adam took a quarter of the training time
+//! (`paper/performance.md`). Flushing changes no parameter value in practice:
+//! with a sub-normal `v`, `sqrt(v) / sqrt(1 - b2^k) <= 3.4e-18`, below half an
+//! ulp of `eps = 1e-8`, so the denominator is bit-identical; a sub-normal `m`
+//! moves `p` by at most `1.2e-38 / eps * lr / (1 - b1) ~ 1e-32`, which changes
+//! only a parameter with `|p| < 2e-25`. Only the stored moments differ
+//! (sub-normal against 0). `tests/adam.rs` checks both statements.
 
 use candle_core::{backprop::GradStore, Tensor, Var};
 use serde::{Deserialize, Serialize};
@@ -42,6 +56,16 @@ struct Slot {
     exp_avg: Vec<f32>,
     exp_avg_sq: Vec<f32>,
     step: u64,
+}
+
+/// Moments below the smallest normal f32 become 0 (see the module doc).
+#[inline(always)]
+fn flush_subnormal(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
+    }
 }
 
 /// Adam over a fixed, named list of variables.
@@ -87,16 +111,22 @@ impl Adam {
             let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
             let g = g.flatten_all()?.to_vec1::<f32>()?;
             let mut p = slot.var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            if g.len() != p.len() {
+                return Err(NlbacError::shape(format!("gradient of `{}`", slot.name), p.len(), g.len()));
+            }
             let k = (slot.step + 1) as i32;
             let step_size = (lr / (1.0 - beta1.powi(k))) as f32;
             let bc2_sqrt = ((1.0 - beta2.powi(k)).sqrt()) as f32;
-            let mut m = slot.exp_avg.clone();
-            let mut v = slot.exp_avg_sq.clone();
-            for i in 0..p.len() {
-                m[i] += b1 * (g[i] - m[i]);
-                v[i] = v[i] * b2 + one_minus_b2 * g[i] * g[i];
-                let denom = v[i].sqrt() / bc2_sqrt + eps;
-                p[i] += -step_size * (m[i] / denom);
+            let mut m = vec![0.0f32; p.len()];
+            let mut v = vec![0.0f32; p.len()];
+            let old = slot.exp_avg.iter().zip(&slot.exp_avg_sq);
+            for ((((p, m), v), g), (m_old, v_old)) in p.iter_mut().zip(&mut m).zip(&mut v).zip(&g).zip(old) {
+                let m_new = m_old + b1 * (g - m_old);
+                let v_new = v_old * b2 + one_minus_b2 * g * g;
+                let denom = v_new.sqrt() / bc2_sqrt + eps;
+                *p += -step_size * (m_new / denom);
+                *m = flush_subnormal(m_new);
+                *v = flush_subnormal(v_new);
             }
             if let Some(bad) = p.iter().position(|x| !x.is_finite()) {
                 return Err(NlbacError::NonFinite(format!(
