@@ -1,10 +1,13 @@
 //! The fused linear op agrees with Candle's own composition
 //! (`x.matmul(W^T) + b`): forward bit for bit (the same gemm accumulates into
 //! the bias rows), gradients to float rounding; the frozen variant returns
-//! the same input gradient and no parameter gradients.
+//! the same input gradient and no parameter gradients. The fused
+//! linear + ReLU equals the unfused pair `relu(linear(..))` bit for bit,
+//! forward and backward.
 
 use candle_core::{DType, Device, Tensor, Var};
-use nlbac::nn::fused::linear;
+use nlbac::nn::fused::{linear, linear_relu};
+use nlbac::nn::ops::relu;
 use nlbac::rng::{seeded, uniform_f64};
 
 fn random(rows: usize, cols: usize, seed: u64, dtype: DType) -> Tensor {
@@ -60,4 +63,34 @@ fn fused_linear_rejects_mismatched_shapes() {
     assert!(err.contains("do not fit"), "{err}");
     let w64 = random(5, 3, 2, DType::F64);
     assert!(linear(&x, &w64, &b, true).is_err());
+}
+
+#[test]
+fn fused_linear_relu_equals_the_unfused_pair_bit_for_bit() {
+    let bits = |t: &Tensor| t.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    for (batch, fan_in, fan_out) in [(256, 256, 256), (256, 11, 256), (3, 4, 5)] {
+        for dtype in [DType::F32, DType::F64] {
+            let x = Var::from_tensor(&random(batch, fan_in, 5, dtype)).unwrap();
+            let w = Var::from_tensor(&random(fan_out, fan_in, 6, dtype)).unwrap();
+            let b = Var::from_tensor(&random(1, fan_out, 7, dtype).squeeze(0).unwrap()).unwrap();
+            let upstream = random(batch, fan_out, 8, dtype);
+            for track in [true, false] {
+                let (wt, bt) = if track { (w.as_tensor().clone(), b.as_tensor().clone()) } else { (w.as_tensor().detach(), b.as_tensor().detach()) };
+                let fused = linear_relu(x.as_tensor(), &wt, &bt, track).unwrap();
+                let pair = relu(&linear(x.as_tensor(), &wt, &bt, track).unwrap()).unwrap();
+                assert_eq!(bits(&fused), bits(&pair), "forward {batch}x{fan_in}->{fan_out} {dtype:?}");
+                let zeros = fused.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap().iter().filter(|v| **v == 0.0).count();
+                assert!(zeros > 0 && zeros < batch * fan_out, "the test needs both sides of the kink ({zeros} zeros)");
+                let gf = (fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+                let gp = (pair * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+                for (name, v) in [("x", &x), ("W", &w), ("b", &b)] {
+                    match (gf.get(v.as_tensor()), gp.get(v.as_tensor())) {
+                        (Some(f), Some(p)) => assert_eq!(bits(f), bits(p), "d{name} {batch}x{fan_in}->{fan_out} {dtype:?} track={track}"),
+                        (None, None) => assert!(!track && name != "x", "d{name} missing"),
+                        _ => panic!("d{name}: present in one graph only (track={track})"),
+                    }
+                }
+            }
+        }
+    }
 }

@@ -1,4 +1,5 @@
-//! A fused linear layer `y = x W^T + b` as one Candle op.
+//! A fused linear layer `y = x W^T + b`, optionally followed by a ReLU, as
+//! one Candle op.
 //!
 //! Candle's composition (`matmul`, then a bias added through a ones-column
 //! matmul or a broadcast) allocates and zero-fills the product, makes extra
@@ -8,6 +9,13 @@
 //! - backward: `dx = G W` and `dW = G^T x` as two gemms, `db` as column sums
 //!   of `G`; with `track_params = false` (a frozen network) only `dx` is
 //!   computed.
+//! - with the ReLU fused in ([`linear_relu`]): the forward clamps the output in
+//!   place, and the backward masks the output gradient by `y > 0` (PyTorch's
+//!   gradient 0 at 0, as [`super::ops::relu`]) before the three products. The
+//!   values equal `relu(linear(..))`, and the graph has one node per layer
+//!   instead of two: Candle's backward zero-fills and adds into a fresh
+//!   gradient buffer for every node, so each node saved saves two passes over
+//!   a `(B, out)` buffer besides the ReLU's own two.
 //!
 //! Shapes: `x (B, in)`, `W (out, in)` (PyTorch layout), `b (out)`; f32 or f64.
 //! The gemms run on the calling thread (`Parallelism::None`): training
@@ -16,7 +24,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor, WithDType};
 use gemm::Parallelism;
 
-use super::ops::contiguous as slice;
+use super::ops::{contiguous as slice, relu_in_place, MaskByPositive};
 
 /// `dst (m, n) (+)= lhs (m, k) * rhs (k, n)` with explicit element strides
 /// `(row stride, column stride)` for each operand.
@@ -68,19 +76,24 @@ fn gemm_into<T: WithDType + 'static>(
     Ok(())
 }
 
-fn forward<T: WithDType + 'static>(x: &[T], w: &[T], b: &[T], batch: usize, fan_in: usize, fan_out: usize) -> candle_core::Result<Vec<T>> {
+#[allow(clippy::too_many_arguments)]
+fn forward<T: WithDType + Default + 'static>(x: &[T], w: &[T], b: &[T], batch: usize, fan_in: usize, fan_out: usize, relu: bool) -> candle_core::Result<Vec<T>> {
     let mut out = Vec::with_capacity(batch * fan_out);
     for _ in 0..batch {
         out.extend_from_slice(b);
     }
     // x (B, in) * W^T (in, out): W^T[kk][j] = W[j * in + kk].
     gemm_into(batch, fan_out, fan_in, &mut out, true, x, (fan_in, 1), w, (1, fan_in))?;
+    if relu {
+        relu_in_place(&mut out);
+    }
     Ok(out)
 }
 
 type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 
-/// `(dx, dW, db)` from the output gradient `g (B, out)`; only `dx` unless `track_params`.
+/// `(dx, dW, db)` from the gradient `g (B, out)` of the pre-activation
+/// `x W^T + b`; only `dx` unless `track_params`.
 fn backward<T: WithDType + std::ops::AddAssign + 'static>(
     g: &[T],
     x: &[T],
@@ -109,9 +122,11 @@ fn backward<T: WithDType + std::ops::AddAssign + 'static>(
     Ok((Some(dx), Some(Tensor::from_vec(dw, (fan_out, fan_in), dev)?), Some(Tensor::from_vec(db, fan_out, dev)?)))
 }
 
-/// The fused op; `track_params` says whether `W` and `b` need gradients.
+/// The fused op; `track_params` says whether `W` and `b` need gradients,
+/// `relu` whether a ReLU follows the affine map.
 struct FusedLinear {
     track_params: bool,
+    relu: bool,
 }
 
 fn dims(l1: &Layout, l2: &Layout, l3: &Layout) -> candle_core::Result<(usize, usize, usize)> {
@@ -126,7 +141,11 @@ fn dims(l1: &Layout, l2: &Layout, l3: &Layout) -> candle_core::Result<(usize, us
 
 impl CustomOp3 for FusedLinear {
     fn name(&self) -> &'static str {
-        "nlbac-fused-linear"
+        if self.relu {
+            "nlbac-fused-linear-relu"
+        } else {
+            "nlbac-fused-linear"
+        }
     }
 
     fn cpu_fwd(
@@ -147,6 +166,7 @@ impl CustomOp3 for FusedLinear {
                 batch,
                 fan_in,
                 fan_out,
+                self.relu,
             )?),
             (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(forward(
                 slice(x, l1, "fused linear x")?,
@@ -155,6 +175,7 @@ impl CustomOp3 for FusedLinear {
                 batch,
                 fan_in,
                 fan_out,
+                self.relu,
             )?),
             _ => candle_core::bail!("fused linear: x, W, b must all be f32 or all f64"),
         };
@@ -166,12 +187,12 @@ impl CustomOp3 for FusedLinear {
         x: &Tensor,
         w: &Tensor,
         _b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Grads> {
         let (batch, fan_in) = x.dims2()?;
         let fan_out = w.dim(0)?;
-        let grad = grad.contiguous()?;
+        let grad = if self.relu { res.detach().contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &MaskByPositive)? } else { grad.contiguous()? };
         let x = x.contiguous()?;
         let w = w.contiguous()?;
         let (gs, gl) = grad.storage_and_layout();
@@ -204,5 +225,11 @@ impl CustomOp3 for FusedLinear {
 /// `x W^T + b` as one op; gradients flow to `x`, and to `W` and `b` unless
 /// `track_params` is false.
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params })
+    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: false })
+}
+
+/// `relu(x W^T + b)` as one op, with the values of `relu(linear(..))` and
+/// gradient 0 where the output is 0; gradients as in [`linear`].
+pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: true })
 }

@@ -15,7 +15,6 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::init::Init;
-use super::ops::relu;
 use crate::error::{NlbacError, Result};
 use crate::rng::SeedRng;
 
@@ -192,7 +191,7 @@ impl Linear {
 
     /// `x: (B, in) -> (B, out)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, self.weight.as_tensor(), self.bias.as_tensor(), true)
+        self.apply(x, false, false)
     }
 
     /// The same values as [`Linear::forward`], with the parameters treated as
@@ -200,11 +199,16 @@ impl Linear {
     /// weights (for a network that another loss trains, e.g. the critic inside
     /// the policy loss).
     pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, &self.weight.as_tensor().detach(), &self.bias.as_tensor().detach(), false)
+        self.apply(x, true, false)
     }
 
-    fn apply(&self, x: &Tensor, weight: &Tensor, bias: &Tensor, track_params: bool) -> Result<Tensor> {
-        Ok(super::fused::linear(x, weight, bias, track_params)?)
+    /// `x W^T + b`, followed by a ReLU when `relu`, as one fused op
+    /// ([`super::fused`]); `frozen` as in [`Linear::forward_frozen`].
+    fn apply(&self, x: &Tensor, frozen: bool, relu: bool) -> Result<Tensor> {
+        let (w, b) = (self.weight.as_tensor(), self.bias.as_tensor());
+        let (w, b) = if frozen { (w.detach(), b.detach()) } else { (w.clone(), b.clone()) };
+        let y = if relu { super::fused::linear_relu(x, &w, &b, !frozen)? } else { super::fused::linear(x, &w, &b, !frozen)? };
+        Ok(y)
     }
 }
 
@@ -259,26 +263,29 @@ impl Mlp {
 
     /// `x: (B, in) -> (B, out)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.run(x, false)
+        self.run(x, false, false)
     }
 
     /// [`Mlp::forward`] with the parameters treated as constants (gradients
     /// flow to `x` only); see [`Linear::forward_frozen`].
     pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
-        self.run(x, true)
+        self.run(x, true, false)
     }
 
-    fn run(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
+    /// `relu(forward(x))`: a ReLU after the last layer too, fused into it (for
+    /// a trunk that feeds several heads).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, false, true)
+    }
+
+    fn run(&self, x: &Tensor, frozen: bool, relu_last: bool) -> Result<Tensor> {
         if x.rank() != 2 || x.dim(1)? != self.in_dim() {
             return Err(NlbacError::shape("Mlp input", format!("(B, {})", self.in_dim()), format!("{:?}", x.dims())));
         }
         let last = self.layers.len() - 1;
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = if frozen { layer.forward_frozen(&h)? } else { layer.forward(&h)? };
-            if i < last {
-                h = relu(&h)?;
-            }
+            h = layer.apply(&h, frozen, i < last || relu_last)?;
         }
         Ok(h)
     }

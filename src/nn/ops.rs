@@ -16,6 +16,14 @@ fn relu_slice<T: Copy + PartialOrd + Default>(src: &[T]) -> Vec<T> {
     src.iter().map(|&v| if v > zero { v } else { zero }).collect()
 }
 
+/// `v <- max(v, 0)` element-wise (NaN becomes 0, as in [`relu`]'s forward).
+pub(crate) fn relu_in_place<T: Copy + PartialOrd + Default>(values: &mut [T]) {
+    let zero = T::default();
+    for v in values {
+        *v = if *v > zero { *v } else { zero };
+    }
+}
+
 fn masked_slice<T: Copy + PartialOrd + Default>(out: &[T], grad: &[T]) -> Vec<T> {
     let zero = T::default();
     out.iter()
@@ -58,7 +66,7 @@ impl CustomOp1 for Relu {
 }
 
 /// `(out, grad) -> grad where out > 0 else 0`: a selection, never a product.
-struct MaskByPositive;
+pub(crate) struct MaskByPositive;
 
 impl CustomOp2 for MaskByPositive {
     fn name(&self) -> &'static str {

@@ -15,7 +15,6 @@ use candle_core::{Tensor, Var};
 
 use super::init::Init;
 use super::linear::{Linear, Mlp, Parameterized};
-use super::ops::relu;
 use crate::error::{NlbacError, Result};
 use crate::rng::SeedRng;
 
@@ -98,8 +97,8 @@ impl TanhGaussianPolicy {
 
     /// `(mean, log_std)`, both `(B, act_dim)`, `log_std` clamped to `[-20, 2]`.
     pub fn forward(&self, obs: &Tensor) -> Result<(Tensor, Tensor)> {
-        // The trunk is an Mlp whose last layer is linear2; apply its ReLU here.
-        let h = relu(&self.trunk.forward(obs)?)?;
+        // The trunk is an Mlp whose last layer is linear2, with its ReLU fused in.
+        let h = self.trunk.forward_relu(obs)?;
         let mean = self.mean.forward(&h)?;
         let log_std = self.log_std.forward(&h)?.clamp(LOG_STD_MIN, LOG_STD_MAX)?;
         Ok((mean, log_std))
