@@ -319,6 +319,9 @@ fn main() -> std::process::ExitCode {
 
 fn orchestrate(argv: &[String]) -> Result<()> {
     let args = parse_args(argv)?;
+    // Taken before anything is written: the figure and report files are
+    // tracked, so asking git afterwards would always say `-dirty`.
+    let code_commit = commit();
     if !args.plot_only {
         train_all(&args)?;
     }
@@ -341,7 +344,7 @@ fn orchestrate(argv: &[String]) -> Result<()> {
         let table = reference_table(&series[0], &reference);
         println!("{table}");
         let md_path = args.figure.with_extension("md");
-        let md = format!("# NLBAC vs the authors' code, windows of 10 episodes (reward / violations)\n\nMade by `{command}` at commit {}.\n\n{table}", commit());
+        let md = format!("# NLBAC vs the authors' code, windows of 10 episodes (reward / violations)\n\nMade by `{command}` at commit {code_commit}.\n\n{table}");
         nlbac::util::write_atomic(&md_path, md.as_bytes())?;
         extra = json!({ "table": md_path.display().to_string() });
         series.push(reference);
@@ -350,7 +353,7 @@ fn orchestrate(argv: &[String]) -> Result<()> {
         title = "Simulated Car Following: mean +- 1 std over seeds (seeds per method in the legend)".to_string();
     }
     plot_reward_violations(&args.figure, &title, &series, args.episodes as usize)?;
-    let meta = json!({ "command": command, "commit": commit(), "seeds": args.seeds, "episodes": args.episodes,
+    let meta = json!({ "command": command, "commit": code_commit, "seeds": args.seeds, "episodes": args.episodes,
                        "methods": args.methods, "results": args.results.display().to_string(), "extra": extra });
     let text = serde_json::to_string_pretty(&meta).map_err(|e| NlbacError::json("figure meta", e))?;
     nlbac::util::write_atomic(&args.figure.with_extension("json"), text.as_bytes())?;
