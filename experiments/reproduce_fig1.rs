@@ -9,8 +9,10 @@
 //! ```
 //! Other flags: `--seeds N`, `--episodes N`, `--methods nlbac,...` (default:
 //! every registered method),
-//! `--report` (redraw `paper/fig1.*` from `experiments/results/` and rewrite
-//! the generated table and claims of `paper/REPRODUCTION.md`, no training),
+//! `--report` (redraw `paper/fig1.*` from the complete 200-episode runs in
+//! `experiments/results/` and rewrite the generated table and claims of
+//! `paper/REPRODUCTION.md`, no training; `--plot-only` also draws runs still
+//! going),
 //! `--jobs J` (parallel processes, default: the number of cores),
 //! `--shard K/N` (run only every N-th job starting at the K-th, 1-based, for
 //! job arrays), `--results DIR`, `--figure STEM`.
@@ -262,6 +264,11 @@ fn load_series(args: &Args, method: &str) -> Result<Series> {
         }
         let cols = read_csv_columns(&path)?;
         let take = |name: &str| -> Vec<f64> { cols.get(name).map(|v| v.iter().take(args.episodes as usize).copied().collect()).unwrap_or_default() };
+        // The report's figure shows the seeds its table counts: complete ones
+        // (a run still going has CSV rows that no commit holds yet).
+        if args.report && (take("reward").len() as u64) < args.episodes {
+            continue;
+        }
         reward.push(take("reward"));
         violations.push(take("violations"));
     }
