@@ -264,12 +264,13 @@ fn load_series(args: &Args, method: &str) -> Result<Series> {
         }
         let cols = read_csv_columns(&path)?;
         let take = |name: &str| -> Vec<f64> { cols.get(name).map(|v| v.iter().take(args.episodes as usize).copied().collect()).unwrap_or_default() };
+        let seed_reward = take("reward");
         // The report's figure shows the seeds its table counts: complete ones
         // (a run still going has CSV rows that no commit holds yet).
-        if args.report && (take("reward").len() as u64) < args.episodes {
+        if args.report && (seed_reward.len() as u64) < args.episodes {
             continue;
         }
-        reward.push(take("reward"));
+        reward.push(seed_reward);
         violations.push(take("violations"));
     }
     // Seeds may stop at different episodes (runs still going); say so.

@@ -24,7 +24,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor, WithDType};
 use gemm::Parallelism;
 
-use super::ops::{contiguous as slice, relu_in_place, MaskByPositive};
+use super::ops::{contiguous as slice, relu_backward, relu_in_place};
 
 /// `dst (m, n) (+)= lhs (m, k) * rhs (k, n)` with explicit element strides
 /// `(row stride, column stride)` for each operand.
@@ -192,7 +192,7 @@ impl CustomOp3 for FusedLinear {
     ) -> candle_core::Result<Grads> {
         let (batch, fan_in) = x.dims2()?;
         let fan_out = w.dim(0)?;
-        let grad = if self.relu { res.detach().contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &MaskByPositive)? } else { grad.contiguous()? };
+        let grad = if self.relu { relu_backward(res, grad)? } else { grad.contiguous()? };
         let x = x.contiguous()?;
         let w = w.contiguous()?;
         let (gs, gl) = grad.storage_and_layout();

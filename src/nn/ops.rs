@@ -59,14 +59,18 @@ impl CustomOp1 for Relu {
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let res = res.detach().contiguous()?;
-        let grad = grad_res.contiguous()?;
-        Ok(Some(res.apply_op2_no_bwd(&grad, &MaskByPositive)?))
+        Ok(Some(relu_backward(res, grad_res)?))
     }
 }
 
+/// The gradient through a ReLU whose output is `out`: `grad where out > 0
+/// else 0`, as a selection (never a product), in one pass, with no graph.
+pub(crate) fn relu_backward(out: &Tensor, grad: &Tensor) -> candle_core::Result<Tensor> {
+    out.detach().contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &MaskByPositive)
+}
+
 /// `(out, grad) -> grad where out > 0 else 0`: a selection, never a product.
-pub(crate) struct MaskByPositive;
+struct MaskByPositive;
 
 impl CustomOp2 for MaskByPositive {
     fn name(&self) -> &'static str {
