@@ -3,7 +3,7 @@
 //!
 //! `E` members, each an MLP `x -> [mu, raw] (2 d)` with Swish (`x sigmoid x`)
 //! hidden activations, evaluated together: every layer's weight is one
-//! `(E, in, out)` tensor and a forward is one batched matmul over
+//! `(E, in, out)` tensor and a forward is one fused op per layer over
 //! `(member, batch, features)`. The Gaussian head's log-variance is bounded
 //! softly (both bounds fixed):
 //! ```text
@@ -41,6 +41,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::checkpoint::Checkpoint;
+use crate::nn::fused::member_linear;
+use crate::nn::ops::silu;
 use crate::error::{NlbacError, Result};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::{standard_normal_f32, SeedRng};
@@ -358,8 +360,9 @@ impl Ensemble {
         Ok((mean, lv))
     }
 
-    /// All members on standardised inputs `x (E, B, in)` (one batched matmul
-    /// per layer): `(mean (E, B, d), log-variance (E, B, d))`.
+    /// All members on standardised inputs `x (E, B, in)` (one fused
+    /// [`member_linear`] and one fused [`silu`] per hidden layer; the values
+    /// of Candle's batched `matmul`, `broadcast_add` and `silu`): `(mean (E, B, d), log-variance (E, B, d))`.
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let dims = x.dims();
         if dims.len() != 3 || dims[0] != self.cfg.members || dims[2] != self.in_dim {
@@ -368,9 +371,9 @@ impl Ensemble {
         let mut h = x.clone();
         let n = self.layers.len();
         for (i, l) in self.layers.iter().enumerate() {
-            h = h.matmul(l.weight.as_tensor())?.broadcast_add(l.bias.as_tensor())?;
+            h = member_linear(&h, l.weight.as_tensor(), l.bias.as_tensor())?;
             if i + 1 < n {
-                h = h.silu()?;
+                h = silu(&h)?;
             }
         }
         self.head(&h)

@@ -17,7 +17,14 @@
 //!   gradient buffer for every node, so each node saved saves two passes over
 //!   a `(B, out)` buffer besides the ReLU's own two.
 //!
-//! Shapes: `x (B, in)`, `W (out, in)` (PyTorch layout), `b (out)`; f32 or f64.
+//! - for an ensemble ([`member_linear`]): every operand leads with a member
+//!   dimension, the weights are stored `(in, out)`, and each member's
+//!   products run as above (the MBPPO-Lag dynamics model's layers, whose
+//!   Candle composition was a batched matmul, a broadcast bias add and a
+//!   bias gradient reduced by `sum_keepdim`).
+//!
+//! Shapes: `x (B, in)`, `W (out, in)` (PyTorch layout), `b (out)`; for
+//! [`member_linear`] `x (E, B, in)`, `W (E, in, out)`, `b (E, 1, out)`; f32 or f64.
 //! The gemms run on the calling thread (`Parallelism::None`): training
 //! processes are single-threaded and parallel seeds use the other cores.
 
@@ -76,14 +83,58 @@ fn gemm_into<T: WithDType + 'static>(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn forward<T: WithDType + Default + 'static>(x: &[T], w: &[T], b: &[T], batch: usize, fan_in: usize, fan_out: usize, relu: bool) -> candle_core::Result<Vec<T>> {
-    let mut out = Vec::with_capacity(batch * fan_out);
-    for _ in 0..batch {
-        out.extend_from_slice(b);
+/// How a weight matrix is stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum WeightLayout {
+    /// `(out, in)`: PyTorch's `nn.Linear`, `y = x W^T + b`.
+    OutIn,
+    /// `(in, out)`: the dynamics ensemble's member matrices, `y = x W + b`.
+    InOut,
+}
+
+/// The sizes of one fused product: `members` independent layers, each
+/// mapping `batch` rows of `fan_in` features to `fan_out`.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    members: usize,
+    batch: usize,
+    fan_in: usize,
+    fan_out: usize,
+    layout: WeightLayout,
+}
+
+impl Geometry {
+    /// Strides `(row, column)` of one member's weight seen as the `(in, out)`
+    /// right operand of the forward product.
+    fn w_as_in_out(&self) -> (usize, usize) {
+        match self.layout {
+            WeightLayout::OutIn => (1, self.fan_in),
+            WeightLayout::InOut => (self.fan_out, 1),
+        }
     }
-    // x (B, in) * W^T (in, out): W^T[kk][j] = W[j * in + kk].
-    gemm_into(batch, fan_out, fan_in, &mut out, true, x, (fan_in, 1), w, (1, fan_in))?;
+
+    /// Strides of one member's weight seen as the `(out, in)` right operand
+    /// of the input gradient `dx = G W^T`.
+    fn w_as_out_in(&self) -> (usize, usize) {
+        match self.layout {
+            WeightLayout::OutIn => (self.fan_in, 1),
+            WeightLayout::InOut => (1, self.fan_out),
+        }
+    }
+}
+
+fn forward<T: WithDType + Default + 'static>(x: &[T], w: &[T], b: &[T], g: Geometry, relu: bool) -> candle_core::Result<Vec<T>> {
+    let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
+    let mut out = Vec::with_capacity(g.members * rows_out);
+    for bias in b.chunks_exact(g.fan_out.max(1)).take(g.members) {
+        for _ in 0..g.batch {
+            out.extend_from_slice(bias);
+        }
+    }
+    for e in 0..g.members {
+        let (xe, we) = (&x[e * rows_in..], &w[e * weights..]);
+        gemm_into(g.batch, g.fan_out, g.fan_in, &mut out[e * rows_out..(e + 1) * rows_out], true, xe, (g.fan_in, 1), we, g.w_as_in_out())?;
+    }
     if relu {
         relu_in_place(&mut out);
     }
@@ -92,59 +143,109 @@ fn forward<T: WithDType + Default + 'static>(x: &[T], w: &[T], b: &[T], batch: u
 
 type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 
-/// `(dx, dW, db)` from the gradient `g (B, out)` of the pre-activation
-/// `x W^T + b`; only `dx` unless `track_params`.
+/// `(dx, dW, db)` from the gradient `grad` of the pre-activation (shaped like
+/// the output), each shaped like its operand (`x`, `W`, `b` shapes given);
+/// only `dx` unless `track_params`.
+#[allow(clippy::too_many_arguments)]
 fn backward<T: WithDType + std::ops::AddAssign + 'static>(
-    g: &[T],
+    grad: &[T],
     x: &[T],
     w: &[T],
-    (batch, fan_in, fan_out): (usize, usize, usize),
+    g: Geometry,
+    shapes: (&Shape, &Shape, &Shape),
     track_params: bool,
     dev: &candle_core::Device,
 ) -> candle_core::Result<Grads> {
     let zero = T::from_f64(0.0);
-    // dx (B, in) = G (B, out) * W (out, in)
-    let mut dx = vec![zero; batch * fan_in];
-    gemm_into(batch, fan_in, fan_out, &mut dx, false, g, (fan_out, 1), w, (fan_in, 1))?;
-    let dx = Tensor::from_vec(dx, (batch, fan_in), dev)?;
+    let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
+    // dx (B, in) = G (B, out) * W^T (out, in), member by member.
+    let mut dx = vec![zero; g.members * rows_in];
+    for e in 0..g.members {
+        let (ge, we) = (&grad[e * rows_out..], &w[e * weights..]);
+        gemm_into(g.batch, g.fan_in, g.fan_out, &mut dx[e * rows_in..(e + 1) * rows_in], false, ge, (g.fan_out, 1), we, g.w_as_out_in())?;
+    }
+    let dx = Tensor::from_vec(dx, shapes.0.clone(), dev)?;
     if !track_params {
         return Ok((Some(dx), None, None));
     }
-    // dW (out, in) = G^T (out, B) * x (B, in)
-    let mut dw = vec![zero; fan_out * fan_in];
-    gemm_into(fan_out, fan_in, batch, &mut dw, false, g, (1, fan_out), x, (fan_in, 1))?;
-    let mut db = vec![zero; fan_out];
-    for row in g.chunks_exact(fan_out.max(1)) {
-        for (acc, v) in db.iter_mut().zip(row) {
-            *acc += *v;
+    let mut dw = vec![zero; g.members * weights];
+    let mut db = vec![zero; g.members * g.fan_out];
+    for e in 0..g.members {
+        let (ge, xe, dwe) = (&grad[e * rows_out..(e + 1) * rows_out], &x[e * rows_in..], &mut dw[e * weights..(e + 1) * weights]);
+        match g.layout {
+            // dW (out, in) = G^T (out, B) * x (B, in)
+            WeightLayout::OutIn => gemm_into(g.fan_out, g.fan_in, g.batch, dwe, false, ge, (1, g.fan_out), xe, (g.fan_in, 1))?,
+            // dW (in, out) = x^T (in, B) * G (B, out)
+            WeightLayout::InOut => gemm_into(g.fan_in, g.fan_out, g.batch, dwe, false, xe, (1, g.fan_in), ge, (g.fan_out, 1))?,
+        }
+        let dbe = &mut db[e * g.fan_out..(e + 1) * g.fan_out];
+        for row in ge.chunks_exact(g.fan_out.max(1)) {
+            for (acc, v) in dbe.iter_mut().zip(row) {
+                *acc += *v;
+            }
         }
     }
-    Ok((Some(dx), Some(Tensor::from_vec(dw, (fan_out, fan_in), dev)?), Some(Tensor::from_vec(db, fan_out, dev)?)))
+    Ok((Some(dx), Some(Tensor::from_vec(dw, shapes.1.clone(), dev)?), Some(Tensor::from_vec(db, shapes.2.clone(), dev)?)))
 }
 
 /// The fused op; `track_params` says whether `W` and `b` need gradients,
-/// `relu` whether a ReLU follows the affine map.
+/// `relu` whether a ReLU follows the affine map, `layout` how `W` is stored
+/// (and whether a member dimension leads every operand).
 struct FusedLinear {
     track_params: bool,
     relu: bool,
+    layout: WeightLayout,
 }
 
-fn dims(l1: &Layout, l2: &Layout, l3: &Layout) -> candle_core::Result<(usize, usize, usize)> {
-    let (batch, fan_in) = l1.shape().dims2()?;
-    let (fan_out, w_in) = l2.shape().dims2()?;
-    let b_out = l3.shape().dims1()?;
-    if w_in != fan_in || b_out != fan_out {
-        candle_core::bail!("fused linear: x {:?}, W {:?}, b {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
+impl FusedLinear {
+    /// The geometry of operands shaped `x`, `W`, `b`: `(B, in)`, `(out, in)`,
+    /// `(out)` for [`WeightLayout::OutIn`]; `(E, B, in)`, `(E, in, out)`,
+    /// `(E, 1, out)` for [`WeightLayout::InOut`].
+    fn geometry(&self, x: &Shape, w: &Shape, b: &Shape) -> candle_core::Result<Geometry> {
+        let fits = |g: Geometry| -> candle_core::Result<Geometry> {
+            let expect_b: Vec<usize> = match self.layout {
+                WeightLayout::OutIn => vec![g.fan_out],
+                WeightLayout::InOut => vec![g.members, 1, g.fan_out],
+            };
+            if b.dims() != expect_b.as_slice() {
+                candle_core::bail!("fused linear: x {x:?}, W {w:?}, b {b:?} do not fit");
+            }
+            Ok(g)
+        };
+        match self.layout {
+            WeightLayout::OutIn => {
+                let (batch, fan_in) = x.dims2()?;
+                let (fan_out, w_in) = w.dims2()?;
+                if w_in != fan_in {
+                    candle_core::bail!("fused linear: x {x:?}, W {w:?}, b {b:?} do not fit");
+                }
+                fits(Geometry { members: 1, batch, fan_in, fan_out, layout: self.layout })
+            }
+            WeightLayout::InOut => {
+                let (members, batch, fan_in) = x.dims3()?;
+                let (w_members, w_in, fan_out) = w.dims3()?;
+                if w_members != members || w_in != fan_in {
+                    candle_core::bail!("fused linear: x {x:?}, W {w:?}, b {b:?} do not fit");
+                }
+                fits(Geometry { members, batch, fan_in, fan_out, layout: self.layout })
+            }
+        }
     }
-    Ok((batch, fan_in, fan_out))
+
+    fn out_shape(g: &Geometry) -> Shape {
+        match g.layout {
+            WeightLayout::OutIn => Shape::from((g.batch, g.fan_out)),
+            WeightLayout::InOut => Shape::from((g.members, g.batch, g.fan_out)),
+        }
+    }
 }
 
 impl CustomOp3 for FusedLinear {
     fn name(&self) -> &'static str {
-        if self.relu {
-            "nlbac-fused-linear-relu"
-        } else {
-            "nlbac-fused-linear"
+        match (self.layout, self.relu) {
+            (WeightLayout::OutIn, false) => "nlbac-fused-linear",
+            (WeightLayout::OutIn, true) => "nlbac-fused-linear-relu",
+            (WeightLayout::InOut, _) => "nlbac-fused-member-linear",
         }
     }
 
@@ -157,41 +258,36 @@ impl CustomOp3 for FusedLinear {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (batch, fan_in, fan_out) = dims(l1, l2, l3)?;
+        let g = self.geometry(l1.shape(), l2.shape(), l3.shape())?;
         let out = match (s1, s2, s3) {
             (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(forward(
                 slice(x, l1, "fused linear x")?,
                 slice(w, l2, "fused linear W")?,
                 slice(b, l3, "fused linear b")?,
-                batch,
-                fan_in,
-                fan_out,
+                g,
                 self.relu,
             )?),
             (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(forward(
                 slice(x, l1, "fused linear x")?,
                 slice(w, l2, "fused linear W")?,
                 slice(b, l3, "fused linear b")?,
-                batch,
-                fan_in,
-                fan_out,
+                g,
                 self.relu,
             )?),
             _ => candle_core::bail!("fused linear: x, W, b must all be f32 or all f64"),
         };
-        Ok((out, Shape::from((batch, fan_out))))
+        Ok((out, Self::out_shape(&g)))
     }
 
     fn bwd(
         &self,
         x: &Tensor,
         w: &Tensor,
-        _b: &Tensor,
+        b: &Tensor,
         res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Grads> {
-        let (batch, fan_in) = x.dims2()?;
-        let fan_out = w.dim(0)?;
+        let g = self.geometry(x.shape(), w.shape(), b.shape())?;
         let grad = if self.relu { relu_backward(res, grad)? } else { grad.contiguous()? };
         let x = x.contiguous()?;
         let w = w.contiguous()?;
@@ -199,21 +295,23 @@ impl CustomOp3 for FusedLinear {
         let (xs, xl) = x.storage_and_layout();
         let (ws, wl) = w.storage_and_layout();
         let dev = x.device().clone();
-        let sizes = (batch, fan_in, fan_out);
+        let shapes = (x.shape(), w.shape(), b.shape());
         match (&*gs, &*xs, &*ws) {
-            (Storage::Cpu(CpuStorage::F32(g)), Storage::Cpu(CpuStorage::F32(xv)), Storage::Cpu(CpuStorage::F32(wv))) => backward(
-                slice(g, gl, "fused linear grad")?,
+            (Storage::Cpu(CpuStorage::F32(gv)), Storage::Cpu(CpuStorage::F32(xv)), Storage::Cpu(CpuStorage::F32(wv))) => backward(
+                slice(gv, gl, "fused linear grad")?,
                 slice(xv, xl, "fused linear x")?,
                 slice(wv, wl, "fused linear W")?,
-                sizes,
+                g,
+                shapes,
                 self.track_params,
                 &dev,
             ),
-            (Storage::Cpu(CpuStorage::F64(g)), Storage::Cpu(CpuStorage::F64(xv)), Storage::Cpu(CpuStorage::F64(wv))) => backward(
-                slice(g, gl, "fused linear grad")?,
+            (Storage::Cpu(CpuStorage::F64(gv)), Storage::Cpu(CpuStorage::F64(xv)), Storage::Cpu(CpuStorage::F64(wv))) => backward(
+                slice(gv, gl, "fused linear grad")?,
                 slice(xv, xl, "fused linear x")?,
                 slice(wv, wl, "fused linear W")?,
-                sizes,
+                g,
+                shapes,
                 self.track_params,
                 &dev,
             ),
@@ -225,11 +323,19 @@ impl CustomOp3 for FusedLinear {
 /// `x W^T + b` as one op; gradients flow to `x`, and to `W` and `b` unless
 /// `track_params` is false.
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: false })
+    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: false, layout: WeightLayout::OutIn })
 }
 
 /// `relu(x W^T + b)` as one op, with the values of `relu(linear(..))` and
 /// gradient 0 where the output is 0; gradients as in [`linear`].
 pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: true })
+    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: true, layout: WeightLayout::OutIn })
+}
+
+/// `x_e W_e + b_e` for every member `e` of an ensemble, as one op: `x (E, B,
+/// in)`, `W (E, in, out)`, `b (E, 1, out)` give `(E, B, out)`, with the values
+/// of `x.matmul(W).broadcast_add(b)` (the same gemm per member accumulates
+/// into the bias rows). Gradients flow to all three.
+pub fn member_linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params: true, relu: false, layout: WeightLayout::InOut })
 }

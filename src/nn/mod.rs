@@ -7,7 +7,9 @@
 //! - [`Parameterized`], [`soft_update`]: the named-parameter list every
 //!   network exposes, used by checkpoints, optimizers and target updates.
 //! - [`Init`]: seeded Xavier-uniform and PyTorch-default initialisation.
-//! - [`ops`]: fused ReLU and the constraint hinge; [`fused`]: the fused linear op.
+//! - [`ops`]: fused ReLU, SiLU and the constraint hinge; [`fused`]: the fused
+//!   linear op (PyTorch layout, optionally with the ReLU) and its ensemble
+//!   form [`fused::member_linear`].
 
 pub mod critic;
 pub mod fused;

@@ -4,12 +4,17 @@
 //! Candle ReLU backward makes several passes over memory). Its gradient at
 //! exactly 0 is 0, as in PyTorch (Candle's stock ReLU uses 1 there).
 //!
+//! [`silu`] (`x sigmoid(x)`, the dynamics ensemble's activation) has Candle's
+//! values and gradient, the backward in one pass instead of Candle's nine
+//! (`neg`, `exp`, `+ 1`, `recip`, `1 - y`, two products, a sum, the
+//! upstream product), with the same operations per element in the same order.
+//!
 //! [`hinge`] is the ReLU used for constraint expectations: it is written as a
 //! *selection* (`where(g > 0, g, 0)`), so its backward sends exactly zero
 //! gradient where `g <= 0` even if the incoming gradient is NaN. This is the
 //! semantics of the reference's `torch.where` hinge.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Storage, Tensor};
 
 fn relu_slice<T: Copy + PartialOrd + Default>(src: &[T]) -> Vec<T> {
     let zero = T::default();
@@ -98,6 +103,74 @@ impl CustomOp2 for MaskByPositive {
         };
         Ok((out, l1.shape().clone()))
     }
+}
+
+/// Forward: `y = x / (1 + exp(-x))` (Candle's formula); backward:
+/// `grad * (s (1 - y) + y)` with `s = 1 / (exp(-x) + 1)`, Candle's gradient
+/// expression evaluated element by element.
+struct Silu;
+
+macro_rules! silu_kernels {
+    ($fwd:ident, $bwd:ident, $t:ty) => {
+        fn $fwd(x: &[$t]) -> Vec<$t> {
+            x.iter().map(|&v| v / (1.0 + (-v).exp())).collect()
+        }
+
+        fn $bwd(x: &[$t], y: &[$t], grad: &[$t]) -> Vec<$t> {
+            x.iter()
+                .zip(y)
+                .zip(grad)
+                .map(|((&v, &out), &g)| {
+                    let sigmoid = 1.0 / ((-v).exp() + 1.0);
+                    g * (sigmoid * (1.0 - out) + out)
+                })
+                .collect()
+        }
+    };
+}
+silu_kernels!(silu_f32, silu_grad_f32, f32);
+silu_kernels!(silu_f64, silu_grad_f64, f64);
+
+impl CustomOp1 for Silu {
+    fn name(&self) -> &'static str {
+        "nlbac-silu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(silu_f32(contiguous(v, l, "silu")?)),
+            CpuStorage::F64(v) => CpuStorage::F64(silu_f64(contiguous(v, l, "silu")?)),
+            _ => candle_core::bail!("silu: only f32 and f64 are supported"),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (arg, res, grad) = (arg.contiguous()?, res.contiguous()?, grad_res.contiguous()?);
+        if arg.shape() != grad.shape() || res.shape() != grad.shape() {
+            candle_core::bail!("silu backward: shapes differ {:?}, {:?}, {:?}", arg.shape(), res.shape(), grad.shape());
+        }
+        let (xs, xl) = arg.storage_and_layout();
+        let (ys, yl) = res.storage_and_layout();
+        let (gs, gl) = grad.storage_and_layout();
+        let (shape, dev) = (grad.shape().clone(), arg.device());
+        let dx = match (&*xs, &*ys, &*gs) {
+            (Storage::Cpu(CpuStorage::F32(x)), Storage::Cpu(CpuStorage::F32(y)), Storage::Cpu(CpuStorage::F32(g))) => {
+                Tensor::from_vec(silu_grad_f32(contiguous(x, xl, "silu x")?, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
+            }
+            (Storage::Cpu(CpuStorage::F64(x)), Storage::Cpu(CpuStorage::F64(y)), Storage::Cpu(CpuStorage::F64(g))) => {
+                Tensor::from_vec(silu_grad_f64(contiguous(x, xl, "silu x")?, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
+            }
+            _ => candle_core::bail!("silu backward: CPU f32 or f64 tensors expected"),
+        };
+        Ok(Some(dx))
+    }
+}
+
+/// SiLU `x sigmoid(x)` with a one-pass backward; values and gradients equal
+/// Candle's `Tensor::silu`.
+pub fn silu(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op1(Silu)
 }
 
 /// ReLU with a fused one-pass backward and PyTorch's gradient 0 at 0.
