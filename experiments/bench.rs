@@ -20,6 +20,7 @@ use nlbac::env::{make_env, Env};
 use nlbac::algo::lac::{LacAgent, LacConfig};
 use nlbac::algo::sac::OffPolicyAgent;
 use nlbac::algo::sac_rcbf::{RcbfMode, SacRcbfAgent, SacRcbfConfig};
+use nlbac::algo::mbppo_lag::MbppoLagConfig;
 use nlbac::model::{Ensemble, EnsembleConfig, Members};
 use nlbac::rcbf::layer::{SafetyLayer, SafetyLayerConfig};
 use nlbac::rng::{seeded, standard_normal_f32, SeedRng};
@@ -104,10 +105,11 @@ fn main() -> nlbac::Result<()> {
         })?;
     }
     if run("ensemble") {
-        // MBPPO-Lag's dynamics ensemble at the original size (8 members, 4 x 200):
-        // one epoch of a fit on 3200 rows (2560 train = 10 minibatches of 256,
-        // 640 holdout), and one imagined step of 20 parallel rollouts.
-        let ecfg = EnsembleConfig { max_epochs_per_fit: 1, ..EnsembleConfig::default() };
+        // MBPPO-Lag's dynamics ensemble as Fig. 1's runs use it (8 members,
+        // 4 x 128, car following's 12 inputs and 10 targets): one epoch of a
+        // fit on 3200 rows (2560 train = 10 minibatches of 256, 640 holdout),
+        // and one imagined step of 20 parallel rollouts.
+        let ecfg = EnsembleConfig { max_epochs_per_fit: 1, ..MbppoLagConfig::default().model };
         let mut model = Ensemble::new(&ecfg, 12, 10, &mut rng)?;
         let x: Vec<f32> = (0..3200 * 12).map(|_| rng.random_range(-1.0..1.0f32)).collect();
         let y: Vec<f32> = (0..3200 * 10).map(|_| rng.random_range(-0.1..0.1f32)).collect();

@@ -8,7 +8,7 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use nlbac::nn::fused::{linear, linear_relu, member_linear};
-use nlbac::nn::ops::{relu, silu};
+use nlbac::nn::ops::{relu, silu, sum_of_squares};
 use nlbac::rng::{seeded, uniform_f64};
 
 fn random(rows: usize, cols: usize, seed: u64, dtype: DType) -> Tensor {
@@ -136,6 +136,9 @@ fn silu_saturates_like_candles_and_member_linear_rejects_mismatched_shapes() {
     assert_eq!(bits(&ours), bits(&theirs));
     let (go, gt) = (ours.sum_all().unwrap().backward().unwrap(), theirs.sum_all().unwrap().backward().unwrap());
     assert_eq!(bits(go.get(x.as_tensor()).unwrap()), bits(gt.get(x.as_tensor()).unwrap()));
+    // The forward's cached denominators survive a first backward of the same graph.
+    let again = ours.sum_all().unwrap().backward().unwrap();
+    assert_eq!(bits(again.get(x.as_tensor()).unwrap()), bits(gt.get(x.as_tensor()).unwrap()));
 
     let x = random3(2, 4, 3, 1, DType::F32);
     let b = random3(2, 1, 5, 3, DType::F32);
@@ -145,4 +148,24 @@ fn silu_saturates_like_candles_and_member_linear_rejects_mismatched_shapes() {
     }
     let err = member_linear(&x, &random3(2, 3, 5, 2, DType::F32), &random3(2, 2, 5, 3, DType::F32)).unwrap_err().to_string();
     assert!(err.contains("do not fit"), "{err}");
+}
+
+#[test]
+fn sum_of_squares_equals_candles_sqr_sum_all_bit_for_bit() {
+    // The ensemble's L2 penalty on its layer weights, scaled and added to a
+    // loss as in the fit, so the gradient meets a second contribution.
+    for (members, fan_in, fan_out) in [(8, 12, 128), (8, 128, 128), (8, 128, 20), (2, 3, 5)] {
+        for dtype in [DType::F32, DType::F64] {
+            let w = Var::from_tensor(&random3(members, fan_in, fan_out, 21, dtype)).unwrap();
+            let upstream = random3(members, fan_in, fan_out, 22, dtype);
+            let base = (w.as_tensor() * &upstream).unwrap().sum_all().unwrap();
+            let ours = sum_of_squares(w.as_tensor()).unwrap();
+            let theirs = w.as_tensor().sqr().unwrap().sum_all().unwrap();
+            assert_eq!(ours.dims(), theirs.dims());
+            assert_eq!(bits(&ours), bits(&theirs), "value {members}x{fan_in}x{fan_out} {dtype:?}");
+            let go = (&base + ours.affine(3.75e-5, 0.0).unwrap()).unwrap().backward().unwrap();
+            let gt = (&base + theirs.affine(3.75e-5, 0.0).unwrap()).unwrap().backward().unwrap();
+            assert_eq!(bits(go.get(w.as_tensor()).unwrap()), bits(gt.get(w.as_tensor()).unwrap()), "gradient {members}x{fan_in}x{fan_out} {dtype:?}");
+        }
+    }
 }

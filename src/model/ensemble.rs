@@ -42,7 +42,7 @@ use serde_json::{json, Value};
 
 use crate::checkpoint::Checkpoint;
 use crate::nn::fused::member_linear;
-use crate::nn::ops::silu;
+use crate::nn::ops::{silu, sum_of_squares};
 use crate::error::{NlbacError, Result};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::{standard_normal_f32, SeedRng};
@@ -469,7 +469,7 @@ impl Ensemble {
         let mut loss = nll?.sum_all()?.affine(1.0 / (b * d) as f64, 0.0)?;
         for (l, c) in self.layers.iter().zip(&self.cfg.weight_decay) {
             if *c > 0.0 {
-                loss = (loss + l.weight.as_tensor().sqr()?.sum_all()?.affine(c / 2.0, 0.0)?)?;
+                loss = (loss + sum_of_squares(l.weight.as_tensor())?.affine(c / 2.0, 0.0)?)?;
             }
         }
         Ok(loss)

@@ -7,14 +7,22 @@
 //! [`silu`] (`x sigmoid(x)`, the dynamics ensemble's activation) has Candle's
 //! values and gradient, the backward in one pass instead of Candle's nine
 //! (`neg`, `exp`, `+ 1`, `recip`, `1 - y`, two products, a sum, the
-//! upstream product), with the same operations per element in the same order.
+//! upstream product), with the same operations per element in the same
+//! order, and the forward's `1 + exp(-x)` reused instead of recomputed.
+//!
+//! [`sum_of_squares`] (`sum(w^2)`, the ensemble's L2 penalty) has Candle's
+//! `sqr().sum_all()` value (the same squares summed by Candle's own vector
+//! reduction) and gradient `(w g) 2`, in one pass instead of Candle's seven
+//! passes over the weights (a broadcast, two zero-filled buffers and their
+//! adds, a product, a scaling).
 //!
 //! [`hinge`] is the ReLU used for constraint expectations: it is written as a
 //! *selection* (`where(g > 0, g, 0)`), so its backward sends exactly zero
 //! gradient where `g <= 0` even if the incoming gradient is NaN. This is the
 //! semantics of the reference's `torch.where` hinge.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Storage, Tensor};
+use candle_core::cpu::kernels::VecOps;
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Storage, Tensor, WithDType};
 
 fn relu_slice<T: Copy + PartialOrd + Default>(src: &[T]) -> Vec<T> {
     let zero = T::default();
@@ -105,23 +113,30 @@ impl CustomOp2 for MaskByPositive {
     }
 }
 
-/// Forward: `y = x / (1 + exp(-x))` (Candle's formula); backward:
-/// `grad * (s (1 - y) + y)` with `s = 1 / (exp(-x) + 1)`, Candle's gradient
-/// expression evaluated element by element.
-struct Silu;
+/// Forward: `y = x / d` with `d = 1 + exp(-x)` (Candle's formula); backward:
+/// `grad * (s (1 - y) + y)` with `s = 1 / d`, Candle's gradient expression
+/// (`1 / (exp(-x) + 1)`, the same sum) evaluated element by element. The
+/// forward keeps `d` for the backward, so each element's `exp` is computed
+/// once; the op (and `d` with it) lives as long as the graph that holds it.
+#[derive(Default)]
+struct Silu {
+    denominators: std::sync::Mutex<Option<CpuStorage>>,
+}
 
 macro_rules! silu_kernels {
     ($fwd:ident, $bwd:ident, $t:ty) => {
-        fn $fwd(x: &[$t]) -> Vec<$t> {
-            x.iter().map(|&v| v / (1.0 + (-v).exp())).collect()
+        /// `(y, d)` for inputs `x`.
+        fn $fwd(x: &[$t]) -> (Vec<$t>, Vec<$t>) {
+            let d: Vec<$t> = x.iter().map(|&v| 1.0 + (-v).exp()).collect();
+            (x.iter().zip(&d).map(|(&v, &dv)| v / dv).collect(), d)
         }
 
-        fn $bwd(x: &[$t], y: &[$t], grad: &[$t]) -> Vec<$t> {
-            x.iter()
+        fn $bwd(d: &[$t], y: &[$t], grad: &[$t]) -> Vec<$t> {
+            d.iter()
                 .zip(y)
                 .zip(grad)
-                .map(|((&v, &out), &g)| {
-                    let sigmoid = 1.0 / ((-v).exp() + 1.0);
+                .map(|((&dv, &out), &g)| {
+                    let sigmoid = 1.0 / dv;
                     g * (sigmoid * (1.0 - out) + out)
                 })
                 .collect()
@@ -137,31 +152,39 @@ impl CustomOp1 for Silu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let out = match s {
-            CpuStorage::F32(v) => CpuStorage::F32(silu_f32(contiguous(v, l, "silu")?)),
-            CpuStorage::F64(v) => CpuStorage::F64(silu_f64(contiguous(v, l, "silu")?)),
+        let (out, d) = match s {
+            CpuStorage::F32(v) => {
+                let (y, d) = silu_f32(contiguous(v, l, "silu")?);
+                (CpuStorage::F32(y), CpuStorage::F32(d))
+            }
+            CpuStorage::F64(v) => {
+                let (y, d) = silu_f64(contiguous(v, l, "silu")?);
+                (CpuStorage::F64(y), CpuStorage::F64(d))
+            }
             _ => candle_core::bail!("silu: only f32 and f64 are supported"),
         };
+        *self.denominators.lock().map_err(|_| candle_core::Error::Msg("silu: a poisoned cache".into()))? = Some(d);
         Ok((out, l.shape().clone()))
     }
 
-    fn bwd(&self, arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let (arg, res, grad) = (arg.contiguous()?, res.contiguous()?, grad_res.contiguous()?);
-        if arg.shape() != grad.shape() || res.shape() != grad.shape() {
-            candle_core::bail!("silu backward: shapes differ {:?}, {:?}, {:?}", arg.shape(), res.shape(), grad.shape());
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (res, grad) = (res.contiguous()?, grad_res.contiguous()?);
+        if res.shape() != grad.shape() {
+            candle_core::bail!("silu backward: shapes differ {:?}, {:?}", res.shape(), grad.shape());
         }
-        let (xs, xl) = arg.storage_and_layout();
+        let cache = self.denominators.lock().map_err(|_| candle_core::Error::Msg("silu: a poisoned cache".into()))?;
         let (ys, yl) = res.storage_and_layout();
         let (gs, gl) = grad.storage_and_layout();
-        let (shape, dev) = (grad.shape().clone(), arg.device());
-        let dx = match (&*xs, &*ys, &*gs) {
-            (Storage::Cpu(CpuStorage::F32(x)), Storage::Cpu(CpuStorage::F32(y)), Storage::Cpu(CpuStorage::F32(g))) => {
-                Tensor::from_vec(silu_grad_f32(contiguous(x, xl, "silu x")?, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
+        let (shape, dev) = (grad.shape().clone(), grad.device());
+        let n = shape.elem_count();
+        let dx = match (cache.as_ref(), &*ys, &*gs) {
+            (Some(CpuStorage::F32(d)), Storage::Cpu(CpuStorage::F32(y)), Storage::Cpu(CpuStorage::F32(g))) if d.len() == n => {
+                Tensor::from_vec(silu_grad_f32(d, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
             }
-            (Storage::Cpu(CpuStorage::F64(x)), Storage::Cpu(CpuStorage::F64(y)), Storage::Cpu(CpuStorage::F64(g))) => {
-                Tensor::from_vec(silu_grad_f64(contiguous(x, xl, "silu x")?, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
+            (Some(CpuStorage::F64(d)), Storage::Cpu(CpuStorage::F64(y)), Storage::Cpu(CpuStorage::F64(g))) if d.len() == n => {
+                Tensor::from_vec(silu_grad_f64(d, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
             }
-            _ => candle_core::bail!("silu backward: CPU f32 or f64 tensors expected"),
+            _ => candle_core::bail!("silu backward: CPU f32 or f64 tensors of the forward's size expected"),
         };
         Ok(Some(dx))
     }
@@ -170,7 +193,58 @@ impl CustomOp1 for Silu {
 /// SiLU `x sigmoid(x)` with a one-pass backward; values and gradients equal
 /// Candle's `Tensor::silu`.
 pub fn silu(x: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op1(Silu)
+    x.contiguous()?.apply_op1(Silu::default())
+}
+
+/// Forward: the scalar `sum(w^2)`; backward: `dw = (w g) 2`, Candle's `sqr`
+/// gradient with the broadcast scalar `g`.
+struct SumOfSquares;
+
+fn squares_summed<T: WithDType + VecOps>(w: &[T]) -> T {
+    let squares: Vec<T> = w.iter().map(|&v| v * v).collect();
+    let mut total = T::zero();
+    // SAFETY: `squares` holds `squares.len()` initialised elements and
+    // `total` is a valid, exclusively borrowed destination.
+    unsafe { T::vec_reduce_sum(squares.as_ptr(), &mut total, squares.len()) };
+    total
+}
+
+fn squares_grad<T: WithDType>(w: &[T], g: T) -> Vec<T> {
+    let (two, zero) = (T::from_f64(2.0), T::zero());
+    w.iter().map(|&v| v * g * two + zero).collect()
+}
+
+impl CustomOp1 for SumOfSquares {
+    fn name(&self) -> &'static str {
+        "nlbac-sum-of-squares"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(vec![squares_summed(contiguous(v, l, "sum of squares")?)]),
+            CpuStorage::F64(v) => CpuStorage::F64(vec![squares_summed(contiguous(v, l, "sum of squares")?)]),
+            _ => candle_core::bail!("sum of squares: only f32 and f64 are supported"),
+        };
+        Ok((out, Shape::from(())))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let arg = arg.contiguous()?;
+        let (ws, wl) = arg.storage_and_layout();
+        let (shape, dev) = (arg.shape().clone(), arg.device());
+        let dw = match &*ws {
+            Storage::Cpu(CpuStorage::F32(w)) => Tensor::from_vec(squares_grad(contiguous(w, wl, "sum of squares")?, grad_res.to_scalar::<f32>()?), shape, dev)?,
+            Storage::Cpu(CpuStorage::F64(w)) => Tensor::from_vec(squares_grad(contiguous(w, wl, "sum of squares")?, grad_res.to_scalar::<f64>()?), shape, dev)?,
+            _ => candle_core::bail!("sum of squares backward: CPU f32 or f64 tensors expected"),
+        };
+        Ok(Some(dw))
+    }
+}
+
+/// `sum(w^2)` as a scalar, with the value and gradient of Candle's
+/// `w.sqr()?.sum_all()` and a one-pass backward.
+pub fn sum_of_squares(w: &Tensor) -> candle_core::Result<Tensor> {
+    w.contiguous()?.apply_op1(SumOfSquares)
 }
 
 /// ReLU with a fused one-pass backward and PyTorch's gradient 0 at 0.
