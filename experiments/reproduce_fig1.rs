@@ -223,7 +223,9 @@ fn train_all(args: &Args) -> Result<()> {
     for (m, s) in jobs {
         let dir = run_dir(&args.results, &m, s);
         let done = completed_episodes(&dir);
-        if done as u64 >= args.episodes && dir.join("run.json").exists() {
+        // A finished run is recorded by its worker's `run.json`, or by a
+        // `HISTORY.md` for a run made in segments by hand.
+        if done as u64 >= args.episodes && (dir.join("run.json").exists() || dir.join("HISTORY.md").exists()) {
             println!("{m} seed {s}: complete ({done} episodes), skipped");
         } else {
             println!("{m} seed {s}: {} ({done} of {} episodes logged)", if done > 0 { "resuming" } else { "starting" }, args.episodes);

@@ -3,12 +3,13 @@
 //! the bias rows), gradients to float rounding; the frozen variant returns
 //! the same input gradient and no parameter gradients. The fused
 //! linear + ReLU equals the unfused pair `relu(linear(..))` bit for bit,
-//! forward and backward. The ensemble's fused member linear and SiLU equal
-//! Candle's batched `matmul`, `broadcast_add` and `silu` bit for bit.
+//! forward and backward. The ensemble's fused member linear (with and
+//! without SiLU) and L2 penalty equal Candle's batched `matmul`,
+//! `broadcast_add`, `silu` and `sqr().sum_all()` bit for bit.
 
 use candle_core::{DType, Device, Tensor, Var};
-use nlbac::nn::fused::{linear, linear_relu, member_linear};
-use nlbac::nn::ops::{relu, silu, sum_of_squares};
+use nlbac::nn::fused::{linear, linear_relu, member_linear, member_linear_silu};
+use nlbac::nn::ops::{relu, sum_of_squares};
 use nlbac::rng::{seeded, uniform_f64};
 
 fn random(rows: usize, cols: usize, seed: u64, dtype: DType) -> Tensor {
@@ -105,38 +106,47 @@ fn random3(members: usize, rows: usize, cols: usize, seed: u64, dtype: DType) ->
 }
 
 #[test]
-fn member_linear_and_silu_equal_candles_batched_composition_bit_for_bit() {
+fn member_linear_with_and_without_silu_equals_candles_batched_composition_bit_for_bit() {
     // The dynamics ensemble's layers: 8 members, minibatch 256, inputs of
     // 12 features, hidden 128 or 200, heads of 2 x 10 (and odd small sizes).
     for (members, batch, fan_in, fan_out) in [(8, 256, 12, 128), (8, 256, 128, 128), (8, 256, 200, 200), (8, 256, 200, 20), (3, 7, 5, 4)] {
         for dtype in [DType::F32, DType::F64] {
-            let x = Var::from_tensor(&random3(members, batch, fan_in, 11, dtype)).unwrap();
-            let w = Var::from_tensor(&random3(members, fan_in, fan_out, 12, dtype)).unwrap();
-            let b = Var::from_tensor(&random3(members, 1, fan_out, 13, dtype)).unwrap();
-            let upstream = random3(members, batch, fan_out, 14, dtype);
-            let fused = silu(&member_linear(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap()).unwrap();
-            let candle = x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap().silu().unwrap();
-            let case = format!("{members}x{batch}x{fan_in}->{fan_out} {dtype:?}");
-            assert_eq!(fused.dims(), &[members, batch, fan_out]);
-            assert_eq!(bits(&fused), bits(&candle), "forward {case}");
-            let gf = (fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
-            let gc = (candle * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
-            for (name, v) in [("x", &x), ("W", &w), ("b", &b)] {
-                assert_eq!(bits(gf.get(v.as_tensor()).unwrap()), bits(gc.get(v.as_tensor()).unwrap()), "d{name} {case}");
+            for with_silu in [true, false] {
+                let x = Var::from_tensor(&random3(members, batch, fan_in, 11, dtype)).unwrap();
+                let w = Var::from_tensor(&random3(members, fan_in, fan_out, 12, dtype)).unwrap();
+                let b = Var::from_tensor(&random3(members, 1, fan_out, 13, dtype)).unwrap();
+                let upstream = random3(members, batch, fan_out, 14, dtype);
+                let affine = x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+                let (fused, candle) = if with_silu {
+                    (member_linear_silu(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap(), affine.silu().unwrap())
+                } else {
+                    (member_linear(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap(), affine)
+                };
+                let case = format!("{members}x{batch}x{fan_in}->{fan_out} {dtype:?} silu={with_silu}");
+                assert_eq!(fused.dims(), &[members, batch, fan_out]);
+                assert_eq!(bits(&fused), bits(&candle), "forward {case}");
+                let gf = (fused * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+                let gc = (candle * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+                for (name, v) in [("x", &x), ("W", &w), ("b", &b)] {
+                    assert_eq!(bits(gf.get(v.as_tensor()).unwrap()), bits(gc.get(v.as_tensor()).unwrap()), "d{name} {case}");
+                }
             }
         }
     }
 }
 
 #[test]
-fn silu_saturates_like_candles_and_member_linear_rejects_mismatched_shapes() {
-    let x = Var::from_tensor(&Tensor::new(&[-1e4f32, -90.0, -20.0, -1e-30, 0.0, 1e-30, 3.0, 90.0, 1e4], &Device::Cpu).unwrap()).unwrap();
-    let ours = silu(x.as_tensor()).unwrap();
+fn fused_silu_saturates_like_candles_and_member_linear_rejects_mismatched_shapes() {
+    // W = 1, b = 0: the pre-activation is the input itself (0 + 1 x = x).
+    let inputs = [-1e4f32, -90.0, -20.0, -1e-30, 0.0, 1e-30, 3.0, 90.0, 1e4];
+    let x = Var::from_tensor(&Tensor::new(&inputs, &Device::Cpu).unwrap().reshape((1, 9, 1)).unwrap()).unwrap();
+    let (one, zero) = (Tensor::ones((1, 1, 1), DType::F32, &Device::Cpu).unwrap(), Tensor::zeros((1, 1, 1), DType::F32, &Device::Cpu).unwrap());
+    let ours = member_linear_silu(x.as_tensor(), &one, &zero).unwrap();
     let theirs = x.as_tensor().silu().unwrap();
     assert_eq!(bits(&ours), bits(&theirs));
     let (go, gt) = (ours.sum_all().unwrap().backward().unwrap(), theirs.sum_all().unwrap().backward().unwrap());
     assert_eq!(bits(go.get(x.as_tensor()).unwrap()), bits(gt.get(x.as_tensor()).unwrap()));
-    // The forward's cached denominators survive a first backward of the same graph.
+    // The forward's kept denominators survive a first backward of the same graph.
     let again = ours.sum_all().unwrap().backward().unwrap();
     assert_eq!(bits(again.get(x.as_tensor()).unwrap()), bits(gt.get(x.as_tensor()).unwrap()));
 
@@ -146,7 +156,7 @@ fn silu_saturates_like_candles_and_member_linear_rejects_mismatched_shapes() {
         let err = member_linear(&x, &w, &b).unwrap_err().to_string();
         assert!(err.contains("do not fit"), "{err}");
     }
-    let err = member_linear(&x, &random3(2, 3, 5, 2, DType::F32), &random3(2, 2, 5, 3, DType::F32)).unwrap_err().to_string();
+    let err = member_linear_silu(&x, &random3(2, 3, 5, 2, DType::F32), &random3(2, 2, 5, 3, DType::F32)).unwrap_err().to_string();
     assert!(err.contains("do not fit"), "{err}");
 }
 

@@ -41,8 +41,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::checkpoint::Checkpoint;
-use crate::nn::fused::member_linear;
-use crate::nn::ops::{silu, sum_of_squares};
+use crate::nn::fused::{member_linear, member_linear_silu};
+use crate::nn::ops::sum_of_squares;
 use crate::error::{NlbacError, Result};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::{standard_normal_f32, SeedRng};
@@ -361,8 +361,9 @@ impl Ensemble {
     }
 
     /// All members on standardised inputs `x (E, B, in)` (one fused
-    /// [`member_linear`] and one fused [`silu`] per hidden layer; the values
-    /// of Candle's batched `matmul`, `broadcast_add` and `silu`): `(mean (E, B, d), log-variance (E, B, d))`.
+    /// [`member_linear_silu`] per hidden layer, [`member_linear`] for the
+    /// head; the values of Candle's batched `matmul`, `broadcast_add` and
+    /// `silu`): `(mean (E, B, d), log-variance (E, B, d))`.
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let dims = x.dims();
         if dims.len() != 3 || dims[0] != self.cfg.members || dims[2] != self.in_dim {
@@ -371,10 +372,8 @@ impl Ensemble {
         let mut h = x.clone();
         let n = self.layers.len();
         for (i, l) in self.layers.iter().enumerate() {
-            h = member_linear(&h, l.weight.as_tensor(), l.bias.as_tensor())?;
-            if i + 1 < n {
-                h = silu(&h)?;
-            }
+            let (w, b) = (l.weight.as_tensor(), l.bias.as_tensor());
+            h = if i + 1 < n { member_linear_silu(&h, w, b)? } else { member_linear(&h, w, b)? };
         }
         self.head(&h)
     }

@@ -1,5 +1,5 @@
-//! A fused linear layer `y = x W^T + b`, optionally followed by a ReLU, as
-//! one Candle op.
+//! A fused linear layer `y = x W^T + b`, optionally followed by a ReLU (or,
+//! for the dynamics ensemble, a SiLU), as one Candle op.
 //!
 //! Candle's composition (`matmul`, then a bias added through a ones-column
 //! matmul or a broadcast) allocates and zero-fills the product, makes extra
@@ -21,7 +21,11 @@
 //!   dimension, the weights are stored `(in, out)`, and each member's
 //!   products run as above (the MBPPO-Lag dynamics model's layers, whose
 //!   Candle composition was a batched matmul, a broadcast bias add and a
-//!   bias gradient reduced by `sum_keepdim`).
+//!   bias gradient reduced by `sum_keepdim`); with the SiLU fused in
+//!   ([`member_linear_silu`]) the forward applies it in place and keeps the
+//!   denominators `1 + exp(-z)`, and the backward turns the output gradient
+//!   into the pre-activation's from them before the products: one node and
+//!   one `exp` per element instead of Candle's two nodes and two `exp`s.
 //!
 //! Shapes: `x (B, in)`, `W (out, in)` (PyTorch layout), `b (out)`; for
 //! [`member_linear`] `x (E, B, in)`, `W (E, in, out)`, `b (E, 1, out)`; f32 or f64.
@@ -31,7 +35,9 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor, WithDType};
 use gemm::Parallelism;
 
-use super::ops::{contiguous as slice, relu_backward, relu_in_place};
+use std::sync::Mutex;
+
+use super::ops::{contiguous as slice, relu_backward, relu_in_place, silu_backward, silu_in_place, Real};
 
 /// `dst (m, n) (+)= lhs (m, k) * rhs (k, n)` with explicit element strides
 /// `(row stride, column stride)` for each operand.
@@ -123,7 +129,9 @@ impl Geometry {
     }
 }
 
-fn forward<T: WithDType + Default + 'static>(x: &[T], w: &[T], b: &[T], g: Geometry, relu: bool) -> candle_core::Result<Vec<T>> {
+/// The affine map of every member, then the activation in place; for SiLU
+/// also its denominators `1 + exp(-z)`, kept for the backward.
+fn forward<T: Real>(x: &[T], w: &[T], b: &[T], g: Geometry, activation: Activation) -> candle_core::Result<(Vec<T>, Option<Vec<T>>)> {
     let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
     let mut out = Vec::with_capacity(g.members * rows_out);
     for bias in b.chunks_exact(g.fan_out.max(1)).take(g.members) {
@@ -135,10 +143,15 @@ fn forward<T: WithDType + Default + 'static>(x: &[T], w: &[T], b: &[T], g: Geome
         let (xe, we) = (&x[e * rows_in..], &w[e * weights..]);
         gemm_into(g.batch, g.fan_out, g.fan_in, &mut out[e * rows_out..(e + 1) * rows_out], true, xe, (g.fan_in, 1), we, g.w_as_in_out())?;
     }
-    if relu {
-        relu_in_place(&mut out);
-    }
-    Ok(out)
+    let denominators = match activation {
+        Activation::Identity => None,
+        Activation::Relu => {
+            relu_in_place(&mut out);
+            None
+        }
+        Activation::Silu => Some(silu_in_place(&mut out)),
+    };
+    Ok((out, denominators))
 }
 
 type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
@@ -147,7 +160,7 @@ type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 /// the output), each shaped like its operand (`x`, `W`, `b` shapes given);
 /// only `dx` unless `track_params`.
 #[allow(clippy::too_many_arguments)]
-fn backward<T: WithDType + std::ops::AddAssign + 'static>(
+fn backward<T: Real>(
     grad: &[T],
     x: &[T],
     w: &[T],
@@ -188,16 +201,65 @@ fn backward<T: WithDType + std::ops::AddAssign + 'static>(
     Ok((Some(dx), Some(Tensor::from_vec(dw, shapes.1.clone(), dev)?), Some(Tensor::from_vec(db, shapes.2.clone(), dev)?)))
 }
 
+/// What follows the affine map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Activation {
+    Identity,
+    Relu,
+    /// `z sigmoid(z)`; the op keeps `1 + exp(-z)` from its forward.
+    Silu,
+}
+
 /// The fused op; `track_params` says whether `W` and `b` need gradients,
-/// `relu` whether a ReLU follows the affine map, `layout` how `W` is stored
-/// (and whether a member dimension leads every operand).
+/// `activation` what follows the affine map, `layout` how `W` is stored (and
+/// whether a member dimension leads every operand). `silu_denominators`
+/// holds the forward's `1 + exp(-z)` for a SiLU backward; the op, and the
+/// buffer with it, lives as long as the graph that holds it.
 struct FusedLinear {
     track_params: bool,
-    relu: bool,
+    activation: Activation,
     layout: WeightLayout,
+    silu_denominators: Mutex<Option<CpuStorage>>,
 }
 
 impl FusedLinear {
+    fn new(track_params: bool, activation: Activation, layout: WeightLayout) -> Self {
+        Self { track_params, activation, layout, silu_denominators: Mutex::new(None) }
+    }
+
+    fn denominators(&self) -> candle_core::Result<std::sync::MutexGuard<'_, Option<CpuStorage>>> {
+        self.silu_denominators.lock().map_err(|_| candle_core::Error::Msg("fused linear: a poisoned SiLU cache".into()))
+    }
+
+    /// The gradient of the pre-activation from the output's `grad`.
+    fn pre_activation_grad(&self, res: &Tensor, grad: &Tensor) -> candle_core::Result<Tensor> {
+        match self.activation {
+            Activation::Identity => grad.contiguous(),
+            Activation::Relu => relu_backward(res, grad),
+            Activation::Silu => {
+                let (res, grad) = (res.contiguous()?, grad.contiguous()?);
+                let cache = self.denominators()?;
+                let (ys, yl) = res.storage_and_layout();
+                let (gs, gl) = grad.storage_and_layout();
+                let n = gl.shape().elem_count();
+                let dz = match (cache.as_ref(), &*ys, &*gs) {
+                    (Some(CpuStorage::F32(d)), Storage::Cpu(CpuStorage::F32(y)), Storage::Cpu(CpuStorage::F32(g))) if d.len() == n => {
+                        CpuStorage::F32(silu_backward(d, slice(y, yl, "fused SiLU output")?, slice(g, gl, "fused SiLU grad")?))
+                    }
+                    (Some(CpuStorage::F64(d)), Storage::Cpu(CpuStorage::F64(y)), Storage::Cpu(CpuStorage::F64(g))) if d.len() == n => {
+                        CpuStorage::F64(silu_backward(d, slice(y, yl, "fused SiLU output")?, slice(g, gl, "fused SiLU grad")?))
+                    }
+                    _ => candle_core::bail!("fused SiLU backward: no forward denominators of {n} f32 or f64 values"),
+                };
+                match dz {
+                    CpuStorage::F32(v) => Tensor::from_vec(v, gl.shape().clone(), grad.device()),
+                    CpuStorage::F64(v) => Tensor::from_vec(v, gl.shape().clone(), grad.device()),
+                    _ => candle_core::bail!("fused SiLU backward: f32 or f64 expected"),
+                }
+            }
+        }
+    }
+
     /// The geometry of operands shaped `x`, `W`, `b`: `(B, in)`, `(out, in)`,
     /// `(out)` for [`WeightLayout::OutIn`]; `(E, B, in)`, `(E, in, out)`,
     /// `(E, 1, out)` for [`WeightLayout::InOut`].
@@ -242,10 +304,13 @@ impl FusedLinear {
 
 impl CustomOp3 for FusedLinear {
     fn name(&self) -> &'static str {
-        match (self.layout, self.relu) {
-            (WeightLayout::OutIn, false) => "nlbac-fused-linear",
-            (WeightLayout::OutIn, true) => "nlbac-fused-linear-relu",
-            (WeightLayout::InOut, _) => "nlbac-fused-member-linear",
+        match (self.layout, self.activation) {
+            (WeightLayout::OutIn, Activation::Identity) => "nlbac-fused-linear",
+            (WeightLayout::OutIn, Activation::Relu) => "nlbac-fused-linear-relu",
+            (WeightLayout::OutIn, Activation::Silu) => "nlbac-fused-linear-silu",
+            (WeightLayout::InOut, Activation::Identity) => "nlbac-fused-member-linear",
+            (WeightLayout::InOut, Activation::Relu) => "nlbac-fused-member-linear-relu",
+            (WeightLayout::InOut, Activation::Silu) => "nlbac-fused-member-linear-silu",
         }
     }
 
@@ -259,23 +324,20 @@ impl CustomOp3 for FusedLinear {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let g = self.geometry(l1.shape(), l2.shape(), l3.shape())?;
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(forward(
-                slice(x, l1, "fused linear x")?,
-                slice(w, l2, "fused linear W")?,
-                slice(b, l3, "fused linear b")?,
-                g,
-                self.relu,
-            )?),
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(forward(
-                slice(x, l1, "fused linear x")?,
-                slice(w, l2, "fused linear W")?,
-                slice(b, l3, "fused linear b")?,
-                g,
-                self.relu,
-            )?),
+        let (out, denominators) = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
+                let (y, d) = forward(slice(x, l1, "fused linear x")?, slice(w, l2, "fused linear W")?, slice(b, l3, "fused linear b")?, g, self.activation)?;
+                (CpuStorage::F32(y), d.map(CpuStorage::F32))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                let (y, d) = forward(slice(x, l1, "fused linear x")?, slice(w, l2, "fused linear W")?, slice(b, l3, "fused linear b")?, g, self.activation)?;
+                (CpuStorage::F64(y), d.map(CpuStorage::F64))
+            }
             _ => candle_core::bail!("fused linear: x, W, b must all be f32 or all f64"),
         };
+        if denominators.is_some() {
+            *self.denominators()? = denominators;
+        }
         Ok((out, Self::out_shape(&g)))
     }
 
@@ -288,7 +350,7 @@ impl CustomOp3 for FusedLinear {
         grad: &Tensor,
     ) -> candle_core::Result<Grads> {
         let g = self.geometry(x.shape(), w.shape(), b.shape())?;
-        let grad = if self.relu { relu_backward(res, grad)? } else { grad.contiguous()? };
+        let grad = self.pre_activation_grad(res, grad)?;
         let x = x.contiguous()?;
         let w = w.contiguous()?;
         let (gs, gl) = grad.storage_and_layout();
@@ -323,13 +385,13 @@ impl CustomOp3 for FusedLinear {
 /// `x W^T + b` as one op; gradients flow to `x`, and to `W` and `b` unless
 /// `track_params` is false.
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: false, layout: WeightLayout::OutIn })
+    x.contiguous()?.apply_op3(w, b, FusedLinear::new(track_params, Activation::Identity, WeightLayout::OutIn))
 }
 
 /// `relu(x W^T + b)` as one op, with the values of `relu(linear(..))` and
 /// gradient 0 where the output is 0; gradients as in [`linear`].
 pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params, relu: true, layout: WeightLayout::OutIn })
+    x.contiguous()?.apply_op3(w, b, FusedLinear::new(track_params, Activation::Relu, WeightLayout::OutIn))
 }
 
 /// `x_e W_e + b_e` for every member `e` of an ensemble, as one op: `x (E, B,
@@ -337,5 +399,14 @@ pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> ca
 /// of `x.matmul(W).broadcast_add(b)` (the same gemm per member accumulates
 /// into the bias rows). Gradients flow to all three.
 pub fn member_linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear { track_params: true, relu: false, layout: WeightLayout::InOut })
+    x.contiguous()?.apply_op3(w, b, FusedLinear::new(true, Activation::Identity, WeightLayout::InOut))
+}
+
+/// `silu(x_e W_e + b_e)` for every member, as one op (shapes as
+/// [`member_linear`]), with the values and gradients of Candle's
+/// `x.matmul(W).broadcast_add(b).silu()`: the SiLU of [`super::ops`]
+/// applied in place, its backward (from the forward's kept `1 + exp(-z)`)
+/// before the three products.
+pub fn member_linear_silu(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op3(w, b, FusedLinear::new(true, Activation::Silu, WeightLayout::InOut))
 }

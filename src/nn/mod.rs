@@ -7,9 +7,10 @@
 //! - [`Parameterized`], [`soft_update`]: the named-parameter list every
 //!   network exposes, used by checkpoints, optimizers and target updates.
 //! - [`Init`]: seeded Xavier-uniform and PyTorch-default initialisation.
-//! - [`ops`]: fused ReLU, SiLU and the constraint hinge; [`fused`]: the fused
-//!   linear op (PyTorch layout, optionally with the ReLU) and its ensemble
-//!   form [`fused::member_linear`].
+//! - [`ops`]: fused ReLU, the one-pass L2 penalty and the constraint hinge;
+//!   [`fused`]: the fused linear op (PyTorch layout, optionally with the
+//!   ReLU) and its ensemble forms [`fused::member_linear`] and
+//!   [`fused::member_linear_silu`].
 
 pub mod critic;
 pub mod fused;

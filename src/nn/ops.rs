@@ -4,11 +4,12 @@
 //! Candle ReLU backward makes several passes over memory). Its gradient at
 //! exactly 0 is 0, as in PyTorch (Candle's stock ReLU uses 1 there).
 //!
-//! [`silu`] (`x sigmoid(x)`, the dynamics ensemble's activation) has Candle's
-//! values and gradient, the backward in one pass instead of Candle's nine
-//! (`neg`, `exp`, `+ 1`, `recip`, `1 - y`, two products, a sum, the
+//! The SiLU kernels (`x sigmoid(x)`, the dynamics ensemble's activation,
+//! fused into its layers by [`super::fused::member_linear_silu`]) have
+//! Candle's values and gradient: the backward is one pass instead of Candle's
+//! nine (`neg`, `exp`, `+ 1`, `recip`, `1 - y`, two products, a sum, the
 //! upstream product), with the same operations per element in the same
-//! order, and the forward's `1 + exp(-x)` reused instead of recomputed.
+//! order, and reuses the forward's `1 + exp(-x)` instead of recomputing it.
 //!
 //! [`sum_of_squares`] (`sum(w^2)`, the ensemble's L2 penalty) has Candle's
 //! `sqr().sum_all()` value (the same squares summed by Candle's own vector
@@ -113,87 +114,45 @@ impl CustomOp2 for MaskByPositive {
     }
 }
 
-/// Forward: `y = x / d` with `d = 1 + exp(-x)` (Candle's formula); backward:
-/// `grad * (s (1 - y) + y)` with `s = 1 / d`, Candle's gradient expression
-/// (`1 / (exp(-x) + 1)`, the same sum) evaluated element by element. The
-/// forward keeps `d` for the backward, so each element's `exp` is computed
-/// once; the op (and `d` with it) lives as long as the graph that holds it.
-#[derive(Default)]
-struct Silu {
-    denominators: std::sync::Mutex<Option<CpuStorage>>,
+/// The float types the fused ops compute in (f32, f64), with `exp`.
+pub(crate) trait Real: WithDType + Default + std::ops::Neg<Output = Self> {
+    fn exp(self) -> Self;
 }
 
-macro_rules! silu_kernels {
-    ($fwd:ident, $bwd:ident, $t:ty) => {
-        /// `(y, d)` for inputs `x`.
-        fn $fwd(x: &[$t]) -> (Vec<$t>, Vec<$t>) {
-            let d: Vec<$t> = x.iter().map(|&v| 1.0 + (-v).exp()).collect();
-            (x.iter().zip(&d).map(|(&v, &dv)| v / dv).collect(), d)
-        }
-
-        fn $bwd(d: &[$t], y: &[$t], grad: &[$t]) -> Vec<$t> {
-            d.iter()
-                .zip(y)
-                .zip(grad)
-                .map(|((&dv, &out), &g)| {
-                    let sigmoid = 1.0 / dv;
-                    g * (sigmoid * (1.0 - out) + out)
-                })
-                .collect()
-        }
-    };
-}
-silu_kernels!(silu_f32, silu_grad_f32, f32);
-silu_kernels!(silu_f64, silu_grad_f64, f64);
-
-impl CustomOp1 for Silu {
-    fn name(&self) -> &'static str {
-        "nlbac-silu"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (out, d) = match s {
-            CpuStorage::F32(v) => {
-                let (y, d) = silu_f32(contiguous(v, l, "silu")?);
-                (CpuStorage::F32(y), CpuStorage::F32(d))
-            }
-            CpuStorage::F64(v) => {
-                let (y, d) = silu_f64(contiguous(v, l, "silu")?);
-                (CpuStorage::F64(y), CpuStorage::F64(d))
-            }
-            _ => candle_core::bail!("silu: only f32 and f64 are supported"),
-        };
-        *self.denominators.lock().map_err(|_| candle_core::Error::Msg("silu: a poisoned cache".into()))? = Some(d);
-        Ok((out, l.shape().clone()))
-    }
-
-    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let (res, grad) = (res.contiguous()?, grad_res.contiguous()?);
-        if res.shape() != grad.shape() {
-            candle_core::bail!("silu backward: shapes differ {:?}, {:?}", res.shape(), grad.shape());
-        }
-        let cache = self.denominators.lock().map_err(|_| candle_core::Error::Msg("silu: a poisoned cache".into()))?;
-        let (ys, yl) = res.storage_and_layout();
-        let (gs, gl) = grad.storage_and_layout();
-        let (shape, dev) = (grad.shape().clone(), grad.device());
-        let n = shape.elem_count();
-        let dx = match (cache.as_ref(), &*ys, &*gs) {
-            (Some(CpuStorage::F32(d)), Storage::Cpu(CpuStorage::F32(y)), Storage::Cpu(CpuStorage::F32(g))) if d.len() == n => {
-                Tensor::from_vec(silu_grad_f32(d, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
-            }
-            (Some(CpuStorage::F64(d)), Storage::Cpu(CpuStorage::F64(y)), Storage::Cpu(CpuStorage::F64(g))) if d.len() == n => {
-                Tensor::from_vec(silu_grad_f64(d, contiguous(y, yl, "silu y")?, contiguous(g, gl, "silu grad")?), shape, dev)?
-            }
-            _ => candle_core::bail!("silu backward: CPU f32 or f64 tensors of the forward's size expected"),
-        };
-        Ok(Some(dx))
+impl Real for f32 {
+    fn exp(self) -> Self {
+        f32::exp(self)
     }
 }
 
-/// SiLU `x sigmoid(x)` with a one-pass backward; values and gradients equal
-/// Candle's `Tensor::silu`.
-pub fn silu(x: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op1(Silu::default())
+impl Real for f64 {
+    fn exp(self) -> Self {
+        f64::exp(self)
+    }
+}
+
+/// SiLU in place, Candle's formula: `z <- z / d` with `d = 1 + exp(-z)`;
+/// returns the denominators `d` (same length) for [`silu_backward`].
+pub(crate) fn silu_in_place<T: Real>(values: &mut [T]) -> Vec<T> {
+    let d: Vec<T> = values.iter().map(|&v| T::one() + (-v).exp()).collect();
+    for (v, &dv) in values.iter_mut().zip(&d) {
+        *v /= dv;
+    }
+    d
+}
+
+/// The gradient through a SiLU with output `y` and denominators `d`:
+/// `grad (s (1 - y) + y)` with `s = 1 / d`, Candle's gradient expression
+/// (`s = 1 / (exp(-z) + 1)`, the same sum) element by element.
+pub(crate) fn silu_backward<T: Real>(d: &[T], y: &[T], grad: &[T]) -> Vec<T> {
+    d.iter()
+        .zip(y)
+        .zip(grad)
+        .map(|((&dv, &out), &g)| {
+            let sigmoid = T::one() / dv;
+            g * (sigmoid * (T::one() - out) + out)
+        })
+        .collect()
 }
 
 /// Forward: the scalar `sum(w^2)`; backward: `dw = (w g) 2`, Candle's `sqr`
