@@ -9,6 +9,7 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use nlbac::nn::fused::{linear, linear_relu, member_linear, member_linear_silu};
+use nlbac::nn::fused_mlp::{mlp_frozen, mlp_packed};
 use nlbac::nn::ops::{relu, sum_of_squares};
 use nlbac::rng::{seeded, uniform_f64};
 
@@ -178,4 +179,72 @@ fn sum_of_squares_equals_candles_sqr_sum_all_bit_for_bit() {
             assert_eq!(bits(go.get(w.as_tensor()).unwrap()), bits(gt.get(w.as_tensor()).unwrap()), "gradient {members}x{fan_in}x{fan_out} {dtype:?}");
         }
     }
+}
+
+/// `relu(... relu(x W0^T + b0) ...)` layer by layer with the per-layer fused ops.
+fn layer_by_layer(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool, track: bool) -> Tensor {
+    let mut h = x.clone();
+    for (l, (w, b)) in params.iter().enumerate() {
+        let (w, b) = if track { (w.clone(), b.clone()) } else { (w.detach(), b.detach()) };
+        h = if l + 1 < params.len() || relu_last { linear_relu(&h, &w, &b, track).unwrap() } else { linear(&h, &w, &b, track).unwrap() };
+    }
+    h
+}
+
+#[test]
+fn whole_mlp_op_equals_the_layer_by_layer_ops_bit_for_bit() {
+    // The NODE's field (12 -> 64 x 3 -> 10) at a large batch, a critic
+    // (12 -> 256 x 2 -> 1), a policy trunk with a ReLU after its last layer,
+    // and a single layer.
+    let cases: [(usize, &[usize], bool); 4] = [(4096, &[12, 64, 64, 64, 10], false), (256, &[12, 256, 256, 1], false), (33, &[7, 16, 9], true), (5, &[3, 4], false)];
+    for (batch, dims, relu_last) in cases {
+        for dtype in [DType::F32, DType::F64] {
+            let x = Var::from_tensor(&random(batch, dims[0], 31, dtype)).unwrap();
+            let vars: Vec<(Var, Var)> = dims
+                .windows(2)
+                .enumerate()
+                .map(|(l, d)| {
+                    let w = Var::from_tensor(&random(d[1], d[0], 40 + l as u64, dtype)).unwrap();
+                    let b = Var::from_tensor(&random(1, d[1], 50 + l as u64, dtype).squeeze(0).unwrap()).unwrap();
+                    (w, b)
+                })
+                .collect();
+            let params: Vec<(Tensor, Tensor)> = vars.iter().map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone())).collect();
+            let upstream = random(batch, *dims.last().unwrap(), 32, dtype);
+            let case = format!("{batch} x {dims:?} relu_last={relu_last} {dtype:?}");
+            for track in [true, false] {
+                let whole = if track { mlp_packed(x.as_tensor(), &params, relu_last).unwrap() } else { mlp_frozen(x.as_tensor(), &params, relu_last).unwrap() };
+                let layered = layer_by_layer(x.as_tensor(), &params, relu_last, track);
+                assert_eq!(bits(&whole), bits(&layered), "forward {case} track={track}");
+                let zeros = whole.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap().iter().filter(|v| **v == 0.0).count();
+                assert!(!relu_last || zeros > 0, "the test needs the last ReLU's kink ({case})");
+                let gw = (whole * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+                let gl = (layered * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+                assert_eq!(bits(gw.get(x.as_tensor()).unwrap()), bits(gl.get(x.as_tensor()).unwrap()), "dx {case} track={track}");
+                for (l, (w, b)) in vars.iter().enumerate() {
+                    for (name, v) in [("W", w), ("b", b)] {
+                        match (gw.get(v.as_tensor()), gl.get(v.as_tensor())) {
+                            (Some(a), Some(c)) => assert_eq!(bits(a), bits(c), "d{name}{l} {case}"),
+                            (None, None) => assert!(!track, "d{name}{l} missing with tracked parameters"),
+                            _ => panic!("d{name}{l}: present in one graph only ({case}, track={track})"),
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn whole_mlp_op_rejects_mismatched_layers_and_inputs() {
+    let w0 = random(4, 3, 1, DType::F32);
+    let b0 = random(1, 4, 2, DType::F32).squeeze(0).unwrap();
+    let w1 = random(2, 5, 3, DType::F32);
+    let b1 = random(1, 2, 4, DType::F32).squeeze(0).unwrap();
+    let x = random(6, 3, 5, DType::F32);
+    let err = mlp_frozen(&x, &[(w0.clone(), b0.clone()), (w1, b1.clone())], false).unwrap_err().to_string();
+    assert!(err.contains("layer 1"), "{err}");
+    let err = mlp_packed(&random(6, 2, 5, DType::F32), &[(w0, b0)], false).unwrap_err().to_string();
+    assert!(err.contains("input"), "{err}");
+    assert!(mlp_frozen(&x, &[], false).is_err());
 }

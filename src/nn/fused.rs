@@ -39,59 +39,95 @@ use std::sync::Mutex;
 
 use super::ops::{contiguous as slice, relu_backward, relu_in_place, silu_backward, silu_in_place, Real};
 
-/// `dst (m, n) (+)= lhs (m, k) * rhs (k, n)` with explicit element strides
-/// `(row stride, column stride)` for each operand.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into<T: WithDType + 'static>(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [T],
-    accumulate: bool,
-    lhs: &[T],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[T],
-    (rhs_rs, rhs_cs): (usize, usize),
-) -> candle_core::Result<()> {
+/// Checks that `lhs (m, k)` and `rhs (k, n)` with element strides `(row
+/// stride, column stride)` lie inside their slices and `dst` holds `m n`.
+fn check_extents<T>(m: usize, n: usize, k: usize, dst_len: usize, lhs: &[T], (lhs_rs, lhs_cs): (usize, usize), rhs: &[T], (rhs_rs, rhs_cs): (usize, usize)) -> candle_core::Result<()> {
     let reach = |rows: usize, cols: usize, rs: usize, cs: usize| if rows == 0 || cols == 0 { 0 } else { (rows - 1) * rs + (cols - 1) * cs + 1 };
-    if dst.len() < m * n || lhs.len() < reach(m, k, lhs_rs, lhs_cs) || rhs.len() < reach(k, n, rhs_rs, rhs_cs) {
+    if dst_len < m * n || lhs.len() < reach(m, k, lhs_rs, lhs_cs) || rhs.len() < reach(k, n, rhs_rs, rhs_cs) {
         candle_core::bail!("fused linear: operand too short for a ({m} x {k}) * ({k} x {n}) product");
-    }
-    if m == 0 || n == 0 {
-        return Ok(());
-    }
-    // SAFETY: every pointer is valid for the strided extent checked above,
-    // `dst` is a distinct, exclusively borrowed buffer of m * n elements in
-    // row-major order, and the element type is a plain float.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            T::one(),
-            T::one(),
-            false,
-            false,
-            false,
-            Parallelism::None,
-        );
     }
     Ok(())
 }
 
+/// `dst (m, n) (+)= lhs (m, k) * rhs (k, n)`, row-major `dst`.
+///
+/// # Safety
+/// `dst` must be valid for writes of `m n` elements (and initialised when
+/// `accumulate`), and the operands must pass [`check_extents`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: *mut T, accumulate: bool, lhs: &[T], (lhs_rs, lhs_cs): (usize, usize), rhs: &[T], (rhs_rs, rhs_cs): (usize, usize)) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m * n {
+                dst.add(i).write(T::zero());
+            }
+        }
+        return;
+    }
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        n as isize,
+        accumulate,
+        lhs.as_ptr(),
+        lhs_cs as isize,
+        lhs_rs as isize,
+        rhs.as_ptr(),
+        rhs_cs as isize,
+        rhs_rs as isize,
+        T::one(),
+        T::one(),
+        false,
+        false,
+        false,
+        Parallelism::None,
+    );
+}
+
+/// `dst (m, n) += lhs (m, k) * rhs (k, n)` with explicit element strides
+/// `(row stride, column stride)` for each operand.
+#[allow(clippy::too_many_arguments)]
+fn gemm_accumulate<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: &mut [T], lhs: &[T], ls: (usize, usize), rhs: &[T], rs: (usize, usize)) -> candle_core::Result<()> {
+    check_extents(m, n, k, dst.len(), lhs, ls, rhs, rs)?;
+    // SAFETY: `dst` is an initialised, exclusively borrowed buffer of at
+    // least m n elements and the operands' extents were checked.
+    unsafe { gemm_raw(m, n, k, dst.as_mut_ptr(), true, lhs, ls, rhs, rs) };
+    Ok(())
+}
+
+/// A fresh `(parts m n)` buffer whose part `p` is `lhs_p (m, k) * rhs_p (k,
+/// n)`, `operands(p)` giving both (each with its strides). Written by gemm
+/// alone: no zero fill first.
+#[allow(clippy::type_complexity)]
+pub(super) fn products<'a, T: WithDType + 'static>(
+    parts: usize,
+    (m, n, k): (usize, usize, usize),
+    operands: impl Fn(usize) -> ((&'a [T], (usize, usize)), (&'a [T], (usize, usize))),
+) -> candle_core::Result<Vec<T>> {
+    let part = m * n;
+    let mut out: Vec<T> = Vec::with_capacity(parts * part);
+    let spare = &mut out.spare_capacity_mut()[..parts * part];
+    for (p, dst) in spare.chunks_exact_mut(part.max(1)).take(parts).enumerate() {
+        let ((lhs, ls), (rhs, rs)) = operands(p);
+        check_extents(m, n, k, dst.len(), lhs, ls, rhs, rs)?;
+        // SAFETY: `dst` is this part's m n slots of spare capacity, written
+        // (not read) by gemm; the operands' extents were checked.
+        unsafe { gemm_raw(m, n, k, dst.as_mut_ptr().cast::<T>(), false, lhs, ls, rhs, rs) };
+    }
+    // SAFETY: every one of the parts * m * n elements was written above.
+    unsafe { out.set_len(parts * part) };
+    Ok(out)
+}
+
 /// How a weight matrix is stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum WeightLayout {
+pub(super) enum WeightLayout {
     /// `(out, in)`: PyTorch's `nn.Linear`, `y = x W^T + b`.
     OutIn,
     /// `(in, out)`: the dynamics ensemble's member matrices, `y = x W + b`.
@@ -101,12 +137,12 @@ enum WeightLayout {
 /// The sizes of one fused product: `members` independent layers, each
 /// mapping `batch` rows of `fan_in` features to `fan_out`.
 #[derive(Clone, Copy, Debug)]
-struct Geometry {
-    members: usize,
-    batch: usize,
-    fan_in: usize,
-    fan_out: usize,
-    layout: WeightLayout,
+pub(super) struct Geometry {
+    pub members: usize,
+    pub batch: usize,
+    pub fan_in: usize,
+    pub fan_out: usize,
+    pub layout: WeightLayout,
 }
 
 impl Geometry {
@@ -131,7 +167,7 @@ impl Geometry {
 
 /// The affine map of every member, then the activation in place; for SiLU
 /// also its denominators `1 + exp(-z)`, kept for the backward.
-fn forward<T: Real>(x: &[T], w: &[T], b: &[T], g: Geometry, activation: Activation) -> candle_core::Result<(Vec<T>, Option<Vec<T>>)> {
+pub(super) fn forward<T: Real>(x: &[T], w: &[T], b: &[T], g: Geometry, activation: Activation) -> candle_core::Result<(Vec<T>, Option<Vec<T>>)> {
     let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
     let mut out = Vec::with_capacity(g.members * rows_out);
     for bias in b.chunks_exact(g.fan_out.max(1)).take(g.members) {
@@ -141,7 +177,7 @@ fn forward<T: Real>(x: &[T], w: &[T], b: &[T], g: Geometry, activation: Activati
     }
     for e in 0..g.members {
         let (xe, we) = (&x[e * rows_in..], &w[e * weights..]);
-        gemm_into(g.batch, g.fan_out, g.fan_in, &mut out[e * rows_out..(e + 1) * rows_out], true, xe, (g.fan_in, 1), we, g.w_as_in_out())?;
+        gemm_accumulate(g.batch, g.fan_out, g.fan_in, &mut out[e * rows_out..(e + 1) * rows_out], xe, (g.fan_in, 1), we, g.w_as_in_out())?;
     }
     let denominators = match activation {
         Activation::Identity => None,
@@ -156,54 +192,59 @@ fn forward<T: Real>(x: &[T], w: &[T], b: &[T], g: Geometry, activation: Activati
 
 type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 
-/// `(dx, dW, db)` from the gradient `grad` of the pre-activation (shaped like
-/// the output), each shaped like its operand (`x`, `W`, `b` shapes given);
-/// only `dx` unless `track_params`.
-#[allow(clippy::too_many_arguments)]
-fn backward<T: Real>(
-    grad: &[T],
-    x: &[T],
-    w: &[T],
-    g: Geometry,
-    shapes: (&Shape, &Shape, &Shape),
-    track_params: bool,
-    dev: &candle_core::Device,
-) -> candle_core::Result<Grads> {
-    let zero = T::from_f64(0.0);
+/// The gradients of one fused layer, laid out like its operands.
+pub(super) struct LayerGrads<T> {
+    /// Like `x`.
+    pub dx: Vec<T>,
+    /// `(dW, db)` like `W` and `b`, when the parameters are tracked.
+    pub params: Option<(Vec<T>, Vec<T>)>,
+}
+
+/// The gradients from the gradient `grad` of the pre-activation (shaped like
+/// the output); `dW`, `db` only when `track_params`.
+pub(super) fn backward_slices<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry, track_params: bool) -> candle_core::Result<LayerGrads<T>> {
     let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
     // dx (B, in) = G (B, out) * W^T (out, in), member by member.
-    let mut dx = vec![zero; g.members * rows_in];
-    for e in 0..g.members {
-        let (ge, we) = (&grad[e * rows_out..], &w[e * weights..]);
-        gemm_into(g.batch, g.fan_in, g.fan_out, &mut dx[e * rows_in..(e + 1) * rows_in], false, ge, (g.fan_out, 1), we, g.w_as_out_in())?;
-    }
-    let dx = Tensor::from_vec(dx, shapes.0.clone(), dev)?;
+    let dx = products(g.members, (g.batch, g.fan_in, g.fan_out), |e| ((part(grad, e, rows_out), (g.fan_out, 1)), (part(w, e, weights), g.w_as_out_in())))?;
     if !track_params {
-        return Ok((Some(dx), None, None));
+        return Ok(LayerGrads { dx, params: None });
     }
-    let mut dw = vec![zero; g.members * weights];
-    let mut db = vec![zero; g.members * g.fan_out];
-    for e in 0..g.members {
-        let (ge, xe, dwe) = (&grad[e * rows_out..(e + 1) * rows_out], &x[e * rows_in..], &mut dw[e * weights..(e + 1) * weights]);
-        match g.layout {
-            // dW (out, in) = G^T (out, B) * x (B, in)
-            WeightLayout::OutIn => gemm_into(g.fan_out, g.fan_in, g.batch, dwe, false, ge, (1, g.fan_out), xe, (g.fan_in, 1))?,
-            // dW (in, out) = x^T (in, B) * G (B, out)
-            WeightLayout::InOut => gemm_into(g.fan_in, g.fan_out, g.batch, dwe, false, xe, (1, g.fan_in), ge, (g.fan_out, 1))?,
-        }
-        let dbe = &mut db[e * g.fan_out..(e + 1) * g.fan_out];
+    let dw = match g.layout {
+        // dW (out, in) = G^T (out, B) * x (B, in)
+        WeightLayout::OutIn => products(g.members, (g.fan_out, g.fan_in, g.batch), |e| ((part(grad, e, rows_out), (1, g.fan_out)), (part(x, e, rows_in), (g.fan_in, 1))))?,
+        // dW (in, out) = x^T (in, B) * G (B, out)
+        WeightLayout::InOut => products(g.members, (g.fan_in, g.fan_out, g.batch), |e| ((part(x, e, rows_in), (1, g.fan_in)), (part(grad, e, rows_out), (g.fan_out, 1))))?,
+    };
+    let mut db = vec![T::zero(); g.members * g.fan_out];
+    for (dbe, ge) in db.chunks_exact_mut(g.fan_out.max(1)).zip(grad.chunks_exact(rows_out.max(1))) {
         for row in ge.chunks_exact(g.fan_out.max(1)) {
             for (acc, v) in dbe.iter_mut().zip(row) {
                 *acc += *v;
             }
         }
     }
-    Ok((Some(dx), Some(Tensor::from_vec(dw, shapes.1.clone(), dev)?), Some(Tensor::from_vec(db, shapes.2.clone(), dev)?)))
+    Ok(LayerGrads { dx, params: Some((dw, db)) })
+}
+
+/// Member `e`'s part of `v` (parts of `len` elements), empty past the end
+/// (the extent check then reports the short operand).
+fn part<T>(v: &[T], e: usize, len: usize) -> &[T] {
+    v.get(e * len..).unwrap_or(&[])
+}
+
+/// [`backward_slices`] as tensors shaped `x`, `W`, `b`.
+fn backward<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry, shapes: (&Shape, &Shape, &Shape), track_params: bool, dev: &candle_core::Device) -> candle_core::Result<Grads> {
+    let grads = backward_slices(grad, x, w, g, track_params)?;
+    let dx = Tensor::from_vec(grads.dx, shapes.0.clone(), dev)?;
+    match grads.params {
+        None => Ok((Some(dx), None, None)),
+        Some((dw, db)) => Ok((Some(dx), Some(Tensor::from_vec(dw, shapes.1.clone(), dev)?), Some(Tensor::from_vec(db, shapes.2.clone(), dev)?))),
+    }
 }
 
 /// What follows the affine map.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Activation {
+pub(super) enum Activation {
     Identity,
     Relu,
     /// `z sigmoid(z)`; the op keeps `1 + exp(-z)` from its forward.

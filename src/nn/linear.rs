@@ -282,12 +282,37 @@ impl Mlp {
         if x.rank() != 2 || x.dim(1)? != self.in_dim() {
             return Err(NlbacError::shape("Mlp input", format!("(B, {})", self.in_dim()), format!("{:?}", x.dims())));
         }
+        if frozen {
+            return Ok(super::fused_mlp::mlp_frozen(x, &self.parameters(), relu_last)?);
+        }
+        if self.packing_pays(x.dim(0)?) {
+            return Ok(super::fused_mlp::mlp_packed(x, &self.parameters(), relu_last)?);
+        }
         let last = self.layers.len() - 1;
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.apply(&h, frozen, i < last || relu_last)?;
+            h = layer.apply(&h, false, i < last || relu_last)?;
         }
         Ok(h)
+    }
+
+    /// `(W, b)` of every layer (shared storage).
+    fn parameters(&self) -> Vec<(Tensor, Tensor)> {
+        self.layers.iter().map(|l| (l.weight().clone(), l.bias().clone())).collect()
+    }
+
+    /// Whether a whole-network op with packed parameters
+    /// ([`super::fused_mlp::mlp_packed`]) beats one op per layer at `batch`
+    /// rows: it saves a zero fill and an add over each hidden activation
+    /// and costs a copy of every parameter, so it needs activations well
+    /// above the parameter count (the NODE's 32768-row training batch: 6.3M
+    /// activations, 9.8k parameters; not the critic's 256-row update batch:
+    /// 131k activations, 70k parameters). Both give the same numbers.
+    fn packing_pays(&self, batch: usize) -> bool {
+        const ACTIVATIONS_PER_PARAMETER: usize = 8;
+        let hidden: usize = self.layers.iter().take(self.layers.len() - 1).map(Linear::fan_out).sum();
+        let parameters: usize = self.layers.iter().map(|l| l.fan_out() * (l.fan_in() + 1)).sum();
+        batch * hidden >= ACTIVATIONS_PER_PARAMETER * parameters
     }
 }
 

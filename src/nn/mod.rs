@@ -10,10 +10,12 @@
 //! - [`ops`]: fused ReLU, the one-pass L2 penalty and the constraint hinge;
 //!   [`fused`]: the fused linear op (PyTorch layout, optionally with the
 //!   ReLU) and its ensemble forms [`fused::member_linear`] and
-//!   [`fused::member_linear_silu`].
+//!   [`fused::member_linear_silu`]; [`fused_mlp`]: a whole MLP as one op
+//!   (frozen, or with packed parameters), which [`Mlp`] uses where it pays.
 
 pub mod critic;
 pub mod fused;
+pub mod fused_mlp;
 pub mod gaussian;
 pub mod init;
 pub mod linear;

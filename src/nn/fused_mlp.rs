@@ -1,0 +1,292 @@
+//! A whole ReLU MLP as one Candle op: every layer's forward and backward run
+//! inside it, with the values and gradients of the per-layer fused ops of
+//! [`super::fused`] bit for bit (the same gemms, masks and column sums).
+//!
+//! Why: Candle's backward gives every tensor the graph passes a gradient to a
+//! fresh zero-filled buffer and adds the incoming gradient into it. For a
+//! per-layer graph that is a zero fill, an add and two allocations per hidden
+//! layer, each the size of the activations: at the NODE's 32768-row training
+//! batch, 8 MB apiece. Inside one op, each layer's input gradient is masked
+//! by the ReLU in place and passed straight to the layer below.
+//!
+//! Two forms, chosen by [`super::Mlp`]:
+//! - **frozen** ([`mlp_frozen`]): the parameters are constants the op holds;
+//!   the gradient reaches `x` only (the critic, Lyapunov net and NODE inside
+//!   the policy losses).
+//! - **packed** ([`mlp_packed`]): the parameters enter as one tensor, every
+//!   layer's `W` then `b` flattened and concatenated (`Tensor::cat`), and
+//!   Candle splits its gradient back to each parameter. The packing copies
+//!   the parameters once per forward, so it pays only when the activations
+//!   are much larger than the parameters (the NODE training step).
+//!
+//! Conventions: `x (B, in)`, layer `l`'s `W (out, in)` (PyTorch layout) and
+//! `b (out)`; a ReLU after every layer but the last, and after the last too
+//! with `relu_last`; f32 or f64 on the CPU. The op keeps the hidden layers'
+//! outputs from its forward for its backward; it (and they) live as long as
+//! the graph that holds it, as the per-layer graph's activations would.
+
+use std::sync::{Mutex, MutexGuard};
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Storage, Tensor};
+
+use super::fused::{backward_slices, forward, Activation, Geometry, WeightLayout};
+use super::ops::{contiguous, Real};
+
+/// The op: layer widths `dims = [in, h1, ..., out]`, the activation rule,
+/// the frozen parameters (`None` for the packed form) and the kept hidden
+/// outputs of the forward.
+struct FusedMlp {
+    dims: Vec<usize>,
+    relu_last: bool,
+    frozen: Option<Vec<(Tensor, Tensor)>>,
+    hidden: Mutex<Option<Vec<CpuStorage>>>,
+}
+
+/// Zero the gradient entries whose ReLU output is not positive (a
+/// selection, as [`super::ops::relu`]'s backward).
+fn mask_in_place<T: Real>(out: &[T], grad: &mut [T]) {
+    let zero = T::zero();
+    for (g, &o) in grad.iter_mut().zip(out) {
+        *g = if o > zero { *g } else { zero };
+    }
+}
+
+impl FusedMlp {
+    fn layers(&self) -> usize {
+        self.dims.len() - 1
+    }
+
+    fn relu_after(&self, layer: usize) -> bool {
+        layer + 1 < self.layers() || self.relu_last
+    }
+
+    fn geometry(&self, batch: usize, layer: usize) -> Geometry {
+        Geometry { members: 1, batch, fan_in: self.dims[layer], fan_out: self.dims[layer + 1], layout: WeightLayout::OutIn }
+    }
+
+    /// `(offset of W, offset of b)` of every layer in the packed tensor, and its length.
+    fn packing(&self) -> (Vec<(usize, usize)>, usize) {
+        let mut offsets = Vec::with_capacity(self.layers());
+        let mut at = 0;
+        for w in self.dims.windows(2) {
+            offsets.push((at, at + w[0] * w[1]));
+            at += w[0] * w[1] + w[1];
+        }
+        (offsets, at)
+    }
+
+    fn poisoned() -> candle_core::Error {
+        candle_core::Error::Msg("fused MLP: a poisoned activation cache".into())
+    }
+
+    fn cache(&self) -> candle_core::Result<MutexGuard<'_, Option<Vec<CpuStorage>>>> {
+        self.hidden.lock().map_err(|_| Self::poisoned())
+    }
+
+    fn batch(&self, x: &Layout) -> candle_core::Result<usize> {
+        let (batch, fan_in) = x.shape().dims2()?;
+        if fan_in != self.dims[0] {
+            candle_core::bail!("fused MLP: input {:?} for an MLP of widths {:?}", x.shape(), self.dims);
+        }
+        Ok(batch)
+    }
+
+    /// Runs `body` on the per-layer `(W, b)` slices: the frozen tensors', or
+    /// the packed operand's parts.
+    fn with_params<T: Real, R>(&self, packed: Option<&[T]>, body: impl FnOnce(&[(&[T], &[T])]) -> candle_core::Result<R>) -> candle_core::Result<R> {
+        match (&self.frozen, packed) {
+            (Some(params), None) => {
+                let guards: Vec<_> = params.iter().map(|(w, b)| (w.storage_and_layout(), b.storage_and_layout())).collect();
+                let mut slices = Vec::with_capacity(guards.len());
+                for ((ws, wl), (bs, bl)) in &guards {
+                    let (Storage::Cpu(w), Storage::Cpu(b)) = (&**ws, &**bs) else {
+                        candle_core::bail!("fused MLP: CPU parameters expected");
+                    };
+                    slices.push((contiguous(T::cpu_storage_as_slice(w)?, wl, "fused MLP W")?, contiguous(T::cpu_storage_as_slice(b)?, bl, "fused MLP b")?));
+                }
+                body(&slices)
+            }
+            (None, Some(flat)) => {
+                let (offsets, len) = self.packing();
+                if flat.len() != len {
+                    candle_core::bail!("fused MLP: {} packed parameters for widths {:?} (need {len})", flat.len(), self.dims);
+                }
+                let slices: Vec<(&[T], &[T])> = offsets.iter().zip(self.dims.windows(2)).map(|(&(w, b), d)| (&flat[w..b], &flat[b..b + d[1]])).collect();
+                body(&slices)
+            }
+            _ => candle_core::bail!("fused MLP: parameters must be frozen or packed, not both"),
+        }
+    }
+
+    fn forward_t<T: Real>(&self, x: &[T], batch: usize, packed: Option<&[T]>) -> candle_core::Result<(CpuStorage, Shape)> {
+        let n = self.layers();
+        let (out, hidden) = self.with_params(packed, |params| {
+            let mut hidden: Vec<Vec<T>> = Vec::with_capacity(n - 1);
+            for (l, (w, b)) in params.iter().enumerate().take(n - 1) {
+                let input = if l == 0 { x } else { &hidden[l - 1] };
+                let (y, _) = forward(input, w, b, self.geometry(batch, l), Activation::Relu)?;
+                hidden.push(y);
+            }
+            let input = if n == 1 { x } else { &hidden[n - 2] };
+            let activation = if self.relu_after(n - 1) { Activation::Relu } else { Activation::Identity };
+            let (out, _) = forward(input, params[n - 1].0, params[n - 1].1, self.geometry(batch, n - 1), activation)?;
+            Ok((out, hidden))
+        })?;
+        *self.cache()? = Some(hidden.into_iter().map(T::to_cpu_storage_owned).collect());
+        Ok((T::to_cpu_storage_owned(out), Shape::from((batch, self.dims[n]))))
+    }
+
+    /// `(dx, packed parameter gradient when packed)` from the output's gradient.
+    fn backward_t<T: Real>(&self, x: &Tensor, res: &Tensor, grad: &Tensor, packed: Option<&Tensor>) -> candle_core::Result<(Tensor, Option<Tensor>)> {
+        let (x, res, grad) = (x.contiguous()?, res.contiguous()?, grad.contiguous()?);
+        let (xs, xl) = x.storage_and_layout();
+        let (ys, yl) = res.storage_and_layout();
+        let (gs, gl) = grad.storage_and_layout();
+        let (Storage::Cpu(xs), Storage::Cpu(ys), Storage::Cpu(gs)) = (&*xs, &*ys, &*gs) else {
+            candle_core::bail!("fused MLP backward: CPU tensors expected");
+        };
+        let (xv, out, upstream) = (contiguous(T::cpu_storage_as_slice(xs)?, xl, "fused MLP x")?, contiguous(T::cpu_storage_as_slice(ys)?, yl, "fused MLP output")?, contiguous(T::cpu_storage_as_slice(gs)?, gl, "fused MLP grad")?);
+        let batch = self.batch(xl)?;
+        let n = self.layers();
+        if yl.shape() != gl.shape() || upstream.len() != batch * self.dims[n] {
+            candle_core::bail!("fused MLP backward: output {:?} and its gradient {:?} differ", yl.shape(), gl.shape());
+        }
+        let cache = self.cache()?;
+        let hidden: Vec<&[T]> = match cache.as_ref() {
+            Some(h) if h.len() == n - 1 => h.iter().map(T::cpu_storage_as_slice).collect::<candle_core::Result<_>>()?,
+            _ => candle_core::bail!("fused MLP backward: no kept activations from the forward"),
+        };
+        let packed = match packed {
+            Some(p) => Some(p.contiguous()?),
+            None => None,
+        };
+        let packed_guard = packed.as_ref().map(|p| p.storage_and_layout());
+        let flat: Option<&[T]> = match &packed_guard {
+            Some((s, l)) => match &**s {
+                Storage::Cpu(s) => Some(contiguous(T::cpu_storage_as_slice(s)?, l, "fused MLP parameters")?),
+                _ => candle_core::bail!("fused MLP backward: CPU parameters expected"),
+            },
+            None => None,
+        };
+        let track = flat.is_some();
+        let (dx, dparams) = self.with_params(flat, |params| {
+            let (offsets, len) = self.packing();
+            let mut dparams = if track { Some(vec![T::zero(); len]) } else { None };
+            let mut g = upstream.to_vec();
+            if self.relu_after(n - 1) {
+                mask_in_place(out, &mut g);
+            }
+            for l in (0..n).rev() {
+                let input = if l == 0 { xv } else { hidden[l - 1] };
+                let grads = backward_slices(&g, input, params[l].0, self.geometry(batch, l), track)?;
+                if let (Some(flat), Some((dw, db))) = (dparams.as_mut(), grads.params) {
+                    let (w_at, b_at) = offsets[l];
+                    flat[w_at..b_at].copy_from_slice(&dw);
+                    flat[b_at..b_at + db.len()].copy_from_slice(&db);
+                }
+                g = grads.dx;
+                if l > 0 {
+                    mask_in_place(hidden[l - 1], &mut g);
+                }
+            }
+            Ok((g, dparams))
+        })?;
+        let dev = x.device();
+        let dx = Tensor::from_vec(dx, xl.shape().clone(), dev)?;
+        let dparams = match dparams {
+            Some(v) => {
+                let len = v.len();
+                Some(Tensor::from_vec(v, len, dev)?)
+            }
+            None => None,
+        };
+        Ok((dx, dparams))
+    }
+}
+
+impl CustomOp1 for FusedMlp {
+    fn name(&self) -> &'static str {
+        "nlbac-fused-mlp-frozen"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let batch = self.batch(l)?;
+        match s {
+            CpuStorage::F32(x) => self.forward_t(contiguous(x, l, "fused MLP x")?, batch, None),
+            CpuStorage::F64(x) => self.forward_t(contiguous(x, l, "fused MLP x")?, batch, None),
+            _ => candle_core::bail!("fused MLP: only f32 and f64 are supported"),
+        }
+    }
+
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (dx, _) = match arg.dtype() {
+            DType::F32 => self.backward_t::<f32>(arg, res, grad_res, None)?,
+            DType::F64 => self.backward_t::<f64>(arg, res, grad_res, None)?,
+            dt => candle_core::bail!("fused MLP backward: {dt:?} is not supported"),
+        };
+        Ok(Some(dx))
+    }
+}
+
+impl CustomOp2 for FusedMlp {
+    fn name(&self) -> &'static str {
+        "nlbac-fused-mlp-packed"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let batch = self.batch(l1)?;
+        match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(p)) => self.forward_t(contiguous(x, l1, "fused MLP x")?, batch, Some(contiguous(p, l2, "fused MLP parameters")?)),
+            (CpuStorage::F64(x), CpuStorage::F64(p)) => self.forward_t(contiguous(x, l1, "fused MLP x")?, batch, Some(contiguous(p, l2, "fused MLP parameters")?)),
+            _ => candle_core::bail!("fused MLP: x and the parameters must both be f32 or both f64"),
+        }
+    }
+
+    fn bwd(&self, arg1: &Tensor, arg2: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dp) = match arg1.dtype() {
+            DType::F32 => self.backward_t::<f32>(arg1, res, grad_res, Some(arg2))?,
+            DType::F64 => self.backward_t::<f64>(arg1, res, grad_res, Some(arg2))?,
+            dt => candle_core::bail!("fused MLP backward: {dt:?} is not supported"),
+        };
+        Ok((Some(dx), dp))
+    }
+}
+
+fn widths(params: &[(Tensor, Tensor)]) -> candle_core::Result<Vec<usize>> {
+    let mut dims = Vec::with_capacity(params.len() + 1);
+    for (l, (w, b)) in params.iter().enumerate() {
+        let (fan_out, fan_in) = w.dims2()?;
+        if b.dims() != [fan_out] || dims.last().is_some_and(|&prev| prev != fan_in) {
+            candle_core::bail!("fused MLP: layer {l} has W {:?}, b {:?} after width {:?}", w.dims(), b.dims(), dims.last());
+        }
+        if l == 0 {
+            dims.push(fan_in);
+        }
+        dims.push(fan_out);
+    }
+    if params.is_empty() {
+        candle_core::bail!("fused MLP: no layers");
+    }
+    Ok(dims)
+}
+
+/// The MLP of layers `params = [(W (out, in), b (out)), ...]` on `x (B, in)`
+/// with the parameters as constants: the gradient reaches `x` only.
+pub fn mlp_frozen(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool) -> candle_core::Result<Tensor> {
+    let dims = widths(params)?;
+    let frozen = params.iter().map(|(w, b)| Ok((w.detach().contiguous()?, b.detach().contiguous()?))).collect::<candle_core::Result<Vec<_>>>()?;
+    x.contiguous()?.apply_op1(FusedMlp { dims, relu_last, frozen: Some(frozen), hidden: Mutex::new(None) })
+}
+
+/// The MLP of layers `params` on `x (B, in)` with gradients to `x` and to
+/// every parameter (through one packed tensor; see the module docs).
+pub fn mlp_packed(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool) -> candle_core::Result<Tensor> {
+    let dims = widths(params)?;
+    let mut flat = Vec::with_capacity(2 * params.len());
+    for (w, b) in params {
+        flat.push(w.flatten_all()?);
+        flat.push(b.clone());
+    }
+    let packed = Tensor::cat(&flat, 0)?;
+    x.contiguous()?.apply_op2(&packed, FusedMlp { dims, relu_last, frozen: None, hidden: Mutex::new(None) })
+}
