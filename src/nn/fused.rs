@@ -105,7 +105,7 @@ fn gemm_accumulate<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: &m
 /// n)`, `operands(p)` giving both (each with its strides). Written by gemm
 /// alone: no zero fill first.
 #[allow(clippy::type_complexity)]
-pub(super) fn products<'a, T: WithDType + 'static>(
+fn products<'a, T: WithDType + 'static>(
     parts: usize,
     (m, n, k): (usize, usize, usize),
     operands: impl Fn(usize) -> ((&'a [T], (usize, usize)), (&'a [T], (usize, usize))),
