@@ -6,9 +6,9 @@
 //! passes for the bias, and reduces the bias gradient separately. This op:
 //! - forward: fills the output with the bias rows, then one gemm accumulates
 //!   `x W^T` into it (`dst = dst + x W^T`, the same rounding as `x W^T + b`);
-//! - backward: `dx = G W` and `dW = G^T x` as two gemms, `db` as column sums
-//!   of `G`; with `track_params = false` (a frozen network) only `dx` is
-//!   computed.
+//! - backward: `dx = G W` and `dW = G^T x` as two gemms, each written into a
+//!   fresh buffer without a zero fill first, `db` as column sums of `G`; with
+//!   `track_params = false` (a frozen network) only `dx` is computed.
 //! - with the ReLU fused in ([`linear_relu`]): the forward clamps the output in
 //!   place, and the backward masks the output gradient by `y > 0` (PyTorch's
 //!   gradient 0 at 0, as [`super::ops::relu`]) before the three products. The
@@ -16,7 +16,6 @@
 //!   instead of two: Candle's backward zero-fills and adds into a fresh
 //!   gradient buffer for every node, so each node saved saves two passes over
 //!   a `(B, out)` buffer besides the ReLU's own two.
-//!
 //! - for an ensemble ([`member_linear`]): every operand leads with a member
 //!   dimension, the weights are stored `(in, out)`, and each member's
 //!   products run as above (the MBPPO-Lag dynamics model's layers, whose
@@ -41,6 +40,7 @@ use super::ops::{contiguous as slice, relu_backward, relu_in_place, silu_backwar
 
 /// Checks that `lhs (m, k)` and `rhs (k, n)` with element strides `(row
 /// stride, column stride)` lie inside their slices and `dst` holds `m n`.
+#[allow(clippy::too_many_arguments)]
 fn check_extents<T>(m: usize, n: usize, k: usize, dst_len: usize, lhs: &[T], (lhs_rs, lhs_cs): (usize, usize), rhs: &[T], (rhs_rs, rhs_cs): (usize, usize)) -> candle_core::Result<()> {
     let reach = |rows: usize, cols: usize, rs: usize, cs: usize| if rows == 0 || cols == 0 { 0 } else { (rows - 1) * rs + (cols - 1) * cs + 1 };
     if dst_len < m * n || lhs.len() < reach(m, k, lhs_rs, lhs_cs) || rhs.len() < reach(k, n, rhs_rs, rhs_cs) {
