@@ -282,20 +282,15 @@ impl FusedLinear {
                 let cache = self.denominators()?;
                 let (ys, yl) = res.storage_and_layout();
                 let (gs, gl) = grad.storage_and_layout();
-                let n = gl.shape().elem_count();
-                let dz = match (cache.as_ref(), &*ys, &*gs) {
+                let (n, shape, dev) = (gl.shape().elem_count(), gl.shape().clone(), grad.device());
+                match (cache.as_ref(), &*ys, &*gs) {
                     (Some(CpuStorage::F32(d)), Storage::Cpu(CpuStorage::F32(y)), Storage::Cpu(CpuStorage::F32(g))) if d.len() == n => {
-                        CpuStorage::F32(silu_backward(d, slice(y, yl, "fused SiLU output")?, slice(g, gl, "fused SiLU grad")?))
+                        Tensor::from_vec(silu_backward(d, slice(y, yl, "fused SiLU output")?, slice(g, gl, "fused SiLU grad")?), shape, dev)
                     }
                     (Some(CpuStorage::F64(d)), Storage::Cpu(CpuStorage::F64(y)), Storage::Cpu(CpuStorage::F64(g))) if d.len() == n => {
-                        CpuStorage::F64(silu_backward(d, slice(y, yl, "fused SiLU output")?, slice(g, gl, "fused SiLU grad")?))
+                        Tensor::from_vec(silu_backward(d, slice(y, yl, "fused SiLU output")?, slice(g, gl, "fused SiLU grad")?), shape, dev)
                     }
                     _ => candle_core::bail!("fused SiLU backward: no forward denominators of {n} f32 or f64 values"),
-                };
-                match dz {
-                    CpuStorage::F32(v) => Tensor::from_vec(v, gl.shape().clone(), grad.device()),
-                    CpuStorage::F64(v) => Tensor::from_vec(v, gl.shape().clone(), grad.device()),
-                    _ => candle_core::bail!("fused SiLU backward: f32 or f64 expected"),
                 }
             }
         }
