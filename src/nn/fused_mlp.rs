@@ -30,7 +30,7 @@ use std::sync::{Mutex, MutexGuard};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 
 use super::fused::{backward_slices, forward, Activation, Geometry, WeightLayout};
-use super::ops::{contiguous, Real};
+use super::ops::{contiguous, mask_by_positive_in_place, Real};
 
 /// The op: layer widths `dims = [in, h1, ..., out]`, the activation rule,
 /// the frozen parameters (`None` for the packed form) and the kept hidden
@@ -40,15 +40,6 @@ struct FusedMlp {
     relu_last: bool,
     frozen: Option<Vec<(Tensor, Tensor)>>,
     hidden: Mutex<Option<Vec<CpuStorage>>>,
-}
-
-/// Zero the gradient entries whose ReLU output is not positive (a
-/// selection, as [`super::ops::relu`]'s backward).
-fn mask_in_place<T: Real>(out: &[T], grad: &mut [T]) {
-    let zero = T::zero();
-    for (g, &o) in grad.iter_mut().zip(out) {
-        *g = if o > zero { *g } else { zero };
-    }
 }
 
 impl FusedMlp {
@@ -174,7 +165,7 @@ impl FusedMlp {
             let mut dparams = if track { Some(vec![T::zero(); len]) } else { None };
             let mut g = upstream.to_vec();
             if self.relu_after(n - 1) {
-                mask_in_place(out, &mut g);
+                mask_by_positive_in_place(out, &mut g);
             }
             for l in (0..n).rev() {
                 let input = if l == 0 { xv } else { hidden[l - 1] };
@@ -186,7 +177,7 @@ impl FusedMlp {
                 }
                 g = grads.dx;
                 if l > 0 {
-                    mask_in_place(hidden[l - 1], &mut g);
+                    mask_by_positive_in_place(hidden[l - 1], &mut g);
                 }
             }
             Ok((g, dparams))

@@ -46,6 +46,15 @@ fn masked_slice<T: Copy + PartialOrd + Default>(out: &[T], grad: &[T]) -> Vec<T>
         .collect()
 }
 
+/// The in-place form of [`masked_slice`]: `grad <- grad where out > 0 else 0`
+/// (the ReLU backward inside [`super::fused_mlp`]).
+pub(crate) fn mask_by_positive_in_place<T: Copy + PartialOrd + Default>(out: &[T], grad: &mut [T]) {
+    let zero = T::default();
+    for (g, &o) in grad.iter_mut().zip(out) {
+        *g = if o > zero { *g } else { zero };
+    }
+}
+
 /// The elements of a contiguous CPU storage described by `layout`, or an
 /// error naming `what` (custom ops here require contiguous inputs).
 pub(crate) fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
