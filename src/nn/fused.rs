@@ -4,13 +4,14 @@
 //! Candle's composition (`matmul`, then a bias added through a ones-column
 //! matmul or a broadcast) allocates and zero-fills the product, makes extra
 //! passes for the bias, and reduces the bias gradient separately. This op:
-//! - forward: fills the output with the bias rows, then one gemm accumulates
-//!   `x W^T` into it (`dst = dst + x W^T`, the same rounding as `x W^T + b`);
+//! - forward: one gemm writes `x W^T` into a fresh buffer (no zero fill),
+//!   then one pass adds the bias rows (Candle's `matmul` then
+//!   `broadcast_add`, the same operations);
 //! - backward: `dx = G W` and `dW = G^T x` as two gemms, each written into a
 //!   fresh buffer without a zero fill first, `db` as column sums of `G`; with
 //!   `track_params = false` (a frozen network) only `dx` is computed.
 //! - with the ReLU fused in ([`linear_relu`]): the forward clamps the output in
-//!   place, and the backward masks the output gradient by `y > 0` (PyTorch's
+//!   the bias pass, and the backward masks the output gradient by `y > 0` (PyTorch's
 //!   gradient 0 at 0, as [`super::ops::relu`]) before the three products. The
 //!   values equal `relu(linear(..))`, and the graph has one node per layer
 //!   instead of two: Candle's backward zero-fills and adds into a fresh
@@ -36,7 +37,7 @@ use gemm::Parallelism;
 
 use std::sync::Mutex;
 
-use super::ops::{contiguous as slice, relu_backward, relu_in_place, silu_backward, silu_in_place, Real};
+use super::ops::{add_rows_in_place, add_rows_relu_in_place, contiguous as slice, relu_backward, silu_backward, silu_in_place, Real};
 
 /// Checks that `lhs (m, k)` and `rhs (k, n)` with element strides `(row
 /// stride, column stride)` lie inside their slices and `dst` holds `m n`.
@@ -49,21 +50,20 @@ fn check_extents<T>(m: usize, n: usize, k: usize, dst_len: usize, lhs: &[T], (lh
     Ok(())
 }
 
-/// `dst (m, n) (+)= lhs (m, k) * rhs (k, n)`, row-major `dst`.
+/// `dst (m, n) = lhs (m, k) * rhs (k, n)`, row-major `dst`, which gemm
+/// writes without reading (Candle's `matmul` call: `alpha = 0`, no read).
 ///
 /// # Safety
-/// `dst` must be valid for writes of `m n` elements (and initialised when
-/// `accumulate`), and the operands must pass [`check_extents`].
+/// `dst` must be valid for writes of `m n` elements, and the operands must
+/// pass [`check_extents`].
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_raw<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: *mut T, accumulate: bool, lhs: &[T], (lhs_rs, lhs_cs): (usize, usize), rhs: &[T], (rhs_rs, rhs_cs): (usize, usize)) {
+unsafe fn gemm_raw<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: *mut T, lhs: &[T], (lhs_rs, lhs_cs): (usize, usize), rhs: &[T], (rhs_rs, rhs_cs): (usize, usize)) {
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
-        if !accumulate {
-            for i in 0..m * n {
-                dst.add(i).write(T::zero());
-            }
+        for i in 0..m * n {
+            dst.add(i).write(T::zero());
         }
         return;
     }
@@ -74,31 +74,20 @@ unsafe fn gemm_raw<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: *m
         dst,
         1,
         n as isize,
-        accumulate,
+        false,
         lhs.as_ptr(),
         lhs_cs as isize,
         lhs_rs as isize,
         rhs.as_ptr(),
         rhs_cs as isize,
         rhs_rs as isize,
-        T::one(),
+        T::zero(),
         T::one(),
         false,
         false,
         false,
         Parallelism::None,
     );
-}
-
-/// `dst (m, n) += lhs (m, k) * rhs (k, n)` with explicit element strides
-/// `(row stride, column stride)` for each operand.
-#[allow(clippy::too_many_arguments)]
-fn gemm_accumulate<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: &mut [T], lhs: &[T], ls: (usize, usize), rhs: &[T], rs: (usize, usize)) -> candle_core::Result<()> {
-    check_extents(m, n, k, dst.len(), lhs, ls, rhs, rs)?;
-    // SAFETY: `dst` is an initialised, exclusively borrowed buffer of at
-    // least m n elements and the operands' extents were checked.
-    unsafe { gemm_raw(m, n, k, dst.as_mut_ptr(), true, lhs, ls, rhs, rs) };
-    Ok(())
 }
 
 /// A fresh `(parts m n)` buffer whose part `p` is `lhs_p (m, k) * rhs_p (k,
@@ -118,7 +107,7 @@ fn products<'a, T: WithDType + 'static>(
         check_extents(m, n, k, dst.len(), lhs, ls, rhs, rs)?;
         // SAFETY: `dst` is this part's m n slots of spare capacity, written
         // (not read) by gemm; the operands' extents were checked.
-        unsafe { gemm_raw(m, n, k, dst.as_mut_ptr().cast::<T>(), false, lhs, ls, rhs, rs) };
+        unsafe { gemm_raw(m, n, k, dst.as_mut_ptr().cast::<T>(), lhs, ls, rhs, rs) };
     }
     // SAFETY: every one of the parts * m * n elements was written above.
     unsafe { out.set_len(parts * part) };
@@ -167,24 +156,22 @@ impl Geometry {
 
 /// The affine map of every member, then the activation in place; for SiLU
 /// also its denominators `1 + exp(-z)`, kept for the backward.
+///
+/// gemm writes `x W^T` into a fresh buffer (no zero fill, no read of it),
+/// and one pass then adds the bias row, fused with the ReLU: the operations
+/// of Candle's `matmul` then `broadcast_add`, so the same bits.
 pub(super) fn forward<T: Real>(x: &[T], w: &[T], b: &[T], g: Geometry, activation: Activation) -> candle_core::Result<(Vec<T>, Option<Vec<T>>)> {
     let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
-    let mut out = Vec::with_capacity(g.members * rows_out);
-    for bias in b.chunks_exact(g.fan_out.max(1)).take(g.members) {
-        for _ in 0..g.batch {
-            out.extend_from_slice(bias);
+    let mut out = products(g.members, (g.batch, g.fan_out, g.fan_in), |e| ((part(x, e, rows_in), (g.fan_in, 1)), (part(w, e, weights), g.w_as_in_out())))?;
+    let members = out.chunks_exact_mut(rows_out.max(1)).zip(b.chunks_exact(g.fan_out.max(1)));
+    for (out_e, bias) in members {
+        match activation {
+            Activation::Relu => add_rows_relu_in_place(out_e, bias),
+            Activation::Identity | Activation::Silu => add_rows_in_place(out_e, bias),
         }
-    }
-    for e in 0..g.members {
-        let (xe, we) = (&x[e * rows_in..], &w[e * weights..]);
-        gemm_accumulate(g.batch, g.fan_out, g.fan_in, &mut out[e * rows_out..(e + 1) * rows_out], xe, (g.fan_in, 1), we, g.w_as_in_out())?;
     }
     let denominators = match activation {
-        Activation::Identity => None,
-        Activation::Relu => {
-            relu_in_place(&mut out);
-            None
-        }
+        Activation::Identity | Activation::Relu => None,
         Activation::Silu => Some(silu_in_place(&mut out)),
     };
     Ok((out, denominators))

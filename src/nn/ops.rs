@@ -26,15 +26,37 @@ use candle_core::cpu::kernels::VecOps;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Storage, Tensor, WithDType};
 
 fn relu_slice<T: Copy + PartialOrd + Default>(src: &[T]) -> Vec<T> {
-    let zero = T::default();
-    src.iter().map(|&v| if v > zero { v } else { zero }).collect()
+    src.iter().map(|&v| relu_value(v)).collect()
 }
 
-/// `v <- max(v, 0)` element-wise (NaN becomes 0, as in [`relu`]'s forward).
-pub(crate) fn relu_in_place<T: Copy + PartialOrd + Default>(values: &mut [T]) {
+/// `max(v, 0)`, NaN giving 0 (as in [`relu`]'s forward).
+#[inline(always)]
+fn relu_value<T: Copy + PartialOrd + Default>(v: T) -> T {
     let zero = T::default();
-    for v in values {
-        *v = if *v > zero { *v } else { zero };
+    if v > zero {
+        v
+    } else {
+        zero
+    }
+}
+
+/// `rows (B, n) <- rows + bias (n)`, row by row: the bias of a linear layer
+/// added to its product (the values of Candle's `broadcast_add`).
+pub(crate) fn add_rows_in_place<T: WithDType>(rows: &mut [T], bias: &[T]) {
+    for row in rows.chunks_exact_mut(bias.len().max(1)) {
+        for (v, &b) in row.iter_mut().zip(bias) {
+            *v += b;
+        }
+    }
+}
+
+/// `rows <- max(rows + bias, 0)` in one pass ([`add_rows_in_place`], then
+/// the ReLU of [`relu`]'s forward, element by element).
+pub(crate) fn add_rows_relu_in_place<T: WithDType + Default>(rows: &mut [T], bias: &[T]) {
+    for row in rows.chunks_exact_mut(bias.len().max(1)) {
+        for (v, &b) in row.iter_mut().zip(bias) {
+            *v = relu_value(*v + b);
+        }
     }
 }
 

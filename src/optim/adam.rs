@@ -24,7 +24,7 @@
 //! only a parameter with `|p| < 2e-25`. Only the stored moments differ
 //! (sub-normal against 0). `tests/adam.rs` checks both statements.
 
-use candle_core::{backprop::GradStore, Tensor, Var};
+use candle_core::{backprop::GradStore, CpuStorage, Layout, Storage, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{NlbacError, Result};
@@ -56,6 +56,17 @@ struct Slot {
     exp_avg: Vec<f32>,
     exp_avg_sq: Vec<f32>,
     step: u64,
+    /// Where a step writes the new parameter values and moments before it
+    /// commits them (reused from step to step; empty until the first step).
+    staged: Staged,
+}
+
+/// The new values of one parameter, computed before anything is changed.
+#[derive(Default)]
+struct Staged {
+    param: Vec<f32>,
+    exp_avg: Vec<f32>,
+    exp_avg_sq: Vec<f32>,
 }
 
 /// Moments below the smallest normal f32 become 0 (see the module doc).
@@ -65,6 +76,128 @@ fn flush_subnormal(x: f32) -> f32 {
         0.0
     } else {
         x
+    }
+}
+
+/// The f32 constants of one step of one parameter (`b1` is `1 - beta1`;
+/// `bc2_sqrt = sqrt(1 - beta2^k)`, `step_size = lr / (1 - beta1^k)`).
+struct StepCoefficients {
+    b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    bc2_sqrt: f32,
+    step_size: f32,
+    eps: f32,
+}
+
+/// The current values of one parameter, all of one length.
+struct Moments<'a> {
+    param: &'a [f32],
+    grad: &'a [f32],
+    exp_avg: &'a [f32],
+    exp_avg_sq: &'a [f32],
+}
+
+/// Where one parameter's new values go, all of the length of [`Moments`].
+struct NewValues<'a> {
+    param: &'a mut [f32],
+    exp_avg: &'a mut [f32],
+    exp_avg_sq: &'a mut [f32],
+}
+
+/// The element-wise Adam update; true when every new parameter is finite.
+/// Written as one indexed loop over equal-length slices so that it
+/// vectorises; every operation is an IEEE-rounded `+ - * / sqrt` in the
+/// order of the module doc, so the lanes give the scalar loop's bits.
+#[inline(always)]
+fn adam_kernel(c: &StepCoefficients, old: Moments<'_>, new: NewValues<'_>) -> bool {
+    let n = new.param.len();
+    let (p, g, m_old, v_old) = (&old.param[..n], &old.grad[..n], &old.exp_avg[..n], &old.exp_avg_sq[..n]);
+    let (p_new, m_new, v_new) = (&mut new.param[..n], &mut new.exp_avg[..n], &mut new.exp_avg_sq[..n]);
+    let mut all_finite = true;
+    for i in 0..n {
+        let m = m_old[i] + c.b1 * (g[i] - m_old[i]);
+        let v = v_old[i] * c.b2 + c.one_minus_b2 * g[i] * g[i];
+        let denom = v.sqrt() / c.bc2_sqrt + c.eps;
+        let updated = p[i] + -c.step_size * (m / denom);
+        all_finite &= updated.is_finite();
+        p_new[i] = updated;
+        m_new[i] = flush_subnormal(m);
+        v_new[i] = flush_subnormal(v);
+    }
+    all_finite
+}
+
+/// [`adam_kernel`] compiled for AVX-512 (16 lanes).
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_kernel_avx512(c: &StepCoefficients, old: Moments<'_>, new: NewValues<'_>) -> bool {
+    adam_kernel(c, old, new)
+}
+
+/// [`adam_kernel`] compiled for AVX2 (8 lanes).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn adam_kernel_avx2(c: &StepCoefficients, old: Moments<'_>, new: NewValues<'_>) -> bool {
+    adam_kernel(c, old, new)
+}
+
+/// [`adam_kernel`] at the widest vector width this CPU has (checked at run
+/// time, as gemm does); every width gives the same bits.
+fn adam_update(c: &StepCoefficients, old: Moments<'_>, new: NewValues<'_>) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F is present (checked on the line above).
+            return unsafe { adam_kernel_avx512(c, old, new) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked on the line above).
+            return unsafe { adam_kernel_avx2(c, old, new) };
+        }
+    }
+    adam_kernel(c, old, new)
+}
+
+/// Run `f` on the contiguous f32 values of a CPU tensor without copying them
+/// (a non-contiguous or non-f32 tensor is an error naming `what`).
+fn with_f32_slice<R>(t: &Tensor, what: &dyn Fn() -> String, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match (&*storage, layout.contiguous_offsets()) {
+        (Storage::Cpu(CpuStorage::F32(values)), Some((start, end))) => Ok(f(&values[start..end])),
+        _ => Err(NlbacError::InvalidArgument(format!(
+            "{} must be a contiguous f32 CPU tensor (it is {:?} on {:?}, contiguous: {})",
+            what(),
+            t.dtype(),
+            t.device(),
+            layout.is_contiguous()
+        ))),
+    }
+}
+
+/// Copies a staged parameter into the variable's own storage (Candle's
+/// `InplaceOp1`; the same write `Var::set` makes, without a source tensor).
+struct WriteStaged<'a>(&'a [f32]);
+
+impl candle_core::InplaceOp1 for WriteStaged<'_> {
+    fn name(&self) -> &'static str {
+        "adam-write-staged"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        match (storage, layout.contiguous_offsets()) {
+            (CpuStorage::F32(values), Some((start, end))) if end - start == self.0.len() => {
+                values[start..end].copy_from_slice(self.0);
+                Ok(())
+            }
+            _ => candle_core::bail!("adam-write-staged needs a contiguous f32 variable of {} elements", self.0.len()),
+        }
     }
 }
 
@@ -81,7 +214,7 @@ impl Adam {
             .into_iter()
             .map(|(name, var)| {
                 let n = var.elem_count();
-                Slot { name, var, exp_avg: vec![0.0; n], exp_avg_sq: vec![0.0; n], step: 0 }
+                Slot { name, var, exp_avg: vec![0.0; n], exp_avg_sq: vec![0.0; n], step: 0, staged: Staged::default() }
             })
             .collect();
         Self { config, slots }
@@ -98,49 +231,59 @@ impl Adam {
     }
 
     /// One Adam step with the gradients found in `grads`. The step is
-    /// transactional: every new parameter value and moment is computed first,
-    /// and nothing (values, moments, step counts) changes if any parameter
-    /// would become non-finite.
+    /// transactional: every new parameter value and moment is computed first
+    /// (into buffers each parameter keeps for this), and nothing (values,
+    /// moments, step counts) changes if any parameter would become
+    /// non-finite. Committing swaps the moment buffers and copies the new
+    /// values into the variable's storage in place: no tensor is allocated.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         let AdamConfig { lr, beta1, beta2, eps } = self.config;
         let (b1, b2) = ((1.0 - beta1) as f32, beta2 as f32);
         let one_minus_b2 = (1.0 - beta2) as f32;
         let eps = eps as f32;
         let mut staged = Vec::with_capacity(self.slots.len());
-        for (idx, slot) in self.slots.iter().enumerate() {
+        for (idx, slot) in self.slots.iter_mut().enumerate() {
             let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
-            let g = g.flatten_all()?.to_vec1::<f32>()?;
-            let mut p = slot.var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            if g.len() != p.len() {
-                return Err(NlbacError::shape(format!("gradient of `{}`", slot.name), p.len(), g.len()));
+            // Candle's backward gives contiguous gradients; anything else is copied once.
+            let g = if g.is_contiguous() { g.clone() } else { g.contiguous()? };
+            let n = slot.exp_avg.len();
+            if g.elem_count() != n {
+                return Err(NlbacError::shape(format!("gradient of `{}`", slot.name), n, g.elem_count()));
             }
             let k = (slot.step + 1) as i32;
             let step_size = (lr / (1.0 - beta1.powi(k))) as f32;
             let bc2_sqrt = ((1.0 - beta2.powi(k)).sqrt()) as f32;
-            let mut m = vec![0.0f32; p.len()];
-            let mut v = vec![0.0f32; p.len()];
-            let old = slot.exp_avg.iter().zip(&slot.exp_avg_sq);
-            for ((((p, m), v), g), (m_old, v_old)) in p.iter_mut().zip(&mut m).zip(&mut v).zip(&g).zip(old) {
-                let m_new = m_old + b1 * (g - m_old);
-                let v_new = v_old * b2 + one_minus_b2 * g * g;
-                let denom = v_new.sqrt() / bc2_sqrt + eps;
-                *p += -step_size * (m_new / denom);
-                *m = flush_subnormal(m_new);
-                *v = flush_subnormal(v_new);
-            }
-            if let Some(bad) = p.iter().position(|x| !x.is_finite()) {
+            let Staged { param, exp_avg, exp_avg_sq } = &mut slot.staged;
+            param.resize(n, 0.0);
+            exp_avg.resize(n, 0.0);
+            exp_avg_sq.resize(n, 0.0);
+            let (m_old, v_old) = (&slot.exp_avg, &slot.exp_avg_sq);
+            let name = &slot.name;
+            let coefficients = StepCoefficients { b1, b2, one_minus_b2, bc2_sqrt, step_size, eps };
+            let first_bad = with_f32_slice(&g, &|| format!("the gradient of `{name}`"), |g| {
+                with_f32_slice(slot.var.as_tensor(), &|| format!("parameter `{name}`"), |p| {
+                    let old = Moments { param: p, grad: g, exp_avg: m_old, exp_avg_sq: v_old };
+                    let new = NewValues { param, exp_avg, exp_avg_sq };
+                    if adam_update(&coefficients, old, new) {
+                        None
+                    } else {
+                        param.iter().position(|x| !x.is_finite()).map(|bad| (bad, g[bad]))
+                    }
+                })
+            })??;
+            if let Some((bad, g_bad)) = first_bad {
                 return Err(NlbacError::NonFinite(format!(
-                    "parameter `{}` element {bad} would become {} (gradient {}); the step was not applied",
-                    slot.name, p[bad], g[bad]
+                    "parameter `{}` element {bad} would become {} (gradient {g_bad}); the step was not applied",
+                    slot.name, slot.staged.param[bad]
                 )));
             }
-            staged.push((idx, p, m, v));
+            staged.push(idx);
         }
-        for (idx, p, m, v) in staged {
+        for idx in staged {
             let slot = &mut self.slots[idx];
-            slot.var.set(&Tensor::from_vec(p, slot.var.shape(), slot.var.device())?)?;
-            slot.exp_avg = m;
-            slot.exp_avg_sq = v;
+            slot.var.as_tensor().inplace_op1(&WriteStaged(&slot.staged.param))?;
+            std::mem::swap(&mut slot.exp_avg, &mut slot.staged.exp_avg);
+            std::mem::swap(&mut slot.exp_avg_sq, &mut slot.staged.exp_avg_sq);
             slot.step += 1;
         }
         Ok(())
