@@ -1,6 +1,6 @@
 //! The fused linear op agrees with Candle's own composition
-//! (`x.matmul(W^T) + b`): forward bit for bit (the same gemm accumulates into
-//! the bias rows), gradients to float rounding; the frozen variant returns
+//! (`x.matmul(W^T) + b`): forward bit for bit (the same gemm, then the bias
+//! added row by row), gradients to float rounding; the frozen variant returns
 //! the same input gradient and no parameter gradients. The fused
 //! linear + ReLU equals the unfused pair `relu(linear(..))` bit for bit,
 //! forward and backward. The ensemble's fused member linear (with and
@@ -229,6 +229,38 @@ fn whole_mlp_op_equals_the_layer_by_layer_ops_bit_for_bit() {
                             _ => panic!("d{name}{l}: present in one graph only ({case}, track={track})"),
                         }
                     }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn an_input_that_takes_no_gradient_gets_none_and_the_parameter_gradients_keep_their_bits() {
+    // The NODE's training input and a critic's are data: Candle would store
+    // their gradients and nobody would read them, so the ops skip them.
+    for (batch, dims) in [(1024usize, [12usize, 64, 64, 10]), (256, [6, 256, 256, 1])] {
+        let vars: Vec<(Var, Var)> = dims
+            .windows(2)
+            .enumerate()
+            .map(|(l, d)| (Var::from_tensor(&random(d[1], d[0], 60 + l as u64, DType::F32)).unwrap(), Var::from_tensor(&random(1, d[1], 70 + l as u64, DType::F32).squeeze(0).unwrap()).unwrap()))
+            .collect();
+        let params: Vec<(Tensor, Tensor)> = vars.iter().map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone())).collect();
+        let data = random(batch, dims[0], 61, DType::F32);
+        let tracked = Var::from_tensor(&data).unwrap();
+        let upstream = random(batch, dims[3], 62, DType::F32);
+        let grads = |x: &Tensor, whole: bool| {
+            let y = if whole { mlp_packed(x, &params, false).unwrap() } else { layer_by_layer(x, &params, false, true) };
+            (y * &upstream).unwrap().sum_all().unwrap().backward().unwrap()
+        };
+        for whole in [true, false] {
+            let (from_data, from_var) = (grads(&data, whole), grads(tracked.as_tensor(), whole));
+            assert!(from_data.get(&data).is_none(), "a gradient for data ({batch} x {dims:?}, whole={whole})");
+            assert!(from_var.get(tracked.as_tensor()).is_some());
+            for (l, (w, b)) in vars.iter().enumerate() {
+                for (name, v) in [("W", w), ("b", b)] {
+                    let (a, c) = (from_data.get(v.as_tensor()).unwrap(), from_var.get(v.as_tensor()).unwrap());
+                    assert_eq!(bits(a), bits(c), "d{name}{l} ({batch} x {dims:?}, whole={whole})");
                 }
             }
         }

@@ -9,7 +9,8 @@
 //!   `broadcast_add`, the same operations);
 //! - backward: `dx = G W` and `dW = G^T x` as two gemms, each written into a
 //!   fresh buffer without a zero fill first, `db` as column sums of `G`; with
-//!   `track_params = false` (a frozen network) only `dx` is computed.
+//!   `track_params = false` (a frozen network) only `dx` is computed, and
+//!   `dx` only when `x` takes a gradient (`Tensor::track_op`: not for data).
 //! - with the ReLU fused in ([`linear_relu`]): the forward clamps the output in
 //!   the bias pass, and the backward masks the output gradient by `y > 0` (PyTorch's
 //!   gradient 0 at 0, as [`super::ops::relu`]) before the three products. The
@@ -37,7 +38,7 @@ use gemm::Parallelism;
 
 use std::sync::Mutex;
 
-use super::ops::{add_rows_in_place, add_rows_relu_in_place, contiguous as slice, relu_backward, silu_backward, silu_in_place, Real};
+use super::ops::{add_column_sums, add_rows_in_place, add_rows_relu_in_place, contiguous as slice, relu_backward, silu_backward, silu_in_place, Real};
 
 /// Checks that `lhs (m, k)` and `rhs (k, n)` with element strides `(row
 /// stride, column stride)` lie inside their slices and `dst` holds `m n`.
@@ -181,19 +182,33 @@ type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 
 /// The gradients of one fused layer, laid out like its operands.
 pub(super) struct LayerGrads<T> {
-    /// Like `x`.
-    pub dx: Vec<T>,
+    /// Like `x`, when asked for (`None` when `x` takes no gradient).
+    pub dx: Option<Vec<T>>,
     /// `(dW, db)` like `W` and `b`, when the parameters are tracked.
     pub params: Option<(Vec<T>, Vec<T>)>,
 }
 
+/// Which gradients of a fused layer to compute.
+pub(super) struct Wanted<T> {
+    /// `dx`: false when `x` is a constant of the graph (data, or a detached
+    /// tensor), whose gradient Candle would store and nobody read.
+    pub dx: bool,
+    /// `dW` and `db`.
+    pub params: bool,
+    /// `db` when the caller already summed it ([`super::ops::mask_and_column_sums`]).
+    pub bias_grad: Option<Vec<T>>,
+}
+
 /// The gradients from the gradient `grad` of the pre-activation (shaped like
-/// the output); `dW`, `db` only when `track_params`.
-pub(super) fn backward_slices<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry, track_params: bool) -> candle_core::Result<LayerGrads<T>> {
+/// the output), those of [`Wanted`] only.
+pub(super) fn backward_slices<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry, wanted: Wanted<T>) -> candle_core::Result<LayerGrads<T>> {
     let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
     // dx (B, in) = G (B, out) * W^T (out, in), member by member.
-    let dx = products(g.members, (g.batch, g.fan_in, g.fan_out), |e| ((part(grad, e, rows_out), (g.fan_out, 1)), (part(w, e, weights), g.w_as_out_in())))?;
-    if !track_params {
+    let dx = match wanted.dx {
+        true => Some(products(g.members, (g.batch, g.fan_in, g.fan_out), |e| ((part(grad, e, rows_out), (g.fan_out, 1)), (part(w, e, weights), g.w_as_out_in())))?),
+        false => None,
+    };
+    if !wanted.params {
         return Ok(LayerGrads { dx, params: None });
     }
     let dw = match g.layout {
@@ -202,14 +217,16 @@ pub(super) fn backward_slices<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry
         // dW (in, out) = x^T (in, B) * G (B, out)
         WeightLayout::InOut => products(g.members, (g.fan_in, g.fan_out, g.batch), |e| ((part(x, e, rows_in), (1, g.fan_in)), (part(grad, e, rows_out), (g.fan_out, 1))))?,
     };
-    let mut db = vec![T::zero(); g.members * g.fan_out];
-    for (dbe, ge) in db.chunks_exact_mut(g.fan_out.max(1)).zip(grad.chunks_exact(rows_out.max(1))) {
-        for row in ge.chunks_exact(g.fan_out.max(1)) {
-            for (acc, v) in dbe.iter_mut().zip(row) {
-                *acc += *v;
+    let db = match wanted.bias_grad {
+        Some(db) => db,
+        None => {
+            let mut db = vec![T::zero(); g.members * g.fan_out];
+            for (dbe, ge) in db.chunks_exact_mut(g.fan_out.max(1)).zip(grad.chunks_exact(rows_out.max(1))) {
+                add_column_sums(dbe, ge);
             }
+            db
         }
-    }
+    };
     Ok(LayerGrads { dx, params: Some((dw, db)) })
 }
 
@@ -220,12 +237,13 @@ fn part<T>(v: &[T], e: usize, len: usize) -> &[T] {
 }
 
 /// [`backward_slices`] as tensors shaped `x`, `W`, `b`.
-fn backward<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry, shapes: (&Shape, &Shape, &Shape), track_params: bool, dev: &candle_core::Device) -> candle_core::Result<Grads> {
-    let grads = backward_slices(grad, x, w, g, track_params)?;
-    let dx = Tensor::from_vec(grads.dx, shapes.0.clone(), dev)?;
+#[allow(clippy::too_many_arguments)]
+fn backward<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry, shapes: (&Shape, &Shape, &Shape), want_dx: bool, track_params: bool, dev: &candle_core::Device) -> candle_core::Result<Grads> {
+    let grads = backward_slices(grad, x, w, g, Wanted { dx: want_dx, params: track_params, bias_grad: None })?;
+    let dx = grads.dx.map(|dx| Tensor::from_vec(dx, shapes.0.clone(), dev)).transpose()?;
     match grads.params {
-        None => Ok((Some(dx), None, None)),
-        Some((dw, db)) => Ok((Some(dx), Some(Tensor::from_vec(dw, shapes.1.clone(), dev)?), Some(Tensor::from_vec(db, shapes.2.clone(), dev)?))),
+        None => Ok((dx, None, None)),
+        Some((dw, db)) => Ok((dx, Some(Tensor::from_vec(dw, shapes.1.clone(), dev)?), Some(Tensor::from_vec(db, shapes.2.clone(), dev)?))),
     }
 }
 
@@ -373,6 +391,7 @@ impl CustomOp3 for FusedLinear {
         grad: &Tensor,
     ) -> candle_core::Result<Grads> {
         let g = self.geometry(x.shape(), w.shape(), b.shape())?;
+        let want_dx = x.track_op();
         let grad = self.pre_activation_grad(res, grad)?;
         let x = x.contiguous()?;
         let w = w.contiguous()?;
@@ -388,6 +407,7 @@ impl CustomOp3 for FusedLinear {
                 slice(wv, wl, "fused linear W")?,
                 g,
                 shapes,
+                want_dx,
                 self.track_params,
                 &dev,
             ),
@@ -397,6 +417,7 @@ impl CustomOp3 for FusedLinear {
                 slice(wv, wl, "fused linear W")?,
                 g,
                 shapes,
+                want_dx,
                 self.track_params,
                 &dev,
             ),

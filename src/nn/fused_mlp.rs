@@ -7,7 +7,9 @@
 //! per-layer graph that is a zero fill, an add and two allocations per hidden
 //! layer, each the size of the activations: at the NODE's 32768-row training
 //! batch, 8 MB apiece. Inside one op, each layer's input gradient is masked
-//! by the ReLU in place and passed straight to the layer below.
+//! by the ReLU in place (the layer's bias gradient summed in the same pass)
+//! and passed straight to the layer below; the first layer's input gradient
+//! is computed only when the input takes one (not for a data batch).
 //!
 //! Two forms, chosen by [`super::Mlp`]:
 //! - **frozen** ([`mlp_frozen`]): the parameters are constants the op holds;
@@ -29,8 +31,8 @@ use std::sync::{Mutex, MutexGuard};
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 
-use super::fused::{backward_slices, forward, Activation, Geometry, WeightLayout};
-use super::ops::{contiguous, mask_by_positive_in_place, Real};
+use super::fused::{backward_slices, forward, Activation, Geometry, Wanted, WeightLayout};
+use super::ops::{contiguous, mask_and_column_sums, mask_by_positive_in_place, Real};
 
 /// The op: layer widths `dims = [in, h1, ..., out]`, the activation rule,
 /// the frozen parameters (`None` for the packed form) and the kept hidden
@@ -127,8 +129,9 @@ impl FusedMlp {
         Ok((T::to_cpu_storage_owned(out), Shape::from((batch, self.dims[n]))))
     }
 
-    /// `(dx, packed parameter gradient when packed)` from the output's gradient.
-    fn backward_t<T: Real>(&self, x: &Tensor, res: &Tensor, grad: &Tensor, packed: Option<&Tensor>) -> candle_core::Result<(Tensor, Option<Tensor>)> {
+    /// `(dx when x takes a gradient, packed parameter gradient when packed)`
+    /// from the output's gradient.
+    fn backward_t<T: Real>(&self, x: &Tensor, res: &Tensor, grad: &Tensor, packed: Option<&Tensor>) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (x, res, grad) = (x.contiguous()?, res.contiguous()?, grad.contiguous()?);
         let (xs, xl) = x.storage_and_layout();
         let (ys, yl) = res.storage_and_layout();
@@ -160,30 +163,43 @@ impl FusedMlp {
             None => None,
         };
         let track = flat.is_some();
+        let want_dx = x.track_op();
         let (dx, dparams) = self.with_params(flat, |params| {
             let (offsets, len) = self.packing();
             let mut dparams = if track { Some(vec![T::zero(); len]) } else { None };
+            // The gradient of the last layer's pre-activation, then layer by
+            // layer downwards; with tracked parameters the bias gradient of
+            // each hidden layer comes from the mask pass that makes it.
             let mut g = upstream.to_vec();
+            let mut bias_grad = None;
             if self.relu_after(n - 1) {
                 mask_by_positive_in_place(out, &mut g);
             }
             for l in (0..n).rev() {
                 let input = if l == 0 { xv } else { hidden[l - 1] };
-                let grads = backward_slices(&g, input, params[l].0, self.geometry(batch, l), track)?;
+                let wanted = Wanted { dx: l > 0 || want_dx, params: track, bias_grad: bias_grad.take() };
+                let grads = backward_slices(&g, input, params[l].0, self.geometry(batch, l), wanted)?;
                 if let (Some(flat), Some((dw, db))) = (dparams.as_mut(), grads.params) {
                     let (w_at, b_at) = offsets[l];
                     flat[w_at..b_at].copy_from_slice(&dw);
                     flat[b_at..b_at + db.len()].copy_from_slice(&db);
                 }
-                g = grads.dx;
+                let Some(dx) = grads.dx else {
+                    return Ok((None, dparams));
+                };
+                g = dx;
                 if l > 0 {
-                    mask_by_positive_in_place(hidden[l - 1], &mut g);
+                    if track {
+                        bias_grad = Some(mask_and_column_sums(hidden[l - 1], &mut g, self.dims[l]));
+                    } else {
+                        mask_by_positive_in_place(hidden[l - 1], &mut g);
+                    }
                 }
             }
-            Ok((g, dparams))
+            Ok((Some(g), dparams))
         })?;
         let dev = x.device();
-        let dx = Tensor::from_vec(dx, xl.shape().clone(), dev)?;
+        let dx = dx.map(|dx| Tensor::from_vec(dx, xl.shape().clone(), dev)).transpose()?;
         let dparams = match dparams {
             Some(v) => {
                 let len = v.len();
@@ -215,7 +231,7 @@ impl CustomOp1 for FusedMlp {
             DType::F64 => self.backward_t::<f64>(arg, res, grad_res, None)?,
             dt => candle_core::bail!("fused MLP backward: {dt:?} is not supported"),
         };
-        Ok(Some(dx))
+        Ok(dx)
     }
 }
 
@@ -239,7 +255,7 @@ impl CustomOp2 for FusedMlp {
             DType::F64 => self.backward_t::<f64>(arg1, res, grad_res, Some(arg2))?,
             dt => candle_core::bail!("fused MLP backward: {dt:?} is not supported"),
         };
-        Ok((Some(dx), dp))
+        Ok((dx, dp))
     }
 }
 

@@ -60,6 +60,31 @@ pub(crate) fn add_rows_relu_in_place<T: WithDType + Default>(rows: &mut [T], bia
     }
 }
 
+/// `sums (n) += column sums of rows (B, n)`, row by row in order (the
+/// bias gradient of a linear layer).
+pub(crate) fn add_column_sums<T: WithDType>(sums: &mut [T], rows: &[T]) {
+    for row in rows.chunks_exact(sums.len().max(1)) {
+        for (acc, &v) in sums.iter_mut().zip(row) {
+            *acc += v;
+        }
+    }
+}
+
+/// [`mask_by_positive_in_place`] on `grad (B, n)`, returning the column sums
+/// of the masked gradient from the same pass (the values of
+/// [`add_column_sums`] on the masked rows, from zero).
+pub(crate) fn mask_and_column_sums<T: WithDType + Default>(out: &[T], grad: &mut [T], n: usize) -> Vec<T> {
+    let zero = T::default();
+    let mut sums = vec![T::zero(); n];
+    for (g_row, o_row) in grad.chunks_exact_mut(n.max(1)).zip(out.chunks_exact(n.max(1))) {
+        for ((g, &o), acc) in g_row.iter_mut().zip(o_row).zip(sums.iter_mut()) {
+            *g = if o > zero { *g } else { zero };
+            *acc += *g;
+        }
+    }
+    sums
+}
+
 fn masked_slice<T: Copy + PartialOrd + Default>(out: &[T], grad: &[T]) -> Vec<T> {
     let zero = T::default();
     out.iter()
