@@ -63,6 +63,7 @@ fn filled_memory(env: &mut dyn Env, n: usize, rng: &mut SeedRng) -> nlbac::Resul
 }
 
 fn main() -> nlbac::Result<()> {
+    nlbac::allocator::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let arg = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
     let reps: usize = arg("--reps").and_then(|s| s.parse().ok()).unwrap_or(30);

@@ -96,6 +96,7 @@ fn run(label: &str, v_max: Option<f64>, limit: f64, seed: u64, episodes: u64, ev
 }
 
 fn main() -> Result<()> {
+    nlbac::allocator::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let arg = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1));
     let count = |flag: &str, default: u64| arg(flag).and_then(|v| v.parse().ok()).unwrap_or(default);

@@ -316,6 +316,7 @@ fn reference_table(ours: &Series, theirs: &Series) -> String {
 }
 
 fn main() -> std::process::ExitCode {
+    nlbac::allocator::keep_freed_memory();
     let argv: Vec<String> = std::env::args().skip(1).collect();
     let result = if argv.first().map(String::as_str) == Some("--worker") { worker(&argv) } else { orchestrate(&argv) };
     match result {

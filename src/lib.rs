@@ -39,6 +39,7 @@
 //! ```
 
 pub mod algo;
+pub mod allocator;
 pub mod buffer;
 pub mod checkpoint;
 pub mod cli;

@@ -164,6 +164,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
 }
 
 fn main() -> ExitCode {
+    nlbac::allocator::keep_freed_memory();
     let cli = Cli::parse();
     // Candle sizes its thread pool from this variable on first use; an
     // explicit environment setting wins over the flag's default.
