@@ -2,7 +2,8 @@
 //! 256 (critic, Lyapunov net, both policies through two NODE steps, targets;
 //! no NODE training step), a NODE training step on 32768 samples (forward,
 //! backward, Adam), a policy sample at batch 1 (the acting path), replay
-//! sampling, one epoch of MBPPO-Lag's dynamics-ensemble fit and one
+//! sampling (a 256-row batch, and a NODE batch of 32768 rows' dynamics
+//! fields), one epoch of MBPPO-Lag's dynamics-ensemble fit and one
 //! ensemble sample, an update of LAC and of SAC-RCBF (both modes) at their
 //! default sizes, a SAC-RCBF GP refit on 2000 labels and one filtered
 //! action, and one environment step.
@@ -77,7 +78,7 @@ fn main() -> nlbac::Result<()> {
     let mut agent = NlbacAgent::new(cfg.clone(), spec, default_constraints("car-following", &cfg)?, &mut rng)?;
     let memory = filled_memory(env.as_mut(), 32768, &mut rng)?;
     let batch = memory.gather(&memory.sample_indices(&mut rng, 256)?)?;
-    let node_batch = memory.gather(&memory.sample_indices(&mut rng, 32768)?)?;
+    let node_batch = memory.gather_dynamics(&memory.sample_indices(&mut rng, 32768)?)?;
     println!("RAYON_NUM_THREADS={}", std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into()));
 
     if run("update") {
@@ -103,6 +104,10 @@ fn main() -> nlbac::Result<()> {
         time("replay sample + gather (256 of 32768)", reps * 10, || {
             let idx = memory.sample_indices(&mut rng, 256)?;
             memory.gather(&idx).map(|_| ())
+        })?;
+        time("NODE batch sample + gather (32768 of 32768, dynamics fields)", reps, || {
+            let idx = memory.sample_indices(&mut rng, 32768)?;
+            memory.gather_dynamics(&idx).map(|_| ())
         })?;
     }
     if run("ensemble") {

@@ -2,7 +2,8 @@
 //!
 //! [`ReplayMemory`] stores transitions column-wise in preallocated f32
 //! vectors (a ring of fixed capacity) and gathers sampled rows into a
-//! [`Batch`] of tensors in Rust, with no per-row allocation. Sampling is
+//! [`Batch`] of tensors in Rust, with no per-row allocation (or into a
+//! [`DynamicsBatch`], the four fields a dynamics model trains on). Sampling is
 //! without replacement, from a caller-owned seeded RNG. A memory saves to and
 //! loads from a safetensors side file, so a resumed run sees exactly the
 //! transitions of the run it continues.
@@ -99,6 +100,43 @@ pub struct Batch {
     pub next_t: Tensor,
 }
 
+/// The fields a dynamics model trains on: `next_obs` from `(obs, action, t)`.
+/// Every tensor has `B` rows, as in [`Batch`].
+#[derive(Clone, Debug)]
+pub struct DynamicsBatch {
+    /// `(B, obs)`
+    pub obs: Tensor,
+    /// `(B, act)`
+    pub action: Tensor,
+    /// `(B, 1)` seconds
+    pub t: Tensor,
+    /// `(B, obs)`
+    pub next_obs: Tensor,
+}
+
+impl Batch {
+    /// The fields of [`DynamicsBatch`] (the same tensors, shared).
+    pub fn dynamics(&self) -> DynamicsBatch {
+        DynamicsBatch { obs: self.obs.clone(), action: self.action.clone(), t: self.t.clone(), next_obs: self.next_obs.clone() }
+    }
+}
+
+/// `idx`'s rows of a column of width `W`, copied row by row (a fixed-size
+/// copy per row, where `extend_from_slice` of a run-time width calls memcpy).
+fn rows_of<const W: usize>(col: &[f32], idx: &[usize]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(idx.len() * W);
+    for &i in idx {
+        out.extend_from_slice(&col[i * W..][..W]);
+    }
+    out
+}
+
+/// Column numbers of the fields in [`FIELDS`] that are gathered by name.
+const OBS: usize = 0;
+const ACTION: usize = 1;
+const NEXT_OBS: usize = 6;
+const T: usize = 8;
+
 const FIELDS: [&str; 10] = [
     "obs", "action", "reward", "lyapunov_cost", "lyapunov_input", "next_lyapunov_input", "next_obs", "mask", "t", "next_t",
 ];
@@ -183,33 +221,62 @@ impl ReplayMemory {
 
     /// Gather the rows `idx` into a batch of f32 tensors.
     pub fn gather(&self, idx: &[usize]) -> Result<Batch> {
-        let dev = Device::Cpu;
-        let b = idx.len();
-        let mut tensors = Vec::with_capacity(FIELDS.len());
-        for (col, w) in self.columns.iter().zip(self.widths()) {
-            let mut out = Vec::with_capacity(b * w);
-            for &i in idx {
-                if i >= self.len {
-                    return Err(NlbacError::InvalidArgument(format!("row {i} is beyond the memory length {}", self.len)));
-                }
-                out.extend_from_slice(&col[i * w..(i + 1) * w]);
-            }
-            tensors.push(Tensor::from_vec(out, (b, w), &dev)?);
-        }
-        let mut it = tensors.into_iter();
-        let mut next = || it.next().ok_or_else(|| NlbacError::Numerical("batch field count".into()));
+        self.check_rows(idx)?;
+        let column = |field: usize| self.gather_column(field, idx);
         Ok(Batch {
-            obs: next()?,
-            action: next()?,
-            reward: next()?,
-            lyapunov_cost: next()?,
-            lyapunov_input: next()?,
-            next_lyapunov_input: next()?,
-            next_obs: next()?,
-            mask: next()?,
-            t: next()?,
-            next_t: next()?,
+            obs: column(OBS)?,
+            action: column(ACTION)?,
+            reward: column(2)?,
+            lyapunov_cost: column(3)?,
+            lyapunov_input: column(4)?,
+            next_lyapunov_input: column(5)?,
+            next_obs: column(NEXT_OBS)?,
+            mask: column(7)?,
+            t: column(T)?,
+            next_t: column(9)?,
         })
+    }
+
+    /// Gather the rows `idx` of the four fields a dynamics model trains on
+    /// (the same tensors as those of [`ReplayMemory::gather`]; the NODE's
+    /// 32768-row batches need no more than these).
+    pub fn gather_dynamics(&self, idx: &[usize]) -> Result<DynamicsBatch> {
+        self.check_rows(idx)?;
+        Ok(DynamicsBatch {
+            obs: self.gather_column(OBS, idx)?,
+            action: self.gather_column(ACTION, idx)?,
+            t: self.gather_column(T, idx)?,
+            next_obs: self.gather_column(NEXT_OBS, idx)?,
+        })
+    }
+
+    fn check_rows(&self, idx: &[usize]) -> Result<()> {
+        match idx.iter().find(|&&i| i >= self.len) {
+            Some(i) => Err(NlbacError::InvalidArgument(format!("row {i} is beyond the memory length {}", self.len))),
+            None => Ok(()),
+        }
+    }
+
+    /// Rows `idx` (checked by [`ReplayMemory::check_rows`]) of one field as a
+    /// `(B, width)` tensor.
+    fn gather_column(&self, field: usize, idx: &[usize]) -> Result<Tensor> {
+        let (col, w) = (&self.columns[field], self.widths()[field]);
+        let rows = match w {
+            1 => idx.iter().map(|&i| col[i]).collect(),
+            2 => rows_of::<2>(col, idx),
+            3 => rows_of::<3>(col, idx),
+            4 => rows_of::<4>(col, idx),
+            5 => rows_of::<5>(col, idx),
+            6 => rows_of::<6>(col, idx),
+            _ => {
+                let mut out = Vec::with_capacity(idx.len() * w);
+                for &i in idx {
+                    out.extend_from_slice(&col[i * w..(i + 1) * w]);
+                }
+                out
+            }
+        };
+        Ok(Tensor::from_vec(rows, (idx.len(), w), &Device::Cpu)?)
     }
 
     /// Write the memory to a safetensors side file (atomically).

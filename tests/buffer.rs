@@ -111,6 +111,41 @@ fn push_gather_round_trip() {
 }
 
 #[test]
+fn dynamics_gather_holds_the_full_gathers_four_fields_at_every_width() {
+    // Widths 1 to 7 cover the fixed-width copies (1-6) and the general one.
+    for obs in 1..=7usize {
+        let dims = TransitionDims { obs, act: obs % 3 + 1, lyapunov: 2 };
+        let mut m = ReplayMemory::new(dims, 64);
+        for i in 0..40 {
+            let v = |w: usize, base: f32| (0..w).map(|j| base + i as f32 + 0.01 * j as f32).collect::<Vec<f32>>();
+            let t = Transition {
+                obs: v(obs, 0.5),
+                action: v(dims.act, -3.0),
+                reward: i as f32,
+                lyapunov_cost: 0.0,
+                lyapunov_input: v(2, 1.0),
+                next_lyapunov_input: v(2, 2.0),
+                next_obs: v(obs, 7.0),
+                mask: 1.0,
+                t: 0.1 * i as f32,
+                next_t: 0.1 * (i + 1) as f32,
+            };
+            m.push(&t).unwrap();
+        }
+        let idx = [39usize, 0, 17, 17, 5];
+        let (full, dynamics) = (m.gather(&idx).unwrap(), m.gather_dynamics(&idx).unwrap());
+        for (name, a, b) in [("obs", &full.obs, &dynamics.obs), ("action", &full.action, &dynamics.action), ("t", &full.t, &dynamics.t), ("next_obs", &full.next_obs, &dynamics.next_obs)] {
+            assert_eq!(a.dims(), b.dims(), "{name} at obs width {obs}");
+            assert_eq!(a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "{name} at obs width {obs}");
+        }
+        let obs_rows = dynamics.obs.to_vec2::<f32>().unwrap();
+        assert_eq!(obs_rows[2][obs - 1], 0.5 + 17.0 + 0.01 * (obs - 1) as f32, "row 17's last obs element");
+        let msg = m.gather_dynamics(&[3, 40]).unwrap_err().to_string();
+        assert!(msg.contains("40"), "{msg}");
+    }
+}
+
+#[test]
 fn wrong_width_is_rejected_without_side_effects() {
     let mut m = ReplayMemory::new(DIMS, 4);
     m.push(&tr(0)).unwrap();

@@ -271,7 +271,7 @@ pub fn run_check_update(record: &Path, value_tol: f64, weight_tol: f64, out: &mu
     for k in 0..n {
         let mut agent = agent_before(&rec, k)?;
         let batch = rec.batch(&format!("u{k}.batch"))?;
-        let node_batch = if agent.node_step_due() { Some(rec.batch(&format!("u{k}.node_batch"))?) } else { None };
+        let node_batch = if agent.node_step_due() { Some(rec.batch(&format!("u{k}.node_batch"))?.dynamics()) } else { None };
         let noise = UpdateNoise {
             target: rec.column(&format!("u{k}.noise.0"))?,
             primary: rec.column(&format!("u{k}.noise.1"))?,

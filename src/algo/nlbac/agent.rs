@@ -15,7 +15,7 @@
 use candle_core::{Device, Tensor};
 
 use super::config::NlbacConfig;
-use crate::buffer::Batch;
+use crate::buffer::{Batch, DynamicsBatch};
 use crate::constraint::{Constraint, ConstraintBatch, ConstraintKind};
 use crate::error::{NlbacError, Result};
 use crate::lagrange::{AugmentedLagrangian, Penalty};
@@ -80,7 +80,7 @@ pub struct UpdateInputs<'a> {
     /// The primary-memory batch.
     pub batch: &'a Batch,
     /// The NODE-memory batch; required when a NODE step is due.
-    pub node_batch: Option<&'a Batch>,
+    pub node_batch: Option<&'a DynamicsBatch>,
     /// The noise.
     pub noise: &'a UpdateNoise,
 }
@@ -266,7 +266,7 @@ impl NlbacAgent {
 
     /// One full-batch Adam step of the NODE on `nb` (observations are mapped
     /// to states); returns the MSE before the step.
-    pub fn node_step(&mut self, nb: &Batch) -> Result<f32> {
+    pub fn node_step(&mut self, nb: &DynamicsBatch) -> Result<f32> {
         let k = self.updates;
         let x = self.obs_to_state(&nb.obs)?;
         let x_next = self.obs_to_state(&nb.next_obs)?;

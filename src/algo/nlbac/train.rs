@@ -182,7 +182,7 @@ impl NlbacTrainer {
         let node_batch = if self.agent.node_step_due() {
             let n = self.node_memory.len().min(node_cap);
             let idx = self.node_memory.sample_indices(&mut self.rng, n)?;
-            Some(self.node_memory.gather(&idx)?)
+            Some(self.node_memory.gather_dynamics(&idx)?)
         } else {
             None
         };
