@@ -193,10 +193,11 @@ fn layer_by_layer(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool, trac
 
 #[test]
 fn whole_mlp_op_equals_the_layer_by_layer_ops_bit_for_bit() {
-    // The NODE's field (12 -> 64 x 3 -> 10) at a large batch, a critic
-    // (12 -> 256 x 2 -> 1), a policy trunk with a ReLU after its last layer,
-    // and a single layer.
-    let cases: [(usize, &[usize], bool); 4] = [(4096, &[12, 64, 64, 64, 10], false), (256, &[12, 256, 256, 1], false), (33, &[7, 16, 9], true), (5, &[3, 4], false)];
+    // The NODE's field (12 -> 64 x 3 -> 10) at large batches (the op runs
+    // them in blocks of 1024 rows: four whole blocks, then two and a part),
+    // a critic (12 -> 256 x 2 -> 1), a policy trunk with a ReLU after its
+    // last layer, and a single layer.
+    let cases: [(usize, &[usize], bool); 5] = [(4096, &[12, 64, 64, 64, 10], false), (2500, &[12, 64, 64, 64, 10], true), (256, &[12, 256, 256, 1], false), (33, &[7, 16, 9], true), (5, &[3, 4], false)];
     for (batch, dims, relu_last) in cases {
         for dtype in [DType::F32, DType::F64] {
             let x = Var::from_tensor(&random(batch, dims[0], 31, dtype)).unwrap();

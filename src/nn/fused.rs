@@ -6,7 +6,7 @@
 //! passes for the bias, and reduces the bias gradient separately. This op:
 //! - forward: one gemm writes `x W^T` into a fresh buffer (no zero fill),
 //!   then one pass adds the bias rows (Candle's `matmul` then
-//!   `broadcast_add`, the same operations);
+//!   `broadcast_add`, the same operations; [`append_affine`]);
 //! - backward: `dx = G W` and `dW = G^T x` as two gemms, each written into a
 //!   fresh buffer without a zero fill first, `db` as column sums of `G`; with
 //!   `track_params = false` (a frozen network) only `dx` is computed, and
@@ -91,17 +91,18 @@ unsafe fn gemm_raw<T: WithDType + 'static>(m: usize, n: usize, k: usize, dst: *m
     );
 }
 
-/// A fresh `(parts m n)` buffer whose part `p` is `lhs_p (m, k) * rhs_p (k,
-/// n)`, `operands(p)` giving both (each with its strides). Written by gemm
-/// alone: no zero fill first.
+/// Appends `parts` products to `out`: part `p` is `lhs_p (m, k) * rhs_p (k,
+/// n)`, `operands(p)` giving both (each with its strides), `m n` elements
+/// row-major. Written by gemm alone into the spare capacity: no zero fill.
 #[allow(clippy::type_complexity)]
-fn products<'a, T: WithDType + 'static>(
+fn append_products<'a, T: WithDType + 'static>(
+    out: &mut Vec<T>,
     parts: usize,
     (m, n, k): (usize, usize, usize),
     operands: impl Fn(usize) -> ((&'a [T], (usize, usize)), (&'a [T], (usize, usize))),
-) -> candle_core::Result<Vec<T>> {
-    let part = m * n;
-    let mut out: Vec<T> = Vec::with_capacity(parts * part);
+) -> candle_core::Result<()> {
+    let (part, start) = (m * n, out.len());
+    out.reserve(parts * part);
     let spare = &mut out.spare_capacity_mut()[..parts * part];
     for (p, dst) in spare.chunks_exact_mut(part.max(1)).take(parts).enumerate() {
         let ((lhs, ls), (rhs, rs)) = operands(p);
@@ -110,8 +111,21 @@ fn products<'a, T: WithDType + 'static>(
         // (not read) by gemm; the operands' extents were checked.
         unsafe { gemm_raw(m, n, k, dst.as_mut_ptr().cast::<T>(), lhs, ls, rhs, rs) };
     }
-    // SAFETY: every one of the parts * m * n elements was written above.
-    unsafe { out.set_len(parts * part) };
+    // SAFETY: every one of the parts * m * n elements after `start` was
+    // written above.
+    unsafe { out.set_len(start + parts * part) };
+    Ok(())
+}
+
+/// A fresh `(parts m n)` buffer of the products of [`append_products`].
+#[allow(clippy::type_complexity)]
+fn products<'a, T: WithDType + 'static>(
+    parts: usize,
+    dims: (usize, usize, usize),
+    operands: impl Fn(usize) -> ((&'a [T], (usize, usize)), (&'a [T], (usize, usize))),
+) -> candle_core::Result<Vec<T>> {
+    let mut out = Vec::new();
+    append_products(&mut out, parts, dims, operands)?;
     Ok(out)
 }
 
@@ -155,21 +169,31 @@ impl Geometry {
     }
 }
 
+/// Appends `x W^T + b` (or `x W + b`, by `g.layout`) of one member's
+/// `g.batch` rows to `out`, with the ReLU when `relu`: gemm writes the
+/// product, then one pass adds the bias row (and clamps). The operations of
+/// Candle's `matmul` then `broadcast_add` (then `relu`), so the same bits;
+/// each output row depends on its input row alone, so appending the rows in
+/// blocks gives the bits of one call on all of them.
+pub(super) fn append_affine<T: Real>(out: &mut Vec<T>, x: &[T], w: &[T], b: &[T], g: Geometry, relu: bool) -> candle_core::Result<()> {
+    let start = out.len();
+    append_products(out, 1, (g.batch, g.fan_out, g.fan_in), |_| ((x, (g.fan_in, 1)), (w, g.w_as_in_out())))?;
+    let rows = &mut out[start..];
+    if relu {
+        add_rows_relu_in_place(rows, b);
+    } else {
+        add_rows_in_place(rows, b);
+    }
+    Ok(())
+}
+
 /// The affine map of every member, then the activation in place; for SiLU
 /// also its denominators `1 + exp(-z)`, kept for the backward.
-///
-/// gemm writes `x W^T` into a fresh buffer (no zero fill, no read of it),
-/// and one pass then adds the bias row, fused with the ReLU: the operations
-/// of Candle's `matmul` then `broadcast_add`, so the same bits.
 pub(super) fn forward<T: Real>(x: &[T], w: &[T], b: &[T], g: Geometry, activation: Activation) -> candle_core::Result<(Vec<T>, Option<Vec<T>>)> {
-    let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
-    let mut out = products(g.members, (g.batch, g.fan_out, g.fan_in), |e| ((part(x, e, rows_in), (g.fan_in, 1)), (part(w, e, weights), g.w_as_in_out())))?;
-    let members = out.chunks_exact_mut(rows_out.max(1)).zip(b.chunks_exact(g.fan_out.max(1)));
-    for (out_e, bias) in members {
-        match activation {
-            Activation::Relu => add_rows_relu_in_place(out_e, bias),
-            Activation::Identity | Activation::Silu => add_rows_in_place(out_e, bias),
-        }
+    let (rows_in, weights) = (g.batch * g.fan_in, g.fan_in * g.fan_out);
+    let mut out = Vec::with_capacity(g.members * g.batch * g.fan_out);
+    for (e, bias) in b.chunks_exact(g.fan_out.max(1)).take(g.members).enumerate() {
+        append_affine(&mut out, part(x, e, rows_in), part(w, e, weights), bias, Geometry { members: 1, ..g }, activation == Activation::Relu)?;
     }
     let denominators = match activation {
         Activation::Identity | Activation::Relu => None,
@@ -188,6 +212,14 @@ pub(super) struct LayerGrads<T> {
     pub params: Option<(Vec<T>, Vec<T>)>,
 }
 
+/// Appends the input gradient `dx (B, in) = G (B, out) * W^T (out, in)` of
+/// the pre-activation gradient `grad`, member by member, to `out` (each row
+/// from its own row of `grad`, so blocks of rows give the bits of one call).
+fn append_input_grad<T: Real>(out: &mut Vec<T>, grad: &[T], w: &[T], g: Geometry) -> candle_core::Result<()> {
+    let (rows_out, weights) = (g.batch * g.fan_out, g.fan_in * g.fan_out);
+    append_products(out, g.members, (g.batch, g.fan_in, g.fan_out), |e| ((part(grad, e, rows_out), (g.fan_out, 1)), (part(w, e, weights), g.w_as_out_in())))
+}
+
 /// Which gradients of a fused layer to compute.
 pub(super) struct Wanted<T> {
     /// `dx`: false when `x` is a constant of the graph (data, or a detached
@@ -202,10 +234,13 @@ pub(super) struct Wanted<T> {
 /// The gradients from the gradient `grad` of the pre-activation (shaped like
 /// the output), those of [`Wanted`] only.
 pub(super) fn backward_slices<T: Real>(grad: &[T], x: &[T], w: &[T], g: Geometry, wanted: Wanted<T>) -> candle_core::Result<LayerGrads<T>> {
-    let (rows_in, rows_out, weights) = (g.batch * g.fan_in, g.batch * g.fan_out, g.fan_in * g.fan_out);
-    // dx (B, in) = G (B, out) * W^T (out, in), member by member.
+    let (rows_in, rows_out) = (g.batch * g.fan_in, g.batch * g.fan_out);
     let dx = match wanted.dx {
-        true => Some(products(g.members, (g.batch, g.fan_in, g.fan_out), |e| ((part(grad, e, rows_out), (g.fan_out, 1)), (part(w, e, weights), g.w_as_out_in())))?),
+        true => {
+            let mut dx = Vec::new();
+            append_input_grad(&mut dx, grad, w, g)?;
+            Some(dx)
+        }
         false => None,
     };
     if !wanted.params {

@@ -9,7 +9,8 @@
 //! batch, 8 MB apiece. Inside one op, each layer's input gradient is masked
 //! by the ReLU in place (the layer's bias gradient summed in the same pass)
 //! and passed straight to the layer below; the first layer's input gradient
-//! is computed only when the input takes one (not for a data batch).
+//! is computed only when the input takes one (not for a data batch). The
+//! forward runs in blocks of rows through all layers ([`BLOCK_ROWS`]).
 //!
 //! Two forms, chosen by [`super::Mlp`]:
 //! - **frozen** ([`mlp_frozen`]): the parameters are constants the op holds;
@@ -31,8 +32,19 @@ use std::sync::{Mutex, MutexGuard};
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 
-use super::fused::{backward_slices, forward, Activation, Geometry, Wanted, WeightLayout};
+use super::fused::{append_affine, backward_slices, Geometry, Wanted, WeightLayout};
 use super::ops::{contiguous, mask_and_column_sums, mask_by_positive_in_place, Real};
+
+/// Rows per block of the forward: it runs every layer on one block of rows
+/// before the next block, so a block's activations are still in the core's
+/// L2 cache when the next layer reads them (1024 rows of the NODE's
+/// 12-64-64-64-10 field are 0.9 MB; its 32768-row training batch has 8 MB
+/// per layer). Blocks change no value: each output row depends on its input
+/// row alone. The backward runs layer by layer over the whole batch: blocked
+/// the same way it was slower (NODE step 31.4 against 27.7 ms), because each
+/// layer's `dW`, one gemm over the whole batch, then re-reads its gradient
+/// from memory instead of right after the mask pass wrote it.
+const BLOCK_ROWS: usize = 1024;
 
 /// The op: layer widths `dims = [in, h1, ..., out]`, the activation rule,
 /// the frozen parameters (`None` for the packed form) and the kept hidden
@@ -113,17 +125,22 @@ impl FusedMlp {
 
     fn forward_t<T: Real>(&self, x: &[T], batch: usize, packed: Option<&[T]>) -> candle_core::Result<(CpuStorage, Shape)> {
         let n = self.layers();
+        let d = &self.dims;
         let (out, hidden) = self.with_params(packed, |params| {
-            let mut hidden: Vec<Vec<T>> = Vec::with_capacity(n - 1);
-            for (l, (w, b)) in params.iter().enumerate().take(n - 1) {
-                let input = if l == 0 { x } else { &hidden[l - 1] };
-                let (y, _) = forward(input, w, b, self.geometry(batch, l), Activation::Relu)?;
-                hidden.push(y);
+            // outputs[l]: layer l's output, (batch, d[l + 1]); the last is the MLP's.
+            let mut outputs: Vec<Vec<T>> = d[1..].iter().map(|&w| Vec::with_capacity(batch * w)).collect();
+            for rows in row_blocks(batch) {
+                for (l, &(w, b)) in params.iter().enumerate() {
+                    let (below, here) = outputs.split_at_mut(l);
+                    let input = match l {
+                        0 => &x[rows.start * d[0]..rows.end * d[0]],
+                        _ => &below[l - 1][rows.start * d[l]..rows.end * d[l]],
+                    };
+                    append_affine(&mut here[0], input, w, b, self.geometry(rows.len(), l), self.relu_after(l))?;
+                }
             }
-            let input = if n == 1 { x } else { &hidden[n - 2] };
-            let activation = if self.relu_after(n - 1) { Activation::Relu } else { Activation::Identity };
-            let (out, _) = forward(input, params[n - 1].0, params[n - 1].1, self.geometry(batch, n - 1), activation)?;
-            Ok((out, hidden))
+            let out = outputs.pop().ok_or_else(|| candle_core::Error::Msg("fused MLP: no layers".into()))?;
+            Ok((out, outputs))
         })?;
         *self.cache()? = Some(hidden.into_iter().map(T::to_cpu_storage_owned).collect());
         Ok((T::to_cpu_storage_owned(out), Shape::from((batch, self.dims[n]))))
@@ -209,6 +226,11 @@ impl FusedMlp {
         };
         Ok((dx, dparams))
     }
+}
+
+/// The rows of a batch in blocks of [`BLOCK_ROWS`] (the last one shorter).
+fn row_blocks(batch: usize) -> impl Iterator<Item = std::ops::Range<usize>> {
+    (0..batch).step_by(BLOCK_ROWS).map(move |start| start..(start + BLOCK_ROWS).min(batch))
 }
 
 impl CustomOp1 for FusedMlp {
