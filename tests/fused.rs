@@ -194,7 +194,7 @@ fn layer_by_layer(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool, trac
 #[test]
 fn whole_mlp_op_equals_the_layer_by_layer_ops_bit_for_bit() {
     // The NODE's field (12 -> 64 x 3 -> 10) at large batches (the op runs
-    // them in blocks of 1024 rows: four whole blocks, then two and a part),
+    // them in blocks of 1024 rows: four, then two with the remainder),
     // a critic (12 -> 256 x 2 -> 1), a policy trunk with a ReLU after its
     // last layer, and a single layer.
     let cases: [(usize, &[usize], bool); 5] = [(4096, &[12, 64, 64, 64, 10], false), (2500, &[12, 64, 64, 64, 10], true), (256, &[12, 256, 256, 1], false), (33, &[7, 16, 9], true), (5, &[3, 4], false)];
@@ -264,6 +264,36 @@ fn an_input_that_takes_no_gradient_gets_none_and_the_parameter_gradients_keep_th
                     assert_eq!(bits(a), bits(c), "d{name}{l} ({batch} x {dims:?}, whole={whole})");
                 }
             }
+        }
+    }
+}
+
+#[test]
+fn whole_mlp_forward_keeps_its_bits_across_the_row_blocks() {
+    // The forward runs in blocks of 1024 rows (the last one taking the
+    // remainder); gemm would sum a short tail block's 10-output products in
+    // another order. Every batch around the block boundaries must give the
+    // layer-by-layer bits, forward and backward.
+    let dims = [12usize, 64, 64, 64, 10];
+    let vars: Vec<(Var, Var)> = dims
+        .windows(2)
+        .enumerate()
+        .map(|(l, d)| (Var::from_tensor(&random(d[1], d[0], 80 + l as u64, DType::F32)).unwrap(), Var::from_tensor(&random(1, d[1], 90 + l as u64, DType::F32).squeeze(0).unwrap()).unwrap()))
+        .collect();
+    let params: Vec<(Tensor, Tensor)> = vars.iter().map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone())).collect();
+    let batches = (1000..1100).chain(2030..2070).chain([1, 7, 1500, 3071, 3072, 3073, 5000]);
+    for batch in batches {
+        let x = Var::from_tensor(&random(batch, dims[0], 81, DType::F32)).unwrap();
+        let whole = mlp_packed(x.as_tensor(), &params, false).unwrap();
+        let layered = layer_by_layer(x.as_tensor(), &params, false, true);
+        assert_eq!(bits(&whole), bits(&layered), "forward at batch {batch}");
+        let upstream = random(batch, dims[4], 82, DType::F32);
+        let gw = (whole * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+        let gl = (layered * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+        assert_eq!(bits(gw.get(x.as_tensor()).unwrap()), bits(gl.get(x.as_tensor()).unwrap()), "dx at batch {batch}");
+        for (w, b) in &vars {
+            assert_eq!(bits(gw.get(w.as_tensor()).unwrap()), bits(gl.get(w.as_tensor()).unwrap()), "dW at batch {batch}");
+            assert_eq!(bits(gw.get(b.as_tensor()).unwrap()), bits(gl.get(b.as_tensor()).unwrap()), "db at batch {batch}");
         }
     }
 }

@@ -228,9 +228,20 @@ impl FusedMlp {
     }
 }
 
-/// The rows of a batch in blocks of [`BLOCK_ROWS`] (the last one shorter).
+/// The rows of a batch in blocks of [`BLOCK_ROWS`], the last block taking
+/// the remainder (so it has `BLOCK_ROWS` to `2 BLOCK_ROWS - 1` rows); a batch
+/// of at most `BLOCK_ROWS` rows is one block.
+///
+/// Every block is at least as tall as `BLOCK_ROWS` because gemm picks its
+/// algorithm by shape: a product of at most 16 x 16 outputs takes a
+/// small-matrix kernel that sums in another order (a 10-output layer on a
+/// tail of 1 to 25 rows gave other bits). From 1024 rows on, a block's
+/// products take the path the whole batch takes (one `k` block for up to 512
+/// inputs, whatever the rows), so every row keeps its bits
+/// (`tests/fused.rs` scans batches around the block boundaries).
 fn row_blocks(batch: usize) -> impl Iterator<Item = std::ops::Range<usize>> {
-    (0..batch).step_by(BLOCK_ROWS).map(move |start| start..(start + BLOCK_ROWS).min(batch))
+    let blocks = (batch / BLOCK_ROWS).max(1);
+    (0..blocks).map(move |i| i * BLOCK_ROWS..if i + 1 == blocks { batch } else { (i + 1) * BLOCK_ROWS })
 }
 
 impl CustomOp1 for FusedMlp {
