@@ -236,17 +236,29 @@ fn whole_mlp_op_equals_the_layer_by_layer_ops_bit_for_bit() {
     }
 }
 
+/// f32 layers `(W (out, in), b (out))` of widths `dims` as variables, and
+/// the same tensors as the fused ops take them; layer `l` is drawn with
+/// seeds `seed + l` (W) and `seed + 10 + l` (b).
+fn f32_layers(dims: &[usize], seed: u64) -> (Vec<(Var, Var)>, Vec<(Tensor, Tensor)>) {
+    let vars: Vec<(Var, Var)> = dims
+        .windows(2)
+        .enumerate()
+        .map(|(l, d)| {
+            let w = Var::from_tensor(&random(d[1], d[0], seed + l as u64, DType::F32)).unwrap();
+            let b = Var::from_tensor(&random(1, d[1], seed + 10 + l as u64, DType::F32).squeeze(0).unwrap()).unwrap();
+            (w, b)
+        })
+        .collect();
+    let params = vars.iter().map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone())).collect();
+    (vars, params)
+}
+
 #[test]
 fn an_input_that_takes_no_gradient_gets_none_and_the_parameter_gradients_keep_their_bits() {
     // The NODE's training input and a critic's are data: Candle would store
     // their gradients and nobody would read them, so the ops skip them.
     for (batch, dims) in [(1024usize, [12usize, 64, 64, 10]), (256, [6, 256, 256, 1])] {
-        let vars: Vec<(Var, Var)> = dims
-            .windows(2)
-            .enumerate()
-            .map(|(l, d)| (Var::from_tensor(&random(d[1], d[0], 60 + l as u64, DType::F32)).unwrap(), Var::from_tensor(&random(1, d[1], 70 + l as u64, DType::F32).squeeze(0).unwrap()).unwrap()))
-            .collect();
-        let params: Vec<(Tensor, Tensor)> = vars.iter().map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone())).collect();
+        let (vars, params) = f32_layers(&dims, 60);
         let data = random(batch, dims[0], 61, DType::F32);
         let tracked = Var::from_tensor(&data).unwrap();
         let upstream = random(batch, dims[3], 62, DType::F32);
@@ -275,12 +287,7 @@ fn whole_mlp_forward_keeps_its_bits_across_the_row_blocks() {
     // another order. Every batch around the block boundaries must give the
     // layer-by-layer bits, forward and backward.
     let dims = [12usize, 64, 64, 64, 10];
-    let vars: Vec<(Var, Var)> = dims
-        .windows(2)
-        .enumerate()
-        .map(|(l, d)| (Var::from_tensor(&random(d[1], d[0], 80 + l as u64, DType::F32)).unwrap(), Var::from_tensor(&random(1, d[1], 90 + l as u64, DType::F32).squeeze(0).unwrap()).unwrap()))
-        .collect();
-    let params: Vec<(Tensor, Tensor)> = vars.iter().map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone())).collect();
+    let (vars, params) = f32_layers(&dims, 80);
     let batches = (1000..1100).chain(2030..2070).chain([1, 7, 1500, 3071, 3072, 3073, 5000]);
     for batch in batches {
         let x = Var::from_tensor(&random(batch, dims[0], 81, DType::F32)).unwrap();
