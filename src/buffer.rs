@@ -131,11 +131,17 @@ fn rows_of<const W: usize>(col: &[f32], idx: &[usize]) -> Vec<f32> {
     out
 }
 
-/// Column numbers of the fields in [`FIELDS`] that are gathered by name.
+/// Column numbers of the fields, in the order of [`FIELDS`].
 const OBS: usize = 0;
 const ACTION: usize = 1;
+const REWARD: usize = 2;
+const LYAPUNOV_COST: usize = 3;
+const LYAPUNOV_INPUT: usize = 4;
+const NEXT_LYAPUNOV_INPUT: usize = 5;
 const NEXT_OBS: usize = 6;
+const MASK: usize = 7;
 const T: usize = 8;
+const NEXT_T: usize = 9;
 
 const FIELDS: [&str; 10] = [
     "obs", "action", "reward", "lyapunov_cost", "lyapunov_input", "next_lyapunov_input", "next_obs", "mask", "t", "next_t",
@@ -226,14 +232,14 @@ impl ReplayMemory {
         Ok(Batch {
             obs: column(OBS)?,
             action: column(ACTION)?,
-            reward: column(2)?,
-            lyapunov_cost: column(3)?,
-            lyapunov_input: column(4)?,
-            next_lyapunov_input: column(5)?,
+            reward: column(REWARD)?,
+            lyapunov_cost: column(LYAPUNOV_COST)?,
+            lyapunov_input: column(LYAPUNOV_INPUT)?,
+            next_lyapunov_input: column(NEXT_LYAPUNOV_INPUT)?,
             next_obs: column(NEXT_OBS)?,
-            mask: column(7)?,
+            mask: column(MASK)?,
             t: column(T)?,
-            next_t: column(9)?,
+            next_t: column(NEXT_T)?,
         })
     }
 
