@@ -33,7 +33,7 @@ use std::sync::{Mutex, MutexGuard};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 
 use super::fused::{append_affine, backward_slices, Geometry, Wanted, WeightLayout};
-use super::ops::{contiguous, mask_and_column_sums, mask_by_positive_in_place, Real};
+use super::ops::{contiguous, mask_and_column_sums, mask_by_positive_in_place, masked_slice, Real};
 
 /// Rows per block of the forward: it runs every layer on one block of rows
 /// before the next block, so a block's activations are still in the core's
@@ -187,11 +187,8 @@ impl FusedMlp {
             // The gradient of the last layer's pre-activation, then layer by
             // layer downwards; with tracked parameters the bias gradient of
             // each hidden layer comes from the mask pass that makes it.
-            let mut g = upstream.to_vec();
+            let mut g = if self.relu_after(n - 1) { masked_slice(out, upstream) } else { upstream.to_vec() };
             let mut bias_grad = None;
-            if self.relu_after(n - 1) {
-                mask_by_positive_in_place(out, &mut g);
-            }
             for l in (0..n).rev() {
                 let input = if l == 0 { xv } else { hidden[l - 1] };
                 let wanted = Wanted { dx: l > 0 || want_dx, params: track, bias_grad: bias_grad.take() };

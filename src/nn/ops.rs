@@ -74,31 +74,37 @@ pub(crate) fn add_column_sums<T: WithDType>(sums: &mut [T], rows: &[T]) {
 /// of the masked gradient from the same pass (the values of
 /// [`add_column_sums`] on the masked rows, from zero).
 pub(crate) fn mask_and_column_sums<T: WithDType + Default>(out: &[T], grad: &mut [T], n: usize) -> Vec<T> {
-    let zero = T::default();
     let mut sums = vec![T::zero(); n];
     for (g_row, o_row) in grad.chunks_exact_mut(n.max(1)).zip(out.chunks_exact(n.max(1))) {
         for ((g, &o), acc) in g_row.iter_mut().zip(o_row).zip(sums.iter_mut()) {
-            *g = if o > zero { *g } else { zero };
+            *g = relu_grad_value(o, *g);
             *acc += *g;
         }
     }
     sums
 }
 
-fn masked_slice<T: Copy + PartialOrd + Default>(out: &[T], grad: &[T]) -> Vec<T> {
-    let zero = T::default();
-    out.iter()
-        .zip(grad)
-        .map(|(&o, &g)| if o > zero { g } else { zero })
-        .collect()
+/// The ReLU's gradient selection: `g` where the output `o > 0`, else 0
+/// (PyTorch's gradient 0 at 0; a NaN output passes none).
+#[inline(always)]
+fn relu_grad_value<T: Copy + PartialOrd + Default>(o: T, g: T) -> T {
+    if o > T::default() {
+        g
+    } else {
+        T::default()
+    }
+}
+
+/// `grad where out > 0 else 0` into a fresh buffer (the ReLU backward).
+pub(crate) fn masked_slice<T: Copy + PartialOrd + Default>(out: &[T], grad: &[T]) -> Vec<T> {
+    out.iter().zip(grad).map(|(&o, &g)| relu_grad_value(o, g)).collect()
 }
 
 /// The in-place form of [`masked_slice`]: `grad <- grad where out > 0 else 0`
 /// (the ReLU backward inside [`super::fused_mlp`]).
 pub(crate) fn mask_by_positive_in_place<T: Copy + PartialOrd + Default>(out: &[T], grad: &mut [T]) {
-    let zero = T::default();
     for (g, &o) in grad.iter_mut().zip(out) {
-        *g = if o > zero { *g } else { zero };
+        *g = relu_grad_value(o, *g);
     }
 }
 
