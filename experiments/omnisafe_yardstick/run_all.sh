@@ -5,7 +5,7 @@
 # Usage: REF_DIR=... VENV=... run_all.sh [FIRST] [LAST]
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
-: "${REF_DIR:?set REF_DIR to the authors' NLBAC repository}" "${VENV:?set VENV to the venv made by setup.sh}"
+: "${REF_DIR:?set REF_DIR to the NLBAC repository of the paper authors}" "${VENV:?set VENV to the venv made by setup.sh}"
 first=${1:-0}; last=${2:-4}
 for seed in $(seq "$first" "$last"); do
   for algo in PPOLag TRPOLag CPO; do
