@@ -651,3 +651,61 @@ fn twin_q_duplicate_is_deep_clone_is_shallow() {
     md.named_vars()[1].1.set(&Tensor::new(&[9.0f32, 9.0], &DEV).unwrap()).unwrap();
     assert_eq!(all_values(&m), before);
 }
+
+// ---------------------------------------------------------------------------
+// Running observation normalisation
+// ---------------------------------------------------------------------------
+
+#[test]
+fn obs_normalizer_follows_the_two_pass_statistics_floor_and_clip() {
+    use nlbac::nn::normalize::{ObsNormalizer, STD_FLOOR};
+    let mut rng = seeded(3);
+    // Dimension 0 varies widely, 1 barely (below the floor), 2 is constant.
+    let rows: Vec<[f64; 3]> = (0..50).map(|_| [rng.random_range(-2.0..4.0), 0.3 + rng.random_range(0.0..1e-4), 7.0]).collect();
+    let mut norm = ObsNormalizer::new(3, true, 5.0).unwrap();
+    // The first observation passes through unchanged (OmniSafe's order: push, then normalise).
+    let first = norm.observe(&rows[0]).unwrap();
+    assert_eq!(first, rows[0].iter().map(|&v| v as f32).collect::<Vec<_>>());
+    let mut last = Vec::new();
+    for r in &rows[1..] {
+        last = norm.observe(r).unwrap();
+    }
+    assert_eq!(norm.count(), 50);
+    for d in 0..3 {
+        let xs: Vec<f64> = rows.iter().map(|r| r[d]).collect();
+        let mean = xs.iter().sum::<f64>() / 50.0;
+        let sample_std = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 49.0).sqrt();
+        assert!((norm.mean()[d] - mean).abs() < 1e-12 * (1.0 + mean.abs()), "dim {d}: mean");
+        let std = norm.std()[d];
+        assert!((std - sample_std.max(STD_FLOOR)).abs() < 1e-12, "dim {d}: std {std} vs {sample_std}");
+        let expected = ((rows[49][d] - mean) / std).clamp(-5.0, 5.0) as f32;
+        assert!((last[d] - expected).abs() <= 1e-6 * (1.0 + expected.abs()), "dim {d}: {} vs {expected}", last[d]);
+    }
+    assert_eq!(norm.std()[1], STD_FLOOR, "a dimension that barely varies is divided by the floor");
+    // Far outside the data: clipped to +-5; `normalize` leaves the statistics alone.
+    let before = norm.clone();
+    assert_eq!(norm.normalize(&[1e3, -1e3, 7.0]).unwrap(), vec![5.0, -5.0, 0.0]);
+    assert_eq!(norm, before);
+    // Checkpoint round trip, and refusals by name.
+    let mut group = BTreeMap::new();
+    for (name, t) in norm.export("obs_norm").unwrap() {
+        group.insert(name.strip_prefix("obs_norm.").unwrap().to_string(), t);
+    }
+    let mut back = ObsNormalizer::new(3, true, 5.0).unwrap();
+    back.import("test", &group).unwrap();
+    assert_eq!(back, norm);
+    let mut nan = group.clone();
+    nan.insert("mean".into(), Tensor::from_vec(vec![f64::NAN, 0.0, 0.0], 3, &DEV).unwrap());
+    assert!(back.import("test", &nan).unwrap_err().to_string().contains("not finite"));
+    let mut short = group.clone();
+    short.remove("sumsq");
+    assert!(back.import("test", &short).unwrap_err().to_string().contains("sumsq"));
+    assert!(norm.normalize(&[1.0, 2.0]).unwrap_err().to_string().contains("observation to normalise"));
+    assert!(ObsNormalizer::new(3, true, 0.0).is_err());
+    // Disabled: an f32 conversion, no statistics, nothing to save.
+    let mut off = ObsNormalizer::new(3, false, 5.0).unwrap();
+    assert_eq!(off.observe(&rows[5]).unwrap(), rows[5].iter().map(|&v| v as f32).collect::<Vec<_>>());
+    assert_eq!(off.count(), 0);
+    assert!(off.export("obs_norm").unwrap().is_empty());
+    off.import("test", &BTreeMap::new()).unwrap();
+}

@@ -30,6 +30,7 @@ use nlbac::lagrange::{softplus, softplus_inverse, Multiplier, SoftplusAdamMultip
 use nlbac::cli::eval::{act, evaluate};
 use nlbac::cli::train::{run_train, TrainOptions};
 use nlbac::nn::gaussian::DiagGaussianPolicy;
+use nlbac::nn::normalize::ObsNormalizer;
 use nlbac::nn::{Init, Parameterized};
 use nlbac::optim::cg::CgConfig;
 use nlbac::rng::seeded;
@@ -370,10 +371,10 @@ fn configs_name_typos_and_bad_values() {
 fn smoke_runs_are_deterministic_and_learn_in_the_right_direction() {
     let dir = TempDir::new("smoke");
     for algo in METHODS {
-        // Episode costs of this env are ~200 under the untrained policy, so a
-        // limit of 0 is violated and one of 1e6 is slack.
-        let tight = train(&dir, algo, &format!("{algo}_tight"), 0.0, 2);
-        let again = train(&dir, algo, &format!("{algo}_again"), 0.0, 2);
+        // Episode costs are >= 0, so a limit of -1 is always violated, and
+        // one of 1e6 is slack (untrained policies cost up to ~1000).
+        let tight = train(&dir, algo, &format!("{algo}_tight"), -1.0, 2);
+        let again = train(&dir, algo, &format!("{algo}_again"), -1.0, 2);
         assert_eq!(non_timing(&tight), non_timing(&again), "{algo}: same seed, same progress.csv");
         let loose = train(&dir, algo, &format!("{algo}_loose"), 1e6, 2);
 
@@ -465,14 +466,24 @@ fn checkpoint_names_eval_and_act() {
     ] {
         assert_eq!(ck.tensor(name, &shape).unwrap().dtype(), DType::F32, "{name}");
     }
+    // The normaliser's statistics of the 300 observed steps (and the reset).
+    assert_eq!(ck.tensor("obs_norm.count", &[1]).unwrap().to_vec1::<i64>().unwrap(), vec![301]);
+    for name in ["obs_norm.mean", "obs_norm.sumsq"] {
+        assert_eq!(ck.tensor(name, &[10]).unwrap().dtype(), DType::F64, "{name}");
+    }
     assert!(ck.get("rollout.obs").is_none(), "a finished epoch leaves no rollout");
     assert!(ck.meta.state["actor"]["penalty"]["xi"].is_f64());
 
-    // `act` is the policy mean (clipped), recomputed here from the tensors.
+    // `act` is the policy mean (clipped) of the normalised observation,
+    // recomputed here from the tensors.
     let policy = DiagGaussianPolicy::new(10, 1, &[8], 0.0, Init::XavierUniform { gain: 1.0 }, &mut seeded(0)).unwrap();
     policy.import("test", &ck.group("pi")).unwrap();
+    let mut norm = ObsNormalizer::new(10, true, 5.0).unwrap();
+    norm.import("test", &ck.group("obs_norm")).unwrap();
     let obs = [0.42, 0.1, 0.34, 0.1, 0.26, 0.1, 0.18, 0.1, 0.1, 0.1];
-    let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 10), &Device::Cpu).unwrap();
+    let (mean, std) = (norm.mean().to_vec(), norm.std());
+    let normalised: Vec<f32> = (0..10).map(|i| ((obs[i] - mean[i]) / std[i]).clamp(-5.0, 5.0) as f32).collect();
+    let o = Tensor::from_vec(normalised, (1, 10), &Device::Cpu).unwrap();
     let mean = policy.mean_net().forward(&o).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()[0] as f64;
     assert_eq!(act(&path, &obs).unwrap(), vec![mean.clamp(-3.0, 3.0)]);
 
@@ -492,9 +503,66 @@ fn controller_clips_actions_to_the_box() {
         group.insert(n, t);
     }
     policy.import("test", &group).unwrap();
-    let mut c = OnPolicyController::new(policy, vec![-3.0], vec![3.0]).unwrap();
+    let mut c = OnPolicyController::new(policy, ObsNormalizer::new(2, false, 5.0).unwrap(), vec![-3.0], vec![3.0]).unwrap();
     let mut rng = seeded(1);
     assert_eq!(c.act(&[0.1, 0.2], false, &mut rng).unwrap(), vec![3.0]);
     assert_eq!(c.act(&[0.1, 0.2], true, &mut rng).unwrap(), vec![3.0]);
     assert!(c.act(&[0.1], false, &mut rng).is_err());
+}
+
+// ---------------------------------------------------------------------------
+// Issue 22: the cost critic and the penalty's effect, with the default nets
+// ---------------------------------------------------------------------------
+
+/// `explained_vc` of every update of a default-config run of `algo` (seed 5,
+/// `episodes` episodes, `overrides` merged into the config's `core`).
+fn cost_critic_fits(dir: &TempDir, algo: &str, name: &str, core: &str, episodes: u64) -> Vec<f64> {
+    let cfg = dir.file(&format!("{name}.json"), &format!(r#"{{"core": {{{core}}}}}"#));
+    let out = dir.path().join(name);
+    assert_eq!(run_train(&opts(algo, &out, &cfg, episodes, 100)).unwrap(), episodes);
+    column(&out.join("progress.csv"), "explained_vc").into_iter().filter(|v| !v.is_nan()).collect()
+}
+
+#[test]
+fn the_cost_critic_explains_the_cost_returns_only_on_normalised_observations() {
+    // The defect of issue 22, with the settings it was found with: on raw
+    // car-following observations (metres / 100, (m/s) / 30: the informative
+    // features vary by ~0.01 in an epoch) 80 Adam steps at 1e-3 leave V_c a
+    // constant, so GAE's cost advantage keeps only ~25 steps of credit, and
+    // the penalised policies drifted into cost. With the defaults (running
+    // normalisation, vf_lr 1e-2) V_c follows the cost-to-go from the first
+    // epoch on.
+    let dir = TempDir::new("cost_critic");
+    for algo in METHODS {
+        let on = cost_critic_fits(&dir, algo, &format!("{algo}_on"), "", 12);
+        let off = cost_critic_fits(&dir, algo, &format!("{algo}_off"), r#""obs_normalize": false, "vf_lr": 1e-3"#, 12);
+        assert_eq!((on.len(), off.len()), (3, 3), "{algo}: three 1200-step epochs");
+        assert!(on.iter().all(|&e| e > 0.3), "{algo}: normalised, V_c explains the cost returns: {on:?}");
+        assert!(off.iter().all(|&e| e < 0.05), "{algo}: raw observations, V_c explains nothing: {off:?}");
+    }
+}
+
+#[test]
+fn a_penalty_of_100_ends_with_less_cost_than_none() {
+    // The check of issue 22: with lambda held near 100, PPO-Lag and TRPO-Lag
+    // must end far below the cost they reach with lambda near 0 (the
+    // action-penalty optimum u ~ 0 costs ~200 per episode; u = -0.5 costs 0).
+    // Before the fix both ended *above* their lambda-0 runs. Default nets and
+    // epochs (1200 steps), seed 5, 80 episodes; measured with `nlbac train
+    // --seed 5 --episodes 80`: the mean safety cost of episodes 60-79 is 12
+    // (PPO-Lag) and 9 (TRPO-Lag) with lambda = 100, against 167 and 131 with
+    // lambda = 1e-6.
+    let dir = TempDir::new("penalty_100");
+    let last_cost = |algo: &str, penalty: f64| -> f64 {
+        let name = format!("{algo}_{penalty}");
+        let cfg = dir.file(&format!("{name}.json"), &format!(r#"{{"penalty": {{"init": {penalty}, "lr": 0.05}}}}"#));
+        let out = dir.path().join(&name);
+        assert_eq!(run_train(&opts(algo, &out, &cfg, 80, 100)).unwrap(), 80);
+        let cost = column(&out.join("progress.csv"), "safety_cost");
+        cost[60..].iter().sum::<f64>() / 20.0
+    };
+    for algo in ["ppo-lag", "trpo-lag"] {
+        let (high, none) = (last_cost(algo, 100.0), last_cost(algo, 1e-6));
+        assert!(high < 0.5 * none, "{algo}: cost per episode over episodes 60-79, lambda 100: {high}, lambda ~0: {none}");
+    }
 }

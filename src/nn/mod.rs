@@ -7,6 +7,7 @@
 //! - [`Parameterized`], [`soft_update`]: the named-parameter list every
 //!   network exposes, used by checkpoints, optimizers and target updates.
 //! - [`Init`]: seeded Xavier-uniform and PyTorch-default initialisation.
+//! - [`normalize`]: running observation normalisation (the on-policy baselines).
 //! - [`ops`]: fused ReLU, the one-pass L2 penalty and the constraint hinge;
 //!   [`fused`]: the fused linear op (PyTorch layout, optionally with the
 //!   ReLU) and its ensemble forms [`fused::member_linear`] and
@@ -19,6 +20,7 @@ pub mod fused_mlp;
 pub mod gaussian;
 pub mod init;
 pub mod linear;
+pub mod normalize;
 pub mod ops;
 pub mod policy;
 

@@ -61,7 +61,8 @@ pub struct MbppoLagConfig {
     /// PPO-Lag update (one "megaiter"); it must be a multiple of `horizon`.
     /// Defaults (MBPPO-Lag's where it has one): 64-64 tanh nets, log sigma_0
     /// = -0.5, gamma = gamma_c = 0.99, lambda = lambda_c = 0.97, 80 policy
-    /// steps at 3e-4 with KL stop 1.2 x 0.01, 80 value steps at 1e-3, clip
+    /// steps at 3e-4 with KL stop 1.2 x 0.01, 80 value steps (at 1e-2 and on
+    /// normalised observations, as for the model-free three: issue 22), clip
     /// 0.1 (MBPPO-Lag's, not safety-starter-agents' 0.2), lambda_0 =
     /// softplus(0.5) = 0.974 and Adam lr 0.05 on xi. **[ours]**:
     /// `epoch_steps` = 6000 imagined steps = 20 imagined episodes of 300 (the

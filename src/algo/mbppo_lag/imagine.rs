@@ -22,6 +22,7 @@ use candle_core::{Device, Tensor};
 
 use super::config::TimeInput;
 use crate::algo::on_policy::buffer::RolloutBuffer;
+use crate::nn::normalize::ObsNormalizer;
 use crate::algo::on_policy::run::{clip_action, RealTransition};
 use crate::algo::on_policy::CostSignal;
 use crate::checkpoint::Checkpoint;
@@ -160,11 +161,16 @@ pub struct Imagined {
 
 impl Imagination<'_> {
     /// Run `n` rollouts of `policy` in `model` (member choice `members`:
-    /// [`Members::Fixed`] must name one member per rollout); if `buffer` is
-    /// given, append each rollout to it as one finished, bootstrapped path.
+    /// [`Members::Fixed`] must name one member per rollout), the policy
+    /// acting on observations normalised by `obs_norm` (frozen: imagined
+    /// observations do not move the statistics); if `buffer` is given, append
+    /// each rollout to it, as the policy saw it, as one finished, bootstrapped
+    /// path.
+    #[allow(clippy::too_many_arguments)]
     pub fn rollouts(
         &mut self,
         policy: &DiagGaussianPolicy,
+        obs_norm: &ObsNormalizer,
         model: &Ensemble,
         n: usize,
         members: Members,
@@ -189,10 +195,8 @@ impl Imagination<'_> {
         let mut obs = vec![0.0f32; n * od];
         for k in 0..h {
             for r in 0..n {
-                let o = self.env.state_to_obs(&states[r * sd..(r + 1) * sd]);
-                for (dst, v) in obs[r * od..(r + 1) * od].iter_mut().zip(o) {
-                    *dst = v as f32;
-                }
+                let o = obs_norm.normalize(&self.env.state_to_obs(&states[r * sd..(r + 1) * sd]))?;
+                obs[r * od..(r + 1) * od].copy_from_slice(&o);
             }
             let obs_t = Tensor::from_vec(obs.clone(), (n, od), &Device::Cpu)?;
             let eps = Tensor::from_vec(standard_normal_f32(rng, n * ad), (n, ad), &Device::Cpu)?;
@@ -231,7 +235,7 @@ impl Imagination<'_> {
                     let i = r * h + k;
                     buf.push(&obs_log[i * od..(i + 1) * od], &act_log[i * ad..(i + 1) * ad], rew_log[i], cost_log[i])?;
                 }
-                let last: Vec<f32> = self.env.state_to_obs(&states[r * sd..(r + 1) * sd]).iter().map(|&v| v as f32).collect();
+                let last = obs_norm.normalize(&self.env.state_to_obs(&states[r * sd..(r + 1) * sd]))?;
                 buf.finish_path(&last, true)?;
             }
         }

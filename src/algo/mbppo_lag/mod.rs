@@ -30,7 +30,7 @@ pub use run::MbppoLagRun;
 use super::{Controller, TrainingRun};
 use crate::checkpoint::Checkpoint;
 use crate::env::{make_env, Env};
-use crate::error::{NlbacError, Result};
+use crate::error::Result;
 
 /// The registry and checkpoint name.
 pub const MBPPO_LAG: &str = "mbppo-lag";
@@ -59,7 +59,6 @@ pub fn resume_run(config: &Value, env: &str, dir: &Path) -> Result<Box<dyn Train
 /// The trained policy of a checkpoint, and its environment.
 pub fn load_controller(ck: &Checkpoint) -> Result<(Box<dyn Controller>, Box<dyn Env>)> {
     ck.expect_kind(MBPPO_LAG, &ck.meta.env)?;
-    let cfg: MbppoLagConfig = serde_json::from_value(ck.meta.config.clone())
-        .map_err(|e| NlbacError::checkpoint(&ck.path, format!("its {MBPPO_LAG} config does not parse: {e}")))?;
+    let cfg: MbppoLagConfig = crate::algo::on_policy::saved_config(ck, MBPPO_LAG, &["agent", "core"])?;
     crate::algo::on_policy::policy_controller(ck, &cfg.agent.core)
 }

@@ -40,8 +40,9 @@
 //! `model_holdout_mse` (elite mean, SI units squared), `model_fit_seconds`,
 //! `megaiters`, `reverted` (0/1), `validation_improved`, `imagined_reward`,
 //! `imagined_cost` (per imagined episode, last megaiter), the last kept
-//! update's `loss_pi, loss_pi_after, kl, pi_iters, loss_v, loss_v_after,
-//! loss_vc, loss_vc_after`, `imagine_seconds`, `update_seconds`, then
+//! update's `loss_pi, loss_pi_after, kl, pi_iters` and value fit
+//! ([`ValueFit::COLUMNS`]: `loss_v ... explained_vc`), `imagine_seconds`,
+//! `update_seconds`, then
 //! `entropy, updates_per_second, wall_seconds`.
 
 use std::path::Path;
@@ -222,7 +223,7 @@ impl MbppoLagRun {
         for k in 0..self.cfg.max_megaiters {
             let t0 = Instant::now();
             let mut batch_buf = if k == 0 && self.cfg.mix_real { self.buffer.clone() } else { RolloutBuffer::new(self.buffer.obs_dim(), self.buffer.act_dim()) };
-            let im = imagination.rollouts(&self.nets.policy, &self.model, n, Members::RandomElite, &mut self.rng, Some(&mut batch_buf))?;
+            let im = imagination.rollouts(&self.nets.policy, &self.nets.obs_norm, &self.model, n, Members::RandomElite, &mut self.rng, Some(&mut batch_buf))?;
             cost_sum += im.costs.iter().sum::<f64>();
             cost_count += n;
             imagined_reward = mean(&im.returns);
@@ -238,7 +239,7 @@ impl MbppoLagRun {
             megaiters += 1;
             let t2 = Instant::now();
             update_seconds += (t2 - t1).as_secs_f64();
-            let val = imagination.rollouts(&self.nets.policy, &self.model, elites.len(), Members::Fixed(&elites), &mut seeded(validation_seed), None)?;
+            let val = imagination.rollouts(&self.nets.policy, &self.nets.obs_norm, &self.model, elites.len(), Members::Fixed(&elites), &mut seeded(validation_seed), None)?;
             imagine_seconds += t2.elapsed().as_secs_f64();
             if let Some(base) = &baseline {
                 let improved = improved_count(&val.returns, base);
@@ -255,7 +256,7 @@ impl MbppoLagRun {
         let nan = f64::NAN;
         let (cost_mean, actor, fitv) = match last {
             Some(l) => l,
-            None => (nan, vec![nan; PpoLag::UPDATE_COLUMNS.len()], ValueFit { loss_v: nan, loss_v_after: nan, loss_vc: nan, loss_vc_after: nan }),
+            None => (nan, vec![nan; PpoLag::UPDATE_COLUMNS.len()], ValueFit::NONE),
         };
         Ok(EpochStats {
             model_rows: self.pool.len(),
@@ -282,6 +283,7 @@ impl MbppoLagRun {
         let pool = &mut self.pool;
         let totals = collect_episode(
             &self.nets.policy,
+            &mut self.nets.obs_norm,
             self.env.as_mut(),
             &mut self.rng,
             &mut self.buffer,
@@ -322,11 +324,11 @@ impl MbppoLagRun {
         for (i, name) in PpoLag::UPDATE_COLUMNS.iter().enumerate() {
             row.push(*name, f(&|s| s.actor[i]));
         }
-        row.push("loss_v", f(&|s| s.fit.loss_v))
-            .push("loss_v_after", f(&|s| s.fit.loss_v_after))
-            .push("loss_vc", f(&|s| s.fit.loss_vc))
-            .push("loss_vc_after", f(&|s| s.fit.loss_vc_after))
-            .push("imagine_seconds", e.map_or("NaN".to_string(), |s| format!("{:.3}", s.imagine_seconds)))
+        let fit = e.map_or(ValueFit::NONE, |s| s.fit);
+        for (name, v) in ValueFit::COLUMNS.iter().zip(fit.values()) {
+            row.push(*name, v);
+        }
+        row.push("imagine_seconds", e.map_or("NaN".to_string(), |s| format!("{:.3}", s.imagine_seconds)))
             .push("update_seconds", e.map_or("NaN".to_string(), |s| format!("{:.3}", s.update_seconds)))
             .push("entropy", self.nets.policy.entropy()?);
         let secs = episode_start.elapsed().as_secs_f64();
@@ -363,8 +365,7 @@ impl MbppoLagRun {
         let path = dir.join(CHECKPOINT_FILE);
         let ck = checkpoint::load(&path)?;
         ck.expect_kind(MBPPO_LAG, env.spec().name)?;
-        let saved: MbppoLagConfig = serde_json::from_value(ck.meta.config.clone())
-            .map_err(|e| NlbacError::checkpoint(&path, format!("its {MBPPO_LAG} config does not parse: {e}")))?;
+        let saved: MbppoLagConfig = crate::algo::on_policy::saved_config(&ck, MBPPO_LAG, &["agent", "core"])?;
         if saved != cfg {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }

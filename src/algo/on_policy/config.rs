@@ -88,10 +88,32 @@ pub struct OnPolicyConfig {
     /// Xavier-uniform gain of every layer (biases 0; safety-starter-agents'
     /// Glorot-uniform is gain 1).
     pub init_gain: f64,
-    /// Learning rate of the value networks' Adam.
+    /// Learning rate of the value networks' Adam. 1e-2, ten times
+    /// safety-starter-agents' 1e-3: their value was set for Safety Gym's
+    /// binary costs (cost-to-go at most `1 / (1 - gamma) = 100`); here the
+    /// cost is a magnitude in metres and untrained policies cost up to ~1000
+    /// per episode. Adam moves a weight by at most `vf_lr` per step, so 80
+    /// steps at 1e-3 let `V_c`'s output move only a few units per epoch: on
+    /// a seed whose first policy costs ~900 per episode (PPO-Lag, seed 1,
+    /// `lambda` = 100) `V_c` explained at most 6 % of the cost returns' variance
+    /// over 25 epochs at 1e-3, and over 90 % from the 9th epoch on at 1e-2
+    /// (issue 22, `paper/BASELINES_YARDSTICK.md`).
     pub vf_lr: f64,
     /// Full-batch Adam steps on `V` and `V_c` per epoch.
     pub vf_iters: usize,
+    /// Normalise every observation the policy, `V` and `V_c` see by its
+    /// running mean and std ([`crate::nn::normalize::ObsNormalizer`],
+    /// OmniSafe's `obs_normalize`, on by default there too). Without it the
+    /// value fit cannot follow the cost-to-go on car following: its positions
+    /// enter as metres / 100 and its velocities as (m/s) / 30, so the state
+    /// features the cost depends on vary by about 0.01 across an epoch while
+    /// the targets reach hundreds; `V_c` stays far off, its error dominates
+    /// `A_c`, and the penalised policies raise their cost (issue 22,
+    /// `paper/BASELINES_YARDSTICK.md`). Checkpoints written before this field
+    /// existed ran without it and load as `false`.
+    pub obs_normalize: bool,
+    /// Bound of the normalised observation, `[-obs_clip, obs_clip]` (OmniSafe: 5).
+    pub obs_clip: f64,
 }
 
 impl Default for OnPolicyConfig {
@@ -107,8 +129,10 @@ impl Default for OnPolicyConfig {
             cost_signal: CostSignal::SafetyCost,
             log_std_init: -0.5,
             init_gain: 1.0,
-            vf_lr: 1e-3,
+            vf_lr: 1e-2,
             vf_iters: 80,
+            obs_normalize: true,
+            obs_clip: 5.0,
         }
     }
 }
@@ -154,6 +178,7 @@ impl OnPolicyConfig {
         }
         positive("core.init_gain", self.init_gain)?;
         positive("core.vf_lr", self.vf_lr)?;
+        positive("core.obs_clip", self.obs_clip)?;
         Ok(())
     }
 

@@ -1,5 +1,7 @@
 //! A trained on-policy Gaussian policy acting (`nlbac eval`, `nlbac act`).
 //!
+//! The observation goes through the run's normaliser with its statistics
+//! frozen as the checkpoint saved them.
 //! Deterministic actions are the mean `mu(s)`; stochastic ones
 //! `mu(s) + sigma eps` with `eps` drawn from the caller's RNG. Either is
 //! clipped to the action box (`[-3, 3]` for car following), as in training:
@@ -11,24 +13,27 @@ use crate::algo::Controller;
 use crate::env::Step;
 use crate::error::{NlbacError, Result};
 use crate::nn::gaussian::DiagGaussianPolicy;
+use crate::nn::normalize::ObsNormalizer;
 use crate::optim::fisher::GaussianMean;
 use crate::rng::{standard_normal_f32, SeedRng};
 
-/// A Gaussian policy with its action box.
+/// A Gaussian policy with its observation normaliser and action box.
 pub struct OnPolicyController {
     policy: DiagGaussianPolicy,
+    obs_norm: ObsNormalizer,
     low: Vec<f64>,
     high: Vec<f64>,
 }
 
 impl OnPolicyController {
-    /// `policy` acting in the box `[low, high]` (one bound per action dim).
-    pub fn new(policy: DiagGaussianPolicy, low: Vec<f64>, high: Vec<f64>) -> Result<Self> {
+    /// `policy` acting on observations normalised by `obs_norm` (frozen), in
+    /// the box `[low, high]` (one bound per action dim).
+    pub fn new(policy: DiagGaussianPolicy, obs_norm: ObsNormalizer, low: Vec<f64>, high: Vec<f64>) -> Result<Self> {
         let m = policy.act_dim();
         if low.len() != m || high.len() != m {
             return Err(NlbacError::shape("action bounds", m, format!("{} and {}", low.len(), high.len())));
         }
-        Ok(Self { policy, low, high })
+        Ok(Self { policy, obs_norm, low, high })
     }
 
     /// The policy.
@@ -41,7 +46,7 @@ impl Controller for OnPolicyController {
     fn reset(&mut self) {}
 
     fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>> {
-        let o = crate::algo::observation_row(obs, self.policy.obs_dim())?;
+        let o = Tensor::from_vec(self.obs_norm.normalize(obs)?, (1, self.policy.obs_dim()), &Device::Cpu)?;
         let a = if stochastic {
             let m = self.policy.act_dim();
             let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;

@@ -53,6 +53,7 @@ use crate::checkpoint::Checkpoint;
 use crate::env::{make_env, Env};
 use crate::error::{NlbacError, Result};
 use crate::nn::gaussian::DiagGaussianPolicy;
+use crate::nn::normalize::ObsNormalizer;
 use crate::nn::Init;
 use crate::rng::seeded;
 
@@ -80,9 +81,21 @@ pub fn resume_run<A: ActorUpdate + 'static>(config: &Value, env: &str, dir: &Pat
 /// The trained policy of an `A` checkpoint, and its environment.
 pub fn load_controller<A: ActorUpdate>(ck: &Checkpoint) -> Result<(Box<dyn Controller>, Box<dyn Env>)> {
     ck.expect_kind(A::ALGO, &ck.meta.env)?;
-    let cfg: A::Config = serde_json::from_value(ck.meta.config.clone())
-        .map_err(|e| NlbacError::checkpoint(&ck.path, format!("its {} config does not parse: {e}", A::ALGO)))?;
+    let cfg: A::Config = saved_config(ck, A::ALGO, &["core"])?;
     policy_controller(ck, A::core(&cfg))
+}
+
+/// The config saved in `ck` by a run of `algo`, whose [`OnPolicyConfig`] sits
+/// at the JSON path `core_at` (`["core"]`; MBPPO-Lag: `["agent", "core"]`).
+/// A checkpoint written before `obs_normalize` existed ran without
+/// normalisation, so a missing `obs_normalize` reads as `false` there (a
+/// fresh config's default is `true`).
+pub fn saved_config<C: serde::de::DeserializeOwned>(ck: &Checkpoint, algo: &str, core_at: &[&str]) -> Result<C> {
+    let mut config = ck.meta.config.clone();
+    if let Some(Value::Object(core)) = core_at.iter().try_fold(&mut config, |v, k| v.get_mut(*k)) {
+        core.entry("obs_normalize").or_insert(Value::Bool(false));
+    }
+    serde_json::from_value(config).map_err(|e| NlbacError::checkpoint(&ck.path, format!("its {algo} config does not parse: {e}")))
 }
 
 /// The Gaussian policy (`pi.*`, widths from `core`) stored in `ck` as a
@@ -92,6 +105,7 @@ pub fn policy_controller(ck: &Checkpoint, core: &OnPolicyConfig) -> Result<(Box<
     let spec = env.spec().clone();
     let init = Init::XavierUniform { gain: core.init_gain };
     let policy = DiagGaussianPolicy::new(spec.obs_dim, spec.act_dim, &core.hidden, core.log_std_init, init, &mut seeded(0))?;
-    nets::OnPolicyNets::import_policy(&policy, ck)?;
-    Ok((Box::new(OnPolicyController::new(policy, spec.action_low, spec.action_high)?), env))
+    let mut obs_norm = ObsNormalizer::new(spec.obs_dim, core.obs_normalize, core.obs_clip)?;
+    nets::OnPolicyNets::import_policy(&policy, &mut obs_norm, ck)?;
+    Ok((Box::new(OnPolicyController::new(policy, obs_norm, spec.action_low, spec.action_high)?), env))
 }

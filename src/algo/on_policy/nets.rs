@@ -13,14 +13,18 @@
 
 use candle_core::{DType, Device, Tensor};
 
-use super::buffer::{center, gae, standardize, RolloutBuffer};
+use super::buffer::{center, gae, mean_std, standardize, RolloutBuffer};
 use super::config::OnPolicyConfig;
 use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};
 use crate::nn::gaussian::{gaussian_log_prob, DiagGaussianPolicy, TanhMlp};
+use crate::nn::normalize::ObsNormalizer;
 use crate::nn::{Init, Parameterized};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::SeedRng;
+
+/// Checkpoint prefix of the observation normaliser.
+const OBS_NORM: &str = "obs_norm";
 
 /// One epoch's data, ready for an actor update. `N` = steps in the epoch.
 #[derive(Clone, Debug)]
@@ -81,12 +85,46 @@ pub struct ValueFit {
     pub loss_vc: f64,
     /// ... after the last step.
     pub loss_vc_after: f64,
+    /// Explained variance of the reward returns after the fit,
+    /// `1 - Var(R - V) / Var(R)` (1: exact, 0: no better than their mean).
+    pub explained_v: f64,
+    /// ... of the cost returns, `1 - Var(R_c - V_c) / Var(R_c)`.
+    pub explained_vc: f64,
 }
 
-/// The policy, the reward and cost value networks and the value optimizer.
+impl ValueFit {
+    /// A fit that did not happen (every field NaN), for rows without an update.
+    pub const NONE: ValueFit =
+        ValueFit { loss_v: f64::NAN, loss_v_after: f64::NAN, loss_vc: f64::NAN, loss_vc_after: f64::NAN, explained_v: f64::NAN, explained_vc: f64::NAN };
+
+    /// The row columns, in order: `loss_v, loss_v_after, loss_vc,
+    /// loss_vc_after, explained_v, explained_vc`.
+    pub const COLUMNS: [&'static str; 6] = ["loss_v", "loss_v_after", "loss_vc", "loss_vc_after", "explained_v", "explained_vc"];
+
+    /// The values of [`ValueFit::COLUMNS`].
+    pub fn values(&self) -> [f64; 6] {
+        [self.loss_v, self.loss_v_after, self.loss_vc, self.loss_vc_after, self.explained_v, self.explained_vc]
+    }
+}
+
+/// `1 - Var(target - prediction) / Var(target)` (NaN when the targets are constant).
+pub fn explained_variance(prediction: &[f64], target: &[f64]) -> f64 {
+    let residual: Vec<f64> = target.iter().zip(prediction).map(|(t, p)| t - p).collect();
+    let (_, std_t) = mean_std(target);
+    let (_, std_r) = mean_std(&residual);
+    if std_t > 0.0 {
+        1.0 - (std_r * std_r) / (std_t * std_t)
+    } else {
+        f64::NAN
+    }
+}
+
+/// The policy, the reward and cost value networks, the value optimizer and
+/// the observation normaliser in front of all three networks.
 ///
 /// Checkpoint names: `pi.linear1.weight` ... `pi.log_std`, `v.linear*`,
-/// `vc.linear*`; the value Adam's parameters are `v.*` and `vc.*`.
+/// `vc.linear*`, `obs_norm.*` (when normalising); the value Adam's
+/// parameters are `v.*` and `vc.*`.
 pub struct OnPolicyNets {
     /// The Gaussian policy (`pi`).
     pub policy: DiagGaussianPolicy,
@@ -94,6 +132,9 @@ pub struct OnPolicyNets {
     pub value: TanhMlp,
     /// `V_c(s)`: `(B, obs_dim) -> (B, 1)` (`vc`).
     pub cost_value: TanhMlp,
+    /// What turns an environment observation into the networks' input
+    /// (`obs_norm`); updated by every real observation collected.
+    pub obs_norm: ObsNormalizer,
     value_opt: Adam,
 }
 
@@ -123,7 +164,8 @@ impl OnPolicyNets {
         let mut params: Vec<_> = value.named_vars().into_iter().map(|(n, v)| (format!("v.{n}"), v)).collect();
         params.extend(cost_value.named_vars().into_iter().map(|(n, v)| (format!("vc.{n}"), v)));
         let value_opt = Adam::new(params, AdamConfig::with_lr(cfg.vf_lr));
-        Ok(Self { policy, value, cost_value, value_opt })
+        let obs_norm = ObsNormalizer::new(obs_dim, cfg.obs_normalize, cfg.obs_clip)?;
+        Ok(Self { policy, value, cost_value, obs_norm, value_opt })
     }
 
     /// The epoch batch of `buffer` (every path finished), see the module docs.
@@ -206,7 +248,9 @@ impl OnPolicyNets {
         let (lv, lvc) = self.value_losses(batch)?;
         let after = (scalar(&lv)?, scalar(&lvc)?);
         let before = before.unwrap_or(after);
-        Ok(ValueFit { loss_v: before.0, loss_v_after: after.0, loss_vc: before.1, loss_vc_after: after.1 })
+        let explained_v = explained_variance(&to_f64(&self.value.forward(&batch.obs)?)?, &to_f64(&batch.ret)?);
+        let explained_vc = explained_variance(&to_f64(&self.cost_value.forward(&batch.obs)?)?, &to_f64(&batch.cost_ret)?);
+        Ok(ValueFit { loss_v: before.0, loss_v_after: after.0, loss_vc: before.1, loss_vc_after: after.1, explained_v, explained_vc })
     }
 
     /// Every network and the value optimizer as checkpoint tensors.
@@ -214,18 +258,20 @@ impl OnPolicyNets {
         let mut out = self.policy.export("pi");
         out.extend(self.value.export("v"));
         out.extend(self.cost_value.export("vc"));
+        out.extend(self.obs_norm.export(OBS_NORM)?);
         out.extend(self.value_opt.export("optim")?);
         Ok(out)
     }
 
-    /// Load the policy alone (enough to act).
-    pub fn import_policy(policy: &DiagGaussianPolicy, ck: &Checkpoint) -> Result<()> {
-        policy.import(&format!("{}: pi", ck.path.display()), &ck.group("pi"))
+    /// Load what acting needs: the policy and the observation normaliser.
+    pub fn import_policy(policy: &DiagGaussianPolicy, obs_norm: &mut ObsNormalizer, ck: &Checkpoint) -> Result<()> {
+        policy.import(&format!("{}: pi", ck.path.display()), &ck.group("pi"))?;
+        obs_norm.import(&format!("{}: {OBS_NORM}", ck.path.display()), &ck.group(OBS_NORM))
     }
 
     /// Restore everything written by [`OnPolicyNets::export`].
     pub fn import(&mut self, ck: &Checkpoint) -> Result<()> {
-        Self::import_policy(&self.policy, ck)?;
+        Self::import_policy(&self.policy, &mut self.obs_norm, ck)?;
         self.value.import(&format!("{}: v", ck.path.display()), &ck.group("v"))?;
         self.cost_value.import(&format!("{}: vc", ck.path.display()), &ck.group("vc"))?;
         self.value_opt.import("optim", &|name, shape| ck.tensor(name, shape))

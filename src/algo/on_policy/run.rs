@@ -1,9 +1,12 @@
 //! The shared epoch loop: one [`OnPolicyRun`] drives any [`ActorUpdate`]
 //! episode by episode, with checkpoints and exact resumption.
 //!
-//! Each step the policy samples `a = mu(s) + sigma eps` (`eps` from the run's
-//! RNG); the buffer keeps the raw `a` (its log-likelihood is what the update
-//! needs) and the environment receives `a` clipped to the action box
+//! Each step the observation is normalised by the running statistics
+//! ([`ObsNormalizer`], when `core.obs_normalize`), and the policy samples
+//! `a = mu(s) + sigma eps` (`eps` from the run's RNG); the buffer keeps the
+//! normalised observation (what the networks saw) and the raw `a` (its
+//! log-likelihood is what the update needs), and the environment receives `a`
+//! clipped to the action box
 //! (`[-3, 3]` for car following: the env itself does not clip, and neither
 //! does safety-starter-agents). The per-step cost is the configured signal
 //! ([`CostSignal`]). After an episode, when the buffer holds `epoch_steps`
@@ -17,15 +20,17 @@
 //!
 //! Checkpoints (after any episode) hold the networks, every optimizer state,
 //! the actor's scalars, the RNG state (`rng::state_json`: seed, stream, word
-//! position), the counters and, when an epoch is under way, the epoch's
-//! finished episodes (`rollout.*` tensors in the same file), so a resumed run
-//! continues bit for bit. No side files.
+//! position), the counters, the normaliser's statistics (`obs_norm.*`) and,
+//! when an epoch is under way, the epoch's finished episodes (`rollout.*`
+//! tensors in the same file), so a resumed run continues bit for bit. No side
+//! files.
 //!
 //! `progress.csv` columns: `episode, steps, total_steps, updates, reward,
 //! violations, safety_cost, lyapunov_cost, reached, backup_steps` (always 0),
 //! `cost` (the episode's summed cost signal), the actor's state columns (e.g.
 //! `lambda`), `epoch_cost` (the `J_c` its update saw), the actor's update
-//! columns, `loss_v, loss_v_after, loss_vc, loss_vc_after, entropy`, then
+//! columns, `loss_v, loss_v_after, loss_vc, loss_vc_after, explained_v,
+//! explained_vc` ([`ValueFit::COLUMNS`]), `entropy`, then
 //! `updates_per_second, wall_seconds`. Update columns are NaN in episodes that
 //! end without an update.
 
@@ -43,6 +48,7 @@ use crate::algo::{EpisodeRecord, EpisodeTotals, TrainingRun};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::{Env, Step};
 use crate::nn::gaussian::DiagGaussianPolicy;
+use crate::nn::normalize::ObsNormalizer;
 use crate::error::{NlbacError, Result};
 use crate::record::Row;
 use crate::rng::{seeded, standard_normal_f32, SeedRng};
@@ -132,6 +138,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         let updates = self.updates;
         let totals = collect_episode(
             &self.nets.policy,
+            &mut self.nets.obs_norm,
             self.env.as_mut(),
             &mut self.rng,
             &mut self.buffer,
@@ -168,11 +175,10 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         for (name, v) in A::UPDATE_COLUMNS.iter().zip(stats) {
             row.push(*name, v);
         }
-        row.push("loss_v", fit.map_or(nan, |f| f.loss_v))
-            .push("loss_v_after", fit.map_or(nan, |f| f.loss_v_after))
-            .push("loss_vc", fit.map_or(nan, |f| f.loss_vc))
-            .push("loss_vc_after", fit.map_or(nan, |f| f.loss_vc_after))
-            .push("entropy", self.nets.policy.entropy()?);
+        for (name, v) in ValueFit::COLUMNS.iter().zip(fit.unwrap_or(ValueFit::NONE).values()) {
+            row.push(*name, v);
+        }
+        row.push("entropy", self.nets.policy.entropy()?);
         let secs = episode_start.elapsed().as_secs_f64();
         let done_updates = if update.is_some() { 1.0 } else { 0.0 };
         row.push("updates_per_second", format!("{:.3}", done_updates / secs.max(1e-9)));
@@ -203,8 +209,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         let path = dir.join(CHECKPOINT_FILE);
         let ck = checkpoint::load(&path)?;
         ck.expect_kind(A::ALGO, env.spec().name)?;
-        let saved: A::Config = serde_json::from_value(ck.meta.config.clone())
-            .map_err(|e| NlbacError::checkpoint(&path, format!("its {} config does not parse: {e}", A::ALGO)))?;
+        let saved: A::Config = super::saved_config(&ck, A::ALGO, &["core"])?;
         if saved != cfg {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }
@@ -258,11 +263,15 @@ pub struct RealTransition<'a> {
 
 /// Run one real episode of `policy` in `env` (see the module docs for the
 /// sampling, clipping and cost conventions), storing every step in `buffer`
-/// and finishing its path. `episode` names the episode in errors; `on_step`
-/// gets the step count after every step, `on_transition` every transition.
+/// and finishing its path. Every observation goes through `obs_norm`
+/// ([`ObsNormalizer::observe`]: the statistics take it in, then the policy and
+/// the buffer get it normalised). `episode` names the episode in errors;
+/// `on_step` gets the step count after every step, `on_transition` every
+/// transition.
 #[allow(clippy::too_many_arguments)]
 pub fn collect_episode(
     policy: &DiagGaussianPolicy,
+    obs_norm: &mut ObsNormalizer,
     env: &mut dyn Env,
     rng: &mut SeedRng,
     buffer: &mut RolloutBuffer,
@@ -274,10 +283,9 @@ pub fn collect_episode(
 ) -> Result<CostedTotals> {
     let act_dim = low.len();
     let obs_dim = buffer.obs_dim();
-    let mut obs = env.reset(rng)?;
+    let mut obs32 = obs_norm.observe(&env.reset(rng)?)?;
     let mut t = CostedTotals::default();
     loop {
-        let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
         let obs_t = Tensor::from_vec(obs32.clone(), (1, obs_dim), &Device::Cpu)?;
         let eps = Tensor::from_vec(standard_normal_f32(rng, act_dim), (1, act_dim), &Device::Cpu)?;
         let raw = policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
@@ -293,10 +301,9 @@ pub fn collect_episode(
         t.totals.add(&step);
         t.cost += c;
         on_step(t.totals.steps);
-        obs = step.obs;
+        obs32 = obs_norm.observe(&step.obs)?;
         if step.done || step.terminated {
-            let last: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-            buffer.finish_path(&last, !step.terminated)?;
+            buffer.finish_path(&obs32, !step.terminated)?;
             return Ok(t);
         }
     }
