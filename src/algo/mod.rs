@@ -133,15 +133,50 @@ pub fn parse_config_with<C: serde::de::DeserializeOwned>(algo: &str, config: &se
     Ok(cfg)
 }
 
+/// The config `C::default()` with the JSON object `text` laid over it
+/// (`context` names the text in errors): objects merge key by key at every
+/// depth, any other value replaces the default's. So a nested section given in
+/// part keeps the parent's defaults for the rest (`{"agent": {"core":
+/// {"vf_lr": 1e-3}}}` changes MBPPO-Lag's value step size and nothing else),
+/// where plain deserialisation would fill the section from the nested type's
+/// own defaults. Unknown keys stay errors (the config types deny them).
+pub fn config_over_defaults<C: serde::de::DeserializeOwned + serde::Serialize + Default>(text: &str, context: &str) -> Result<C> {
+    use serde_json::Value;
+    fn overlay(base: &mut Value, top: Value) {
+        match (base, top) {
+            (Value::Object(b), Value::Object(t)) => {
+                for (k, v) in t {
+                    match b.get_mut(&k) {
+                        Some(slot) => overlay(slot, v),
+                        None => {
+                            b.insert(k, v);
+                        }
+                    }
+                }
+            }
+            (slot, v) => *slot = v,
+        }
+    }
+    let json = |e: serde_json::Error| crate::error::NlbacError::json(context, e);
+    let top: Value = serde_json::from_str(text).map_err(json)?;
+    if !top.is_object() {
+        return Err(crate::error::NlbacError::Config(format!("{context}: a config must be a JSON object, got {top}")));
+    }
+    let mut merged = serde_json::to_value(C::default()).map_err(json)?;
+    overlay(&mut merged, top);
+    serde_json::from_value(merged).map_err(json)
+}
+
 /// A full config of type `C` as JSON: the defaults, overridden by the JSON
-/// `text` (`(text, context for errors)`) if given, checked by `validate`.
+/// `text` (`(text, context for errors)`) if given ([`config_over_defaults`]),
+/// checked by `validate`.
 pub fn resolve_config_with<C: serde::de::DeserializeOwned + serde::Serialize + Default>(
     algo: &str,
     text: Option<(&str, &str)>,
     validate: impl Fn(&C) -> Result<()>,
 ) -> Result<serde_json::Value> {
     let cfg: C = match text {
-        Some((t, ctx)) => serde_json::from_str(t).map_err(|e| crate::error::NlbacError::json(ctx, e))?,
+        Some((t, ctx)) => config_over_defaults(t, ctx)?,
         None => C::default(),
     };
     validate(&cfg)?;

@@ -135,9 +135,10 @@ impl Default for NlbacConfig {
 }
 
 impl NlbacConfig {
-    /// Parse a JSON config; missing fields take their defaults, unknown ones are errors.
+    /// Parse a JSON config; missing fields take their defaults (at every
+    /// depth, [`crate::algo::config_over_defaults`]), unknown ones are errors.
     pub fn from_json(text: &str, context: &str) -> Result<Self> {
-        let cfg: Self = serde_json::from_str(text).map_err(|e| NlbacError::json(context, e))?;
+        let cfg: Self = crate::algo::config_over_defaults(text, context)?;
         cfg.validate()?;
         Ok(cfg)
     }
