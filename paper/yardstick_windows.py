@@ -1,15 +1,17 @@
 """Window-by-window comparison of our constrained on-policy baselines with
 OmniSafe's (issue 22), from the committed per-episode CSVs alone.
 
-    python3 paper/yardstick_windows.py [RESULTS] [YARDSTICK] [WINDOW]
+    python3 paper/yardstick_windows.py [RESULTS] [YARDSTICK] [WINDOW] [BEFORE]
 
 RESULTS (default experiments/results) holds our runs `<method>/s<seed>/`,
 YARDSTICK (default experiments/omnisafe_yardstick/results) OmniSafe's
-`<Algo>/s<seed>/`; WINDOW is the window length in episodes (default 50).
+`<Algo>/s<seed>/`; WINDOW is the window length in episodes (default 50);
+BEFORE (default experiments/results_before_issue22) our runs before the fix.
 Only runs with 200 episodes count. For every pair (ours, OmniSafe's) and
 window it prints, per metric, our mean over seeds with [min, max], OmniSafe's
 with [min, max], and whether our mean lies inside, above or below their
-range. Standard library only.
+range; then, for each of our four methods, the same windows before and after
+the fix on the seeds that both have. Standard library only.
 """
 
 import csv
@@ -78,6 +80,24 @@ def main() -> None:
                 if not o and not t:
                     continue
                 print(f"| {lo}-{hi - 1} | {label} | {cell(o)} | {cell(t)} | {verdict(o, t)} |")
+    before_root = pathlib.Path(sys.argv[4] if len(sys.argv) > 4 else "experiments/results_before_issue22")
+    print("\n### Ours before and after the fix (same seeds)\n")
+    print("Cells: per-episode mean over the window, mean [min, max] over seeds.\n")
+    print("| method | seeds | episodes | safety cost before | after | violations before | after | reward before | after |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for method in ("ppo-lag", "trpo-lag", "cpo", "mbppo-lag"):
+        after, before = runs(results, method), runs(before_root, method)
+        common = sorted(set(after) & set(before))
+        after = {k: after[k] for k in common}
+        before = {k: before[k] for k in common}
+        if not common:
+            continue
+        for lo in range(0, EPISODES, window):
+            hi = lo + window
+            cells = []
+            for key in ("safety_cost", "violations", "reward"):
+                cells += [cell(window_means(before, key, lo, hi)), cell(window_means(after, key, lo, hi))]
+            print(f"| {method} | {len(common)} | {lo}-{hi - 1} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

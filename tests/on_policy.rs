@@ -566,3 +566,21 @@ fn a_penalty_of_100_ends_with_less_cost_than_none() {
         assert!(high < 0.5 * none, "{algo}: cost per episode over episodes 60-79, lambda 100: {high}, lambda ~0: {none}");
     }
 }
+
+#[test]
+fn a_checkpoint_from_before_the_normaliser_acts_on_raw_observations() {
+    // The seed-0 PPO-Lag checkpoint shared before issue 22 (its config has no
+    // `obs_normalize`, the file no `obs_norm.*`): it loads with the
+    // normaliser off, and `act` is its policy mean on the raw observation.
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/ppo_lag_before_issue22.safetensors");
+    let ck = checkpoint::load(&path).unwrap();
+    assert!(ck.get("obs_norm.count").is_none() && ck.meta.config["core"].get("obs_normalize").is_none());
+    let policy = DiagGaussianPolicy::new(10, 1, &[64, 64], 0.0, Init::XavierUniform { gain: 1.0 }, &mut seeded(0)).unwrap();
+    policy.import("test", &ck.group("pi")).unwrap();
+    let obs = [0.42, 0.1, 0.34, 0.1, 0.26, 0.1, 0.18, 0.1, 0.1, 0.1];
+    let o = Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, 10), &Device::Cpu).unwrap();
+    let mean = policy.mean_net().forward(&o).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()[0] as f64;
+    assert_eq!(act(&path, &obs).unwrap(), vec![mean.clamp(-3.0, 3.0)]);
+    let mut out = Vec::new();
+    assert!(evaluate(&path, 1, 0, false, &mut out).unwrap()["summary"]["violations_mean"].as_f64().unwrap().is_finite());
+}

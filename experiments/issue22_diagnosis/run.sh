@@ -4,11 +4,11 @@
 # the settings before the fix ("old": raw observations, vf_lr 1e-3, which
 # reproduce the code before 72017e3 number for number), the old settings with
 # one change each, and the defaults since the fix ("new"). Resumable: a run
-# with a progress.csv of the full length is skipped.
+# with a progress.csv of the full length is skipped. Each run gets a
+# run.json (command, commit, CPU, threads).
 # Usage: experiments/issue22_diagnosis/run.sh [NLBAC_BINARY]
-# (default target/release/nlbac; `nlbac train` writes the commit of the
-# current directory's checkout into each run.json, so run it from the
-# checkout the binary was built from).
+# (default target/release/nlbac; the commit recorded is that of the current
+# directory's checkout, so run it from the checkout the binary was built from).
 set -euo pipefail
 B=${1:-target/release/nlbac}
 here=$(cd "$(dirname "$0")" && pwd)
@@ -30,13 +30,20 @@ runs=(
   "trpo_s11_lo_new     trpo-lag 11 300 {$lo}"
   "ppo_s1_hi_norm      ppo-lag  1  100 {$hi, \"core\": {\"vf_lr\": 1e-3}}"
   "ppo_s1_hi_new       ppo-lag  1  100 {$hi}"
+  "ppo_s4_default_old  ppo-lag  4  100 {\"core\": {$old}}"
+  "ppo_s4_default_new  ppo-lag  4  100 {}"
 )
+commit=$(git rev-parse --short HEAD)
+if [ -n "$(git status --porcelain --untracked-files=no)" ]; then commit="$commit-dirty"; fi
+cpu=$(grep -m1 "model name" /proc/cpuinfo | cut -d: -f2 | sed 's/^ //')
 for line in "${runs[@]}"; do
   read -r name algo seed episodes config <<< "$line"
   out=$here/runs/$name
   if [ -f "$out/progress.csv" ] && [ "$(($(wc -l < "$out/progress.csv") - 1))" -ge "$episodes" ]; then continue; fi
   mkdir -p "$here/configs"
   echo "$config" > "$here/configs/$name.json"
+  cmd="nlbac train --algo $algo --seed $seed --episodes $episodes --out experiments/issue22_diagnosis/runs/$name --config experiments/issue22_diagnosis/configs/$name.json --quiet --force"
   "$B" train --algo "$algo" --seed "$seed" --episodes "$episodes" --out "$out" --config "$here/configs/$name.json" --quiet --force
   rm -f "$out/checkpoint.safetensors"
+  printf '{\n  "command": "%s",\n  "launched_by": "experiments/issue22_diagnosis/run.sh",\n  "commit": "%s",\n  "cpu": "%s",\n  "threads": 1\n}\n' "$cmd" "$commit" "$cpu" > "$out/run.json"
 done
