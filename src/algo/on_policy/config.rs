@@ -95,22 +95,24 @@ pub struct OnPolicyConfig {
     /// per episode. Adam moves a weight by at most `vf_lr` per step, so 80
     /// steps at 1e-3 let `V_c`'s output move only a few units per epoch: on
     /// a seed whose first policy costs ~900 per episode (PPO-Lag, seed 1,
-    /// `lambda` = 100) `V_c` explained at most 6 % of the cost returns' variance
-    /// over 25 epochs at 1e-3, and over 90 % from the 9th epoch on at 1e-2
-    /// (issue 22, `paper/BASELINES_YARDSTICK.md`).
+    /// `lambda` = 100, normalised observations) `V_c` explained 2 % of the
+    /// cost returns' variance over 100 episodes at 1e-3, and 57 % in episodes
+    /// 0-49 and 100 % in 50-99 at 1e-2 (issue 22, runs `ppo_s1_hi_norm` and
+    /// `ppo_s1_hi_new` of `experiments/issue22_diagnosis`).
     pub vf_lr: f64,
     /// Full-batch Adam steps on `V` and `V_c` per epoch.
     pub vf_iters: usize,
     /// Normalise every observation the policy, `V` and `V_c` see by its
     /// running mean and std ([`crate::nn::normalize::ObsNormalizer`],
-    /// OmniSafe's `obs_normalize`, on by default there too). Without it the
-    /// value fit cannot follow the cost-to-go on car following: its positions
-    /// enter as metres / 100 and its velocities as (m/s) / 30, so the state
-    /// features the cost depends on vary by about 0.01 across an epoch while
-    /// the targets reach hundreds; `V_c` stays far off, its error dominates
-    /// `A_c`, and the penalised policies raise their cost (issue 22,
-    /// `paper/BASELINES_YARDSTICK.md`). Checkpoints written before this field
-    /// existed ran without it and load as `false`.
+    /// OmniSafe's `obs_normalize`, on by default there too). Without it (and
+    /// with `vf_lr` 1e-3) the value fit could not follow the cost-to-go on car
+    /// following: its positions enter as metres / 100 and its velocities as
+    /// (m/s) / 30, so the gaps and car 4's velocity vary by a few hundredths
+    /// across an epoch while the targets reach hundreds; GAE's cost advantage,
+    /// which keeps only ~25 steps of observed cost and takes the rest from
+    /// `V_c`, lost the cost of an action, and the penalised policies raised
+    /// their cost (issue 22, `paper/BASELINES_YARDSTICK.md`). Checkpoints
+    /// written before this field existed ran without it and load as `false`.
     pub obs_normalize: bool,
     /// Bound of the normalised observation, `[-obs_clip, obs_clip]` (OmniSafe: 5).
     pub obs_clip: f64,
