@@ -6,8 +6,11 @@
 //! decrease, the penalty's direction, exact resumption, checkpoint contents,
 //! eval/act).
 //!
-//! Runs use tiny nets (hidden [8]) and one-episode epochs so every test takes
-//! well under a few seconds in release. As in `tests/training.rs`,
+//! Runs use tiny nets (hidden [8]) and one-episode epochs so that most tests
+//! take well under a few seconds in release. The tests of issue 22 (the cost
+//! critic's explained variance, a penalty of 100 against one of ~0) use the
+//! default nets and epochs, since the defect lived in them: about 15 s and
+//! 60 s on one core. As in `tests/training.rs`,
 //! `RAYON_NUM_THREADS=1` is set unless the caller set it (tiny matmuls on a
 //! busy 2-core machine run faster on one thread; results are identical).
 
