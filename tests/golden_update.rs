@@ -1,22 +1,19 @@
 //! Update-level parity with the authors' code: replay the recorded updates
-//! 0, 1, 2 of `../shared/spec/golden_update/golden_update_seed0.safetensors`
-//! through `nlbac::cli::check_update::run_check_update` and check the
-//! verdict, a few specific numbers and that the check can fail.
+//! 0, 1, 2 of `tests/data/golden_update/golden_update_seed0.safetensors` (a
+//! copy of the shared spec's record, with its JSON and README, so that the
+//! repository tests itself) through
+//! `nlbac::cli::check_update::run_check_update` and check the verdict, a few
+//! specific numbers and that the check can fail.
 
 use std::path::PathBuf;
 
 use nlbac::cli::check_update::{run_check_update, DEFAULT_VALUE_TOL, DEFAULT_WEIGHT_TOL};
 use serde_json::Value;
 
-/// The record; a missing record fails the test (CI has `../shared`).
+/// The record; a missing record fails the test.
 fn record() -> PathBuf {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/spec/golden_update/golden_update_seed0.safetensors");
-    assert!(
-        path.is_file(),
-        "golden update record not found: looked for {} (and its .json beside it); \
-         it ships in ../shared/spec/golden_update/ next to the crate",
-        path.display()
-    );
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/golden_update/golden_update_seed0.safetensors");
+    assert!(path.is_file(), "golden update record not found: looked for {} (and its .json beside it)", path.display());
     assert!(path.with_extension("json").is_file(), "golden update record JSON not found: looked for {}", path.with_extension("json").display());
     path
 }
