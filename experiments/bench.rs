@@ -14,10 +14,10 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use nlbac::algo::nlbac::train::{agent_spec, default_constraints};
-use nlbac::algo::nlbac::{NlbacAgent, NlbacConfig, UpdateInputs, UpdateNoise};
+use nlbac::algo::nlbac::train::{build_agent, task_setup};
+use nlbac::algo::nlbac::{NlbacConfig, UpdateInputs, UpdateNoise};
 use nlbac::buffer::{ReplayMemory, Transition, TransitionDims};
-use nlbac::env::{make_env, Env};
+use nlbac::env::Env;
 use nlbac::algo::lac::{LacAgent, LacConfig};
 use nlbac::algo::sac::OffPolicyAgent;
 use nlbac::algo::sac_rcbf::{RcbfMode, SacRcbfAgent, SacRcbfConfig};
@@ -57,7 +57,7 @@ fn filled_memory(env: &mut dyn Env, n: usize, rng: &mut SeedRng) -> nlbac::Resul
     for k in 0..n {
         let u = rng.random_range(-3.0..3.0f32);
         let step = env.step(&[u as f64])?;
-        mem.push(&Transition::from_step(&obs, &[u], &step, (k % 300) as f64, s.dt))?;
+        mem.push(&Transition::from_step(&obs, &[u], &step, (k % 300) as f64, s.dt, 1.0))?;
         obs = if step.done { env.reset(rng)? } else { step.obs };
     }
     Ok(mem)
@@ -71,11 +71,10 @@ fn main() -> nlbac::Result<()> {
     let only = arg("--only");
     let run = |name: &str| only.as_deref().is_none_or(|o| name.contains(o));
 
-    let mut env = make_env("car-following")?;
     let cfg = NlbacConfig::default();
+    let (mut env, parts) = task_setup("car-following", &cfg)?;
     let mut rng = seeded(0);
-    let spec = agent_spec(env.as_ref())?;
-    let mut agent = NlbacAgent::new(cfg.clone(), spec, default_constraints("car-following", &cfg)?, &mut rng)?;
+    let (mut agent, _, _) = build_agent(cfg, env.as_ref(), parts, &mut rng)?;
     let memory = filled_memory(env.as_mut(), 32768, &mut rng)?;
     let batch = memory.gather(&memory.sample_indices(&mut rng, 256)?)?;
     let node_batch = memory.gather_dynamics(&memory.sample_indices(&mut rng, 32768)?)?;
@@ -139,7 +138,8 @@ fn main() -> nlbac::Result<()> {
         }
         // The GP on 2000 labels of a random-action rollout: one refit
         // (eigendecomposition + noise fits) and one filtered action.
-        let mut layer = SafetyLayer::new(SafetyLayerConfig { label_every: 1, ..SafetyLayerConfig::default() }, -3.0, 3.0)?;
+        let model = nlbac::task::lookup("car-following")?.robust_cbf(&serde_json::json!({}))?;
+        let mut layer = SafetyLayer::new(SafetyLayerConfig { label_every: 1, ..SafetyLayerConfig::default() }, model, -3.0, 3.0)?;
         env.reset(&mut rng)?;
         for _ in 0..1999 {
             let (x, t) = (env.state().to_vec(), env.time());

@@ -15,11 +15,11 @@
 //! `cargo run --release --example custom_constraint -- [--episodes N] [--eval-episodes M] [--seed S] [--v-max V]`
 
 use candle_core::Tensor;
-use nlbac::algo::nlbac::train::default_constraints;
+use nlbac::algo::nlbac::train::task_setup;
 use nlbac::algo::nlbac::{NlbacConfig, NlbacController, NlbacTrainer};
 use nlbac::cli::eval::run_episodes;
 use nlbac::constraint::{Constraint, ConstraintBatch, ConstraintKind};
-use nlbac::env::make_env;
+use nlbac::task::car_following::CarFollowingParams;
 use nlbac::Result;
 
 #[global_allocator]
@@ -72,11 +72,11 @@ struct Counts {
 /// Train one run and count speed-limit exceedances (steps with `v4 > v_max`).
 fn run(label: &str, v_max: Option<f64>, limit: f64, seed: u64, episodes: u64, eval_episodes: u64) -> Result<Counts> {
     let cfg = NlbacConfig::default();
-    let mut constraints = default_constraints("car-following", &cfg)?;
+    let (env, mut parts) = task_setup("car-following", &cfg)?;
     if let Some(v_max) = v_max {
-        constraints.push(Box::new(SpeedLimit { v_max, gamma: cfg.gamma_b }));
+        parts.constraints.push(Box::new(SpeedLimit { v_max, gamma: CarFollowingParams::default().gamma_b }));
     }
-    let mut trainer = NlbacTrainer::new(cfg, make_env("car-following")?, constraints, seed)?;
+    let mut trainer = NlbacTrainer::new(cfg.clone(), env, parts, seed)?;
     let mut c = Counts { train_over: 0, train_steps: 0, eval_over: 0, eval_steps: 0, max_v4: f64::NEG_INFINITY };
     for _ in 0..episodes {
         let rec = trainer.run_episode_observed(&mut |_, _| {}, &mut |step| {
@@ -86,8 +86,8 @@ fn run(label: &str, v_max: Option<f64>, limit: f64, seed: u64, episodes: u64, ev
         })?;
         println!("  [{label}] episode {:>3}: reward {:8.2}, violations {:4}", trainer.episode - 1, rec.reward, rec.violations);
     }
-    let mut env = make_env("car-following")?;
-    run_episodes(&mut NlbacController::new(&trainer.agent), env.as_mut(), eval_episodes, 1000 + seed, false, &mut |step| {
+    let (mut env, parts) = task_setup("car-following", &cfg)?;
+    run_episodes(&mut NlbacController::new(&trainer.agent, parts.switch), env.as_mut(), eval_episodes, 1000 + seed, false, &mut |step| {
         c.eval_steps += 1;
         c.eval_over += (step.state[7] > limit) as u64;
         c.max_v4 = c.max_v4.max(step.state[7]);

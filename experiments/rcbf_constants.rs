@@ -1,6 +1,6 @@
 //! Violations of car following under SAC-RCBF's CBF-QP filter for several
 //! QP constants: the original ones and a grid around ours
-//! (`nlbac::rcbf::CbfQpConfig`), with the GP at its prior (std 0.2 on the
+//! (`nlbac::task::car_following::rcbf::CbfQpConfig`), with the GP at its prior (std 0.2 on the
 //! velocities) and three nominal policies: uniform random actions in
 //! `[-3, 3]` (what the first 5000 steps of SAC-RCBF use), `u = 0`, and a
 //! gap tracker `u = (p3 - p4 - 9.5) + 2 (v3 - v4)` that earns the reward
@@ -14,8 +14,7 @@
 //! episode over the same episode seeds for every configuration.
 
 use nlbac::env::make_env;
-use nlbac::rcbf::cars::{self, CbfQpConfig};
-use nlbac::rcbf::gp::MAX_STD;
+use nlbac::task::car_following::rcbf::{self as cars, CbfQpConfig, PRIOR_STD as MAX_STD};
 use nlbac::rng::seeded;
 use nlbac::Result;
 use rand::Rng;

@@ -37,7 +37,7 @@ pub struct Transition {
     pub action: Vec<f32>,
     /// Reward of the step.
     pub reward: f32,
-    /// Lyapunov stage cost of the step (`|d' - 9.5|` for car following).
+    /// Lyapunov stage cost of the step (the env's `Step::lyapunov_cost`).
     pub lyapunov_cost: f32,
     /// Lyapunov-net input before the step `(lyapunov)`.
     pub lyapunov_input: Vec<f32>,
@@ -55,10 +55,11 @@ pub struct Transition {
 
 impl Transition {
     /// The transition of environment step `k` (0-based within its episode):
-    /// `obs` before the step, the f32 `action` applied, and the env's `step`;
-    /// times are `k dt` and `(k + 1) dt` seconds. The mask is 1: the only
-    /// `done` of the supported tasks is a time limit, which is a truncation.
-    pub fn from_step(obs: &[f64], action: &[f32], step: &crate::env::Step, k: f64, dt: f64) -> Self {
+    /// `obs` before the step, the f32 `action` applied, the env's `step`, and
+    /// the bootstrap `mask` (the task's convention, e.g.
+    /// [`crate::task::MaskConvention::mask`]); times are `k dt` and
+    /// `(k + 1) dt` seconds.
+    pub fn from_step(obs: &[f64], action: &[f32], step: &crate::env::Step, k: f64, dt: f64, mask: f32) -> Self {
         let f32v = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
         Self {
             obs: f32v(obs),
@@ -68,7 +69,7 @@ impl Transition {
             lyapunov_input: f32v(&step.lyapunov_input_before),
             next_lyapunov_input: f32v(&step.lyapunov_input_after),
             next_obs: f32v(&step.obs),
-            mask: 1.0,
+            mask,
             t: (k * dt) as f32,
             next_t: ((k + 1.0) * dt) as f32,
         }

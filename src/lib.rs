@@ -10,7 +10,10 @@
 //! only the barrier constraints.
 //!
 //! Module map:
-//! - [`env`](mod@env): environments (`Env` trait, the exact Simulated Car Following task).
+//! - [`task`]: the task seam (`Task`: environment, constraints, switching
+//!   rule, state map, per-task defaults) and its registry; the built-in
+//!   [`task::car_following`], the paper's Simulated Car Following, exact.
+//! - [`env`](mod@env): the `Env` trait, `make_env`, replay and closed-form signals.
 //! - [`ode`]: vector fields, Butcher-tableau and adaptive solvers, the `NeuralOde`.
 //! - [`nn`]: MLPs, the tanh-Gaussian policy, twin Q, seeded init, fused ReLU.
 //! - [`optim`]: a PyTorch-exact, checkpointable Adam.
@@ -56,6 +59,7 @@ pub mod record;
 pub mod report;
 pub mod reproduction;
 pub mod rng;
+pub mod task;
 pub mod util;
 
 pub use error::{NlbacError, Result};

@@ -4,9 +4,9 @@
 
 use std::path::Path;
 
-use nlbac::env::car_following::{self, reset_state, CarFollowing};
+use nlbac::task::car_following::env::{self as car_following, gap_3_4, gap_4_5, reset_state, CarFollowing};
 use nlbac::env::replay::read_json;
-use nlbac::env::{gap_3_4, gap_4_5, make_env, Env};
+use nlbac::env::{make_env, Env};
 use nlbac::NlbacError;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

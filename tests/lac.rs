@@ -145,7 +145,7 @@ fn resume_is_bit_identical_and_checkpoints_evaluate() {
 #[test]
 fn registry_defaults_and_named_typos() {
     assert!(ALGOS.contains(&"lac"));
-    let cfg = resolve_config("lac", None).unwrap();
+    let cfg = resolve_config("lac", "car-following", None).unwrap();
     assert_eq!(cfg["gamma"], 0.995);
     assert_eq!(cfg["initial_alpha"], 2.0);
     assert_eq!(cfg["train_per_cycle"], 80);
@@ -157,7 +157,7 @@ fn registry_defaults_and_named_typos() {
         (r#"{"min_memory": 10}"#, "min_memory"),
     ] {
         let p = dir.file("bad.json", text);
-        let err = resolve_config("lac", Some(&p)).unwrap_err().to_string();
+        let err = resolve_config("lac", "car-following", Some(&p)).unwrap_err().to_string();
         assert!(err.contains(needle), "{text}: {err}");
     }
 }

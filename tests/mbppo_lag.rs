@@ -241,7 +241,7 @@ fn train(dir: &TempDir, name: &str, real_steps: usize, episodes: u64) -> PathBuf
 #[test]
 fn registry_knows_mbppo_lag_with_its_defaults() {
     assert!(ALGOS.contains(&"mbppo-lag"));
-    let v = resolve_config("mbppo-lag", None).unwrap();
+    let v = resolve_config("mbppo-lag", "car-following", None).unwrap();
     assert_eq!(v["model"]["members"], 8);
     assert_eq!(v["model"]["elites"], 6);
     assert_eq!(v["model"]["weight_decay"].as_array().unwrap().len(), 5);
@@ -257,9 +257,9 @@ fn a_nested_section_given_in_part_keeps_the_parents_defaults() {
     // PPO-Lag's defaults (epoch 1200, clip 0.2, lambda_0 = 1): a config file
     // now overrides only the keys it names, at every depth.
     let dir = TempDir::new("nested_config");
-    let defaults = resolve_config("mbppo-lag", None).unwrap();
+    let defaults = resolve_config("mbppo-lag", "car-following", None).unwrap();
     let p = dir.file("old_value_fit.json", r#"{"agent": {"core": {"obs_normalize": false, "vf_lr": 1e-3}}}"#);
-    let v = resolve_config("mbppo-lag", Some(&p)).unwrap();
+    let v = resolve_config("mbppo-lag", "car-following", Some(&p)).unwrap();
     assert_eq!((v["agent"]["core"]["obs_normalize"].clone(), v["agent"]["core"]["vf_lr"].clone()), (false.into(), 1e-3.into()));
     let mut expected = defaults.clone();
     expected["agent"]["core"]["obs_normalize"] = false.into();
@@ -268,11 +268,11 @@ fn a_nested_section_given_in_part_keeps_the_parents_defaults() {
     assert_eq!(v["agent"]["core"]["epoch_steps"], 6000);
     // Arrays and scalars replace the default; typos and non-objects are errors.
     let p = dir.file("widths.json", r#"{"agent": {"core": {"hidden": [16]}}}"#);
-    assert_eq!(resolve_config("mbppo-lag", Some(&p)).unwrap()["agent"]["core"]["hidden"], serde_json::json!([16]));
+    assert_eq!(resolve_config("mbppo-lag", "car-following", Some(&p)).unwrap()["agent"]["core"]["hidden"], serde_json::json!([16]));
     let p = dir.file("typo.json", r#"{"agent": {"core": {"vf_rl": 1e-3}}}"#);
-    assert!(resolve_config("mbppo-lag", Some(&p)).unwrap_err().to_string().contains("vf_rl"));
+    assert!(resolve_config("mbppo-lag", "car-following", Some(&p)).unwrap_err().to_string().contains("vf_rl"));
     let p = dir.file("array.json", "[]");
-    let err = resolve_config("ppo-lag", Some(&p)).unwrap_err().to_string();
+    let err = resolve_config("ppo-lag", "car-following", Some(&p)).unwrap_err().to_string();
     assert!(err.contains("JSON object"), "{err}");
 }
 
@@ -289,7 +289,7 @@ fn configs_name_typos_and_bad_values() {
         (r#"{"time_input": "tau"}"#, "tau"),
     ] {
         let p = dir.file("c.json", text);
-        let e = resolve_config("mbppo-lag", Some(&p)).unwrap_err().to_string();
+        let e = resolve_config("mbppo-lag", "car-following", Some(&p)).unwrap_err().to_string();
         assert!(e.contains(needle), "{text}: {e}");
     }
     let p = dir.file("c.json", r#"{"real_steps_per_epoch": 450}"#);

@@ -332,15 +332,15 @@ fn train(dir: &TempDir, algo: &str, name: &str, cost_limit: f64, episodes: u64) 
 fn registry_knows_the_three_methods_with_their_defaults() {
     for algo in METHODS {
         assert!(ALGOS.contains(&algo));
-        let cfg = resolve_config(algo, None).unwrap();
+        let cfg = resolve_config(algo, "car-following", None).unwrap();
         assert_eq!(cfg["core"]["epoch_steps"], 1200);
         assert_eq!(cfg["core"]["hidden"], serde_json::json!([64, 64]));
         assert_eq!(cfg["core"]["cost_limit"], 2.0);
         assert_eq!(cfg["core"]["cost_signal"], "safety_cost");
     }
-    assert_eq!(resolve_config("ppo-lag", None).unwrap()["ppo"]["clip_ratio"], 0.2);
-    assert_eq!(resolve_config("trpo-lag", None).unwrap()["trust_region"]["cg"]["iters"], 10);
-    assert_eq!(resolve_config("cpo", None).unwrap()["trust_region"]["line_search"]["shrink"], 0.8);
+    assert_eq!(resolve_config("ppo-lag", "car-following", None).unwrap()["ppo"]["clip_ratio"], 0.2);
+    assert_eq!(resolve_config("trpo-lag", "car-following", None).unwrap()["trust_region"]["cg"]["iters"], 10);
+    assert_eq!(resolve_config("cpo", "car-following", None).unwrap()["trust_region"]["line_search"]["shrink"], 0.8);
 }
 
 #[test]
@@ -354,7 +354,7 @@ fn configs_name_typos_and_bad_values() {
     ];
     for (algo, text, needle) in cases {
         let p = dir.file("bad.json", text);
-        let err = resolve_config(algo, Some(&p)).unwrap_err().to_string();
+        let err = resolve_config(algo, "car-following", Some(&p)).unwrap_err().to_string();
         assert!(err.contains(needle), "{algo} {text}: {err}");
     }
     // The cost signal can be the violation count instead of the safety cost.

@@ -10,10 +10,10 @@ use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
 use rand::Rng;
 
-use nlbac::env::car_following::UNKNOWN_GAIN;
+use nlbac::task::car_following::env::UNKNOWN_GAIN;
 use nlbac::env::make_env;
-use nlbac::rcbf::cars::{self, nominal, CbfQpConfig};
-use nlbac::rcbf::gp::{log_marginal_likelihood, log_marginal_likelihood_grad, rbf, DisturbanceGp, MAX_STD, NOISE_FLOOR};
+use nlbac::task::car_following::rcbf::{self as cars, nominal, CbfQpConfig, PRIOR_STD as MAX_STD};
+use nlbac::rcbf::gp::{log_marginal_likelihood, log_marginal_likelihood_grad, rbf, DisturbanceGp, NOISE_FLOOR};
 use nlbac::rcbf::qp::{candidate_sets, solve, QpRow};
 use nlbac::rng::seeded;
 

@@ -11,7 +11,7 @@ use nlbac::algo::registry::{load_controller, resolve_config, ALGOS};
 use nlbac::checkpoint;
 use nlbac::cli::eval::evaluate;
 use nlbac::cli::train::{run_train, TrainOptions};
-use nlbac::rcbf::cars;
+use nlbac::task::car_following::rcbf as cars;
 use nlbac::rcbf::layer::{SafetyLayer, SafetyLayerConfig};
 use nlbac::rng::seeded;
 
@@ -81,14 +81,18 @@ fn resume_is_bit_identical_and_the_checkpoint_rebuilds_the_filter() {
         ck.tensor(name, &shape).unwrap_or_else(|e| panic!("{name}: {e}"));
     }
     // The restored layer filters exactly as one refitted from the saved data.
-    let mut layer = SafetyLayer::new(serde_json::from_value::<SafetyLayerConfig>(ck.meta.config["safety"].clone()).unwrap(), -3.0, 3.0).unwrap();
+    let safety = serde_json::from_value::<SafetyLayerConfig>(ck.meta.config["safety"].clone()).unwrap();
+    let model = nlbac::task::lookup("car-following").unwrap().robust_cbf(&safety.qp).unwrap();
+    let mut layer = SafetyLayer::new(safety, model, -3.0, 3.0).unwrap();
     layer.import(&ck, "safety", &ck.meta.state["agent"]["safety"]).unwrap();
     let noise = ck.tensor("safety.fit.noise", &[10]).unwrap().to_vec1::<f64>().unwrap();
     assert_eq!(layer.gp().hyper().unwrap().noise, noise);
     let state = [42.0, 3.0, 34.0, 3.0, 22.5, 3.0, 18.0, 5.0, 12.0, 3.0];
     let (u, sol) = layer.filter(&state, 2.0).unwrap();
     let sigma = layer.gp().predict(&state).unwrap().std;
-    assert_eq!((u, sol), cars::filter(&layer.config().qp, &state, &sigma, 2.0, -3.0, 3.0).unwrap());
+    let qp: cars::CbfQpConfig = serde_json::from_value(layer.config().qp.clone()).unwrap();
+    assert_eq!(qp, cars::CbfQpConfig::retuned(), "the resolved config holds the per-task QP constants");
+    assert_eq!((u, sol), cars::filter(&qp, &state, &sigma, 2.0, -3.0, 3.0).unwrap());
     assert!(u < 2.0, "closing at 2 m/s on car 3 at 4.5 m: the filter brakes ({u})");
 
     // eval and act run the filtered policy from the file alone.
@@ -104,7 +108,7 @@ fn resume_is_bit_identical_and_the_checkpoint_rebuilds_the_filter() {
 #[test]
 fn registry_defaults_and_named_typos() {
     assert!(ALGOS.contains(&"sac-rcbf"));
-    let cfg = resolve_config("sac-rcbf", None).unwrap();
+    let cfg = resolve_config("sac-rcbf", "car-following", None).unwrap();
     assert_eq!(cfg["mode"], "baseline");
     assert_eq!(cfg["batch_size"], 256);
     assert_eq!(cfg["start_steps"], 5000);
@@ -118,7 +122,7 @@ fn registry_defaults_and_named_typos() {
         (r#"{"lr": 0}"#, "lr"),
     ] {
         let p = dir.file("bad.json", text);
-        let err = resolve_config("sac-rcbf", Some(&p)).unwrap_err().to_string();
+        let err = resolve_config("sac-rcbf", "car-following", Some(&p)).unwrap_err().to_string();
         assert!(err.contains(needle), "{text}: {err}");
     }
 }

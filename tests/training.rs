@@ -17,11 +17,10 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use nlbac::checkpoint;
-use nlbac::algo::nlbac::train::{agent_spec, default_constraints};
+use nlbac::algo::nlbac::train::{build_agent, task_setup};
 use nlbac::algo::nlbac::{NlbacAgent, NlbacConfig};
 use nlbac::cli::eval::{act, evaluate};
 use nlbac::cli::train::{run_train, TrainOptions};
-use nlbac::env::make_env;
 use nlbac::rng::seeded;
 use nlbac::NlbacError;
 use serde_json::Value;
@@ -465,10 +464,9 @@ fn act_f64(path: &Path, obs: &[f64]) -> Vec<f64> {
 
 /// An agent rebuilt from a checkpoint's config and networks.
 fn agent_from(ck: &checkpoint::Checkpoint) -> NlbacAgent {
-    let cfg: NlbacConfig = serde_json::from_value(ck.meta.config.clone()).unwrap();
-    let env = make_env(&ck.meta.env).unwrap();
-    let constraints = default_constraints(&ck.meta.env, &cfg).unwrap();
-    let agent = NlbacAgent::new(cfg, agent_spec(env.as_ref()).unwrap(), constraints, &mut seeded(0)).unwrap();
+    let cfg = NlbacConfig::from_value(&ck.meta.config, "checkpoint config").unwrap();
+    let (env, parts) = task_setup(&ck.meta.env, &cfg).unwrap();
+    let (agent, _, _) = build_agent(cfg, env.as_ref(), parts, &mut seeded(0)).unwrap();
     agent.import_networks(ck).unwrap();
     agent
 }

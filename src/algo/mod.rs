@@ -133,52 +133,57 @@ pub fn parse_config_with<C: serde::de::DeserializeOwned>(algo: &str, config: &se
     Ok(cfg)
 }
 
-/// The config `C::default()` with the JSON object `text` laid over it
-/// (`context` names the text in errors): objects merge key by key at every
-/// depth, any other value replaces the default's. So a nested section given in
-/// part keeps the parent's defaults for the rest (`{"agent": {"core":
+/// The config `C::default()` with the JSON objects `layers` laid over it in
+/// order (each `(value, context for errors)`): objects merge key by key at
+/// every depth, any other value replaces the one below. So a nested section
+/// given in part keeps the defaults for the rest (`{"agent": {"core":
 /// {"vf_lr": 1e-3}}}` changes MBPPO-Lag's value step size and nothing else),
 /// where plain deserialisation would fill the section from the nested type's
-/// own defaults. Unknown keys stay errors (the config types deny them).
-pub fn config_over_defaults<C: serde::de::DeserializeOwned + serde::Serialize + Default>(text: &str, context: &str) -> Result<C> {
+/// own defaults. Unknown keys stay errors (the config types deny them); a
+/// layer that is not an object is an error naming it.
+pub fn config_over_layers<C: serde::de::DeserializeOwned + serde::Serialize + Default>(layers: &[(serde_json::Value, String)]) -> Result<C> {
     use serde_json::Value;
-    fn overlay(base: &mut Value, top: Value) {
+    fn overlay(base: &mut Value, top: &Value) {
         match (base, top) {
             (Value::Object(b), Value::Object(t)) => {
                 for (k, v) in t {
-                    match b.get_mut(&k) {
+                    match b.get_mut(k) {
                         Some(slot) => overlay(slot, v),
                         None => {
-                            b.insert(k, v);
+                            b.insert(k.clone(), v.clone());
                         }
                     }
                 }
             }
-            (slot, v) => *slot = v,
+            (slot, v) => *slot = v.clone(),
         }
     }
-    let json = |e: serde_json::Error| crate::error::NlbacError::json(context, e);
-    let top: Value = serde_json::from_str(text).map_err(json)?;
-    if !top.is_object() {
-        return Err(crate::error::NlbacError::Config(format!("{context}: a config must be a JSON object, got {top}")));
+    let mut merged = serde_json::to_value(C::default()).map_err(|e| crate::error::NlbacError::json("defaults", e))?;
+    for (layer, context) in layers {
+        if !layer.is_object() {
+            return Err(crate::error::NlbacError::Config(format!("{context}: a config must be a JSON object, got {layer}")));
+        }
+        overlay(&mut merged, layer);
     }
-    let mut merged = serde_json::to_value(C::default()).map_err(json)?;
-    overlay(&mut merged, top);
-    serde_json::from_value(merged).map_err(json)
+    let context = layers.last().map_or("defaults", |(_, c)| c.as_str());
+    serde_json::from_value(merged).map_err(|e| crate::error::NlbacError::json(context, e))
 }
 
-/// A full config of type `C` as JSON: the defaults, overridden by the JSON
-/// `text` (`(text, context for errors)`) if given ([`config_over_defaults`]),
-/// checked by `validate`.
+/// [`config_over_layers`] with one layer, the JSON text `text` (`context`
+/// names it in errors).
+pub fn config_over_defaults<C: serde::de::DeserializeOwned + serde::Serialize + Default>(text: &str, context: &str) -> Result<C> {
+    let top: serde_json::Value = serde_json::from_str(text).map_err(|e| crate::error::NlbacError::json(context, e))?;
+    config_over_layers(&[(top, context.to_string())])
+}
+
+/// A full config of type `C` as JSON: the defaults with `layers` laid over
+/// them ([`config_over_layers`]), checked by `validate`.
 pub fn resolve_config_with<C: serde::de::DeserializeOwned + serde::Serialize + Default>(
     algo: &str,
-    text: Option<(&str, &str)>,
+    layers: &[(serde_json::Value, String)],
     validate: impl Fn(&C) -> Result<()>,
 ) -> Result<serde_json::Value> {
-    let cfg: C = match text {
-        Some((t, ctx)) => config_over_defaults(t, ctx)?,
-        None => C::default(),
-    };
+    let cfg: C = config_over_layers(layers)?;
     validate(&cfg)?;
     serde_json::to_value(cfg).map_err(|e| crate::error::NlbacError::json(format!("{algo} config"), e))
 }

@@ -1,13 +1,15 @@
-//! Algorithm names and what each provides: its resolved config, a fresh or
-//! resumed [`TrainingRun`], and a [`Controller`] rebuilt from a checkpoint.
-//! Adding an algorithm means adding one arm to each function here.
+//! Algorithm names and what each provides: its resolved config (with the
+//! task's per-task defaults), a fresh or resumed [`TrainingRun`], and a
+//! [`Controller`] rebuilt from a checkpoint. Adding an algorithm means adding
+//! one arm to each function here; adding a task needs nothing here
+//! ([`crate::task::register`]).
 
 use std::path::Path;
 
 use serde_json::Value;
 
-use super::nlbac::train::{agent_spec, default_constraints, ALGO as NLBAC};
-use super::nlbac::{NlbacAgent, NlbacConfig, NlbacController, NlbacTrainer};
+use super::nlbac::train::{build_agent, check_switch, task_setup, ALGO as NLBAC};
+use super::nlbac::{NlbacConfig, NlbacController, NlbacTrainer};
 use super::lac::{LacAgent, LAC};
 use super::mbppo_lag::{self, MBPPO_LAG};
 use super::on_policy::{self, Cpo, PpoLag, TrpoLag, CPO, PPO_LAG, TRPO_LAG};
@@ -15,7 +17,7 @@ use super::sac::run as off_policy;
 use super::sac_rcbf::{SacRcbfAgent, SAC_RCBF};
 use super::{Controller, TrainingRun};
 use crate::checkpoint;
-use crate::env::{make_env, Env};
+use crate::env::Env;
 use crate::error::{NlbacError, Result};
 use crate::rng::seeded;
 
@@ -27,32 +29,52 @@ fn unknown(algo: &str) -> NlbacError {
 }
 
 fn nlbac_config(config: &Value) -> Result<NlbacConfig> {
-    super::parse_config_with(NLBAC, config, NlbacConfig::validate)
+    NlbacConfig::from_value(config, "nlbac config")
 }
 
-/// The full config of `algo` as JSON: the defaults, overridden by the JSON
-/// file `file` if given (unknown keys and invalid values are errors).
-pub fn resolve_config(algo: &str, file: Option<&Path>) -> Result<Value> {
-    let text = match file {
-        Some(p) => Some((std::fs::read_to_string(p).map_err(|e| NlbacError::io(p, e))?, p.display().to_string())),
-        None => None,
-    };
+/// The full config of `algo` on the registered task `env` as JSON: the
+/// algorithm's defaults, the task's per-task defaults for it
+/// ([`crate::task::Task::algo_defaults`]) laid over them, and the JSON file
+/// `file` over both if given (unknown keys and invalid values are errors).
+/// NLBAC's `target_entropy: null` is written out as `-act_dim`.
+pub fn resolve_config(algo: &str, env: &str, file: Option<&Path>) -> Result<Value> {
+    let task = crate::task::lookup(env)?;
+    let mut layers = vec![(task.algo_defaults(algo), format!("the per-task defaults of `{env}`"))];
+    if let Some(p) = file {
+        let text = std::fs::read_to_string(p).map_err(|e| NlbacError::io(p, e))?;
+        let value: Value = serde_json::from_str(&text).map_err(|e| NlbacError::json(p.display().to_string(), e))?;
+        layers.push((value, p.display().to_string()));
+    }
     match algo {
         NLBAC => {
-            let cfg = match &text {
-                Some((t, ctx)) => NlbacConfig::from_json(t, ctx)?,
-                None => NlbacConfig::default(),
-            };
+            for (layer, _) in &mut layers {
+                NlbacConfig::migrate_legacy(layer);
+            }
+            let mut cfg: NlbacConfig = super::config_over_layers(&layers)?;
+            if cfg.target_entropy.is_none() {
+                cfg.target_entropy = Some(-(task.make_env()?.spec().act_dim as f64));
+            }
+            cfg.validate()?;
+            task.nlbac_parts(&cfg.task, task.make_env()?.spec())?;
             serde_json::to_value(cfg).map_err(|e| NlbacError::json("nlbac config", e))
         }
-        PPO_LAG => on_policy::resolve_config::<PpoLag>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
-        TRPO_LAG => on_policy::resolve_config::<TrpoLag>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
-        CPO => on_policy::resolve_config::<Cpo>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
-        LAC => off_policy::resolve_config::<LacAgent>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
-        SAC_RCBF => off_policy::resolve_config::<SacRcbfAgent>(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
-        MBPPO_LAG => mbppo_lag::resolve_config(text.as_ref().map(|(t, c)| (t.as_str(), c.as_str()))),
+        PPO_LAG => on_policy::resolve_config::<PpoLag>(&layers),
+        TRPO_LAG => on_policy::resolve_config::<TrpoLag>(&layers),
+        CPO => on_policy::resolve_config::<Cpo>(&layers),
+        LAC => off_policy::resolve_config::<LacAgent>(&layers),
+        SAC_RCBF => off_policy::resolve_config::<SacRcbfAgent>(&layers),
+        MBPPO_LAG => mbppo_lag::resolve_config(&layers),
         other => Err(unknown(other)),
     }
+}
+
+/// A saved config of `algo` (a run's `config.json`) in today's layout, so
+/// that it compares equal to a freshly resolved one.
+pub fn migrate_saved_config(algo: &str, mut config: Value) -> Value {
+    if algo == NLBAC {
+        NlbacConfig::migrate_legacy(&mut config);
+    }
+    config
 }
 
 /// A fresh run of `algo` on `env` with a resolved `config`.
@@ -74,8 +96,8 @@ pub fn resume_run(algo: &str, env: &str, config: &Value, dir: &Path) -> Result<B
     match algo {
         NLBAC => {
             let cfg = nlbac_config(config)?;
-            let constraints = default_constraints(env, &cfg)?;
-            Ok(Box::new(NlbacTrainer::resume(cfg, make_env(env)?, constraints, dir)?))
+            let (env, parts) = task_setup(env, &cfg)?;
+            Ok(Box::new(NlbacTrainer::resume(cfg, env, parts, dir)?))
         }
         PPO_LAG => on_policy::resume_run::<PpoLag>(config, env, dir),
         TRPO_LAG => on_policy::resume_run::<TrpoLag>(config, env, dir),
@@ -93,13 +115,12 @@ pub fn load_controller(path: &Path) -> Result<(Box<dyn Controller>, Box<dyn Env>
     match meta.algo.as_str() {
         NLBAC => {
             let ck = checkpoint::load(path)?;
-            let cfg: NlbacConfig = serde_json::from_value(ck.meta.config.clone())
-                .map_err(|e| NlbacError::checkpoint(path, format!("its config does not parse: {e}")))?;
-            let env = make_env(&ck.meta.env)?;
-            let constraints = default_constraints(&ck.meta.env, &cfg)?;
-            let agent = NlbacAgent::new(cfg, agent_spec(env.as_ref())?, constraints, &mut seeded(0))?;
+            let cfg = NlbacConfig::from_value(&ck.meta.config, &format!("{}: its config", path.display()))?;
+            let (env, parts) = task_setup(&ck.meta.env, &cfg)?;
+            check_switch(&ck, parts.switch.as_ref())?;
+            let (agent, switch, _) = build_agent(cfg, env.as_ref(), parts, &mut seeded(0))?;
             agent.import_networks(&ck)?;
-            Ok((Box::new(NlbacController::new(agent)), env))
+            Ok((Box::new(NlbacController::new(agent, switch)), env))
         }
         PPO_LAG => on_policy::load_controller::<PpoLag>(&checkpoint::load(path)?),
         TRPO_LAG => on_policy::load_controller::<TrpoLag>(&checkpoint::load(path)?),

@@ -30,10 +30,9 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use serde_json::{json, Value};
 
-use crate::algo::nlbac::train::{agent_spec, default_constraints};
+use crate::algo::nlbac::train::{build_agent, task_setup};
 use crate::algo::nlbac::{NlbacAgent, NlbacConfig, UpdateInputs, UpdateNoise, UpdateRecord};
 use crate::buffer::Batch;
-use crate::env::make_env;
 use crate::error::{NlbacError, Result};
 use crate::rng::seeded;
 
@@ -151,10 +150,9 @@ fn tensor_rel(ours: &Tensor, reference: &Tensor) -> Result<f64> {
 
 /// Load the record's state before update `k` into a fresh agent.
 fn agent_before(rec: &Record, k: usize) -> Result<NlbacAgent> {
-    let env = make_env(crate::env::car_following::NAME)?;
     let cfg = NlbacConfig::default();
-    let constraints = default_constraints(env.spec().name, &cfg)?;
-    let mut agent = NlbacAgent::new(cfg, agent_spec(env.as_ref())?, constraints, &mut seeded(0))?;
+    let (env, parts) = task_setup(crate::task::car_following::NAME, &cfg)?;
+    let (mut agent, _, _) = build_agent(cfg, env.as_ref(), parts, &mut seeded(0))?;
     let snap = if k == 0 { "before".to_string() } else { format!("after{}", k - 1) };
     for (theirs, ours) in NETS {
         let prefix = format!("{snap}.{theirs}.");

@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE};
-use crate::algo::registry::{resolve_config, resume_run, start_run};
+use crate::algo::registry::{migrate_saved_config, resolve_config, resume_run, start_run};
 use crate::env::make_env;
 use crate::error::{NlbacError, Result};
 use crate::record::CsvLog;
@@ -47,11 +47,12 @@ pub struct TrainOptions {
     pub progress: bool,
 }
 
-/// NLBAC's config from the JSON file `path` (missing fields take the
-/// defaults; unknown keys and invalid values are errors), or the defaults.
-pub fn load_config(path: Option<&std::path::Path>) -> Result<crate::algo::nlbac::NlbacConfig> {
-    let value = resolve_config(crate::algo::nlbac::train::ALGO, path)?;
-    serde_json::from_value(value).map_err(|e| NlbacError::json("nlbac config", e))
+/// NLBAC's resolved config on the registered task `env` from the JSON file
+/// `path` (missing fields take the defaults; unknown keys and invalid values
+/// are errors), or the defaults.
+pub fn load_config(env: &str, path: Option<&std::path::Path>) -> Result<crate::algo::nlbac::NlbacConfig> {
+    let value = resolve_config(crate::algo::nlbac::train::ALGO, env, path)?;
+    crate::algo::nlbac::NlbacConfig::from_value(&value, "nlbac config")
 }
 
 /// The files of a run directory (`--force` removes them).
@@ -63,7 +64,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
         return Err(NlbacError::InvalidArgument("--checkpoint-every must be at least 1".into()));
     }
     let out = &opts.out;
-    let cfg = resolve_config(&opts.algo, opts.config.as_deref())?;
+    let cfg = resolve_config(&opts.algo, &opts.env, opts.config.as_deref())?;
     let has_run = RUN_FILES.iter().any(|f| out.join(f).exists());
     let csv_path = out.join("progress.csv");
     let config_path = out.join("config.json");
@@ -72,6 +73,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
         let saved = std::fs::read_to_string(&config_path).map_err(|e| NlbacError::io(&config_path, e))?;
         let saved_cfg: serde_json::Value =
             serde_json::from_str(&saved).map_err(|e| NlbacError::json(config_path.display().to_string(), e))?;
+        let saved_cfg = migrate_saved_config(&opts.algo, saved_cfg);
         if saved_cfg != cfg {
             return Err(NlbacError::Config(format!(
                 "{} differs from the config given now; resume with the same --config",

@@ -7,12 +7,11 @@
 //! network's inputs before and after the step), and the maps between the
 //! unscaled *state* and the scaled *observation*.
 //!
-//! The only environment so far is [`CarFollowing`], the paper's "Simulated
-//! Car Following" task reproduced bit for bit in `f64` (see
-//! [`car_following`]). [`make_env`] builds an environment from its CLI name,
-//! [`replay`] steps an environment through a recorded action sequence
-//! (the `nlbac replay` sub-command), and [`signals`] computes reward and
-//! costs of a predicted transition in closed form (for learned models).
+//! Environments belong to tasks ([`crate::task`]); [`make_env`] builds the
+//! environment of a registered task from its CLI name, [`replay`] steps an
+//! environment through a recorded action sequence (the `nlbac replay`
+//! sub-command), and [`signals`] defines the closed-form reward and costs of
+//! a predicted transition (for learned models).
 //!
 //! Conventions shared by all environments:
 //! - states are unscaled (SI units: metres, m/s) and `f64`;
@@ -21,19 +20,12 @@
 //! - `done` is a time-limit truncation (`steps >= max_steps`), `terminated`
 //!   a true terminal state; stepping past `max_steps` is allowed.
 
-pub mod car_following;
 pub mod replay;
 pub mod signals;
 
 pub use signals::{make_signals, Signals, TransitionSignals};
-pub use car_following::{
-    gap_3_4, gap_4_5, lyapunov_input, CarFollowing, D_DESIRED, POS_SCALE, VEL_SCALE, VIOLATION_GAP,
-};
 
-use crate::{NlbacError, Result};
-
-/// The CLI names accepted by [`make_env`].
-pub const ENV_NAMES: &[&str] = &[car_following::NAME];
+use crate::Result;
 
 /// Static facts about an environment.
 #[derive(Clone, Debug, PartialEq)]
@@ -126,15 +118,9 @@ pub trait Env: Send {
     fn obs_to_state_f32(&self, obs: &[f32]) -> Vec<f32>;
 }
 
-/// Build an environment by its CLI name (see [`ENV_NAMES`]).
+/// The environment of the registered task `name` ([`crate::task::lookup`]).
 ///
-/// An unknown name gives [`NlbacError::InvalidArgument`] listing the known names.
+/// An unknown name gives [`crate::NlbacError::InvalidArgument`] listing the known names.
 pub fn make_env(name: &str) -> Result<Box<dyn Env>> {
-    match name {
-        car_following::NAME => Ok(Box::new(CarFollowing::new())),
-        other => Err(NlbacError::InvalidArgument(format!(
-            "unknown environment {other:?}; known environments: {}",
-            ENV_NAMES.join(", ")
-        ))),
-    }
+    crate::task::lookup(name)?.make_env()
 }

@@ -12,7 +12,6 @@
 //! length `act_dim`), and, as in `step`, every signal is measured on the NEW
 //! state (`next_state`); the reward's control penalty uses the action.
 
-use super::car_following::{self, CarFollowing};
 use crate::error::{NlbacError, Result};
 
 /// The per-step signals of one transition (the fields of [`super::Step`]
@@ -38,19 +37,13 @@ pub trait TransitionSignals: Send {
     fn signals(&self, state: &[f64], action: &[f64], next_state: &[f64]) -> Result<Signals>;
 }
 
-/// The signal function of the environment named `name` (see [`super::ENV_NAMES`]).
+/// The signal function of the registered task `name` ([`crate::task::Task::signals`]).
 pub fn make_signals(name: &str) -> Result<Box<dyn TransitionSignals>> {
-    match name {
-        car_following::NAME => Ok(Box::new(CarFollowing::new())),
-        other => Err(NlbacError::InvalidArgument(format!(
-            "unknown environment {other:?}; known environments: {}",
-            super::ENV_NAMES.join(", ")
-        ))),
-    }
+    crate::task::lookup(name)?.signals()
 }
 
 /// Check `v` has length `n` and finite entries; `what` names it in errors.
-pub(crate) fn check_vector(what: &str, v: &[f64], n: usize) -> Result<()> {
+pub fn check_vector(what: &str, v: &[f64], n: usize) -> Result<()> {
     if v.len() != n {
         return Err(NlbacError::shape(what, n, v.len()));
     }

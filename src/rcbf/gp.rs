@@ -15,7 +15,7 @@
 //!
 //! Hyperparameters. The original's priors pin two of the three: the
 //! lengthscale ~ N(1e5, 1e-5) and the outputscale ~ N(s_i + 1e-6, 1e-5)
-//! (`s_i` = [`MAX_STD`]) have standard deviations of 1e-5, so 70 Adam steps
+//! (`s_i` = the task's prior std) have standard deviations of 1e-5, so 70 Adam steps
 //! of size ~0.1 cannot move them; they are **pinned** here at those values.
 //! The noise has no prior (only the bound `noise >= 1e-4`), so it is
 //! **fitted**: the exact log marginal likelihood is maximised over
@@ -35,10 +35,6 @@
 use faer::{Col, Mat, Side};
 
 use crate::error::{NlbacError, Result};
-
-/// The outputscale prior means of the original, per car-following state
-/// dimension `[p1 v1 ... p5 v5]`: 0.2 for velocities, 0 for positions.
-pub const MAX_STD: [f64; 10] = [0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2];
 
 /// The lengthscale the original's prior N(1e5, 1e-5) pins.
 pub const PINNED_LENGTHSCALE: f64 = 1e5;

@@ -1,12 +1,12 @@
 //! The safety layer as SAC-RCBF runs it: the GP disturbance model, the ring
 //! buffer of its labels with the original's refit schedule, and the CBF-QP.
 //!
-//! Labels `(x, d)` ([`super::cars::disturbance_label`]) are collected on
+//! Labels `(x, d)` ([`super::RobustCbfModel::disturbance_label`]) are collected on
 //! every `label_every`-th environment step of the first `label_episodes`
 //! episodes into a ring buffer of `capacity`; after every `capacity / 10`
 //! appended labels the GPs are rebuilt from scratch on the whole buffer
 //! (`../shared/spec/baselines.md` §3.3). Before the first fit the model is
-//! the prior (mean 0, std [`super::gp::MAX_STD`]).
+//! the prior (mean 0, std [`super::RobustCbfModel::prior_std`]).
 //!
 //! A checkpoint holds the buffer, the last fit's training data and its
 //! fitted noises (`<prefix>.data.*`, `<prefix>.fit.*`), so a restored layer
@@ -17,19 +17,21 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-use super::cars::{self, CbfQpConfig};
-use super::gp::{DisturbanceGp, MAX_STD};
+use std::sync::Arc;
+
+use super::gp::DisturbanceGp;
 use super::qp::QpSolution;
+use super::RobustCbfModel;
 use crate::checkpoint::Checkpoint;
-use crate::env::car_following::STATE_DIM;
 use crate::error::{NlbacError, Result};
 
 /// The safety layer's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyLayerConfig {
-    /// The CBF-QP constants (ours by default; see [`CbfQpConfig::retuned`]).
-    pub qp: CbfQpConfig,
+    /// The task's CBF-QP constants, read by the task's
+    /// [`crate::task::Task::robust_cbf`] (its per-task defaults fill them in).
+    pub qp: Value,
     /// GP label ring-buffer size (`gp_model_size`; 2000 as Mod-RL-RCBF).
     pub gp_capacity: usize,
     /// A label every this many environment steps (the original: 2).
@@ -40,14 +42,16 @@ pub struct SafetyLayerConfig {
 
 impl Default for SafetyLayerConfig {
     fn default() -> Self {
-        Self { qp: CbfQpConfig::retuned(), gp_capacity: 2000, label_every: 2, label_episodes: 100 }
+        Self { qp: json!({}), gp_capacity: 2000, label_every: 2, label_episodes: 100 }
     }
 }
 
 impl SafetyLayerConfig {
     /// Check the settings; the error names the bad field.
     pub fn validate(&self) -> Result<()> {
-        self.qp.validate()?;
+        if !self.qp.is_object() {
+            return Err(NlbacError::Config(format!("safety `qp` must be a JSON object, got {}", self.qp)));
+        }
         if self.gp_capacity < 20 || self.label_every == 0 {
             return Err(NlbacError::Config("safety `gp_capacity` must be >= 20 and `label_every` >= 1".into()));
         }
@@ -56,9 +60,11 @@ impl SafetyLayerConfig {
 }
 
 /// The GP, its labels and the QP.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct SafetyLayer {
     cfg: SafetyLayerConfig,
+    model: Arc<dyn RobustCbfModel>,
+    state_dim: usize,
     gp: DisturbanceGp,
     inputs: Vec<f64>,
     targets: Vec<f64>,
@@ -71,12 +77,16 @@ pub struct SafetyLayer {
 }
 
 impl SafetyLayer {
-    /// A layer with no labels (the GP prior) for the action box `[u_min, u_max]`.
-    pub fn new(cfg: SafetyLayerConfig, u_min: f64, u_max: f64) -> Result<Self> {
+    /// A layer with no labels (the GP prior) of the task's `model` for the
+    /// action box `[u_min, u_max]`.
+    pub fn new(cfg: SafetyLayerConfig, model: Arc<dyn RobustCbfModel>, u_min: f64, u_max: f64) -> Result<Self> {
         cfg.validate()?;
-        let n = cfg.gp_capacity * STATE_DIM;
+        let state_dim = model.state_dim();
+        let n = cfg.gp_capacity * state_dim;
         Ok(Self {
-            gp: DisturbanceGp::new(MAX_STD.to_vec()),
+            gp: DisturbanceGp::new(model.prior_std()),
+            model,
+            state_dim,
             inputs: vec![0.0; n],
             targets: vec![0.0; n],
             len: 0,
@@ -94,6 +104,11 @@ impl SafetyLayer {
         &self.cfg
     }
 
+    /// The task's model.
+    pub fn model(&self) -> &dyn RobustCbfModel {
+        self.model.as_ref()
+    }
+
     /// The GP.
     pub fn gp(&self) -> &DisturbanceGp {
         &self.gp
@@ -108,7 +123,7 @@ impl SafetyLayer {
     /// and the QP solution (its active set and affine coefficients).
     pub fn filter(&self, state: &[f64], u_nom: f64) -> Result<(f64, QpSolution)> {
         let sigma = self.gp.predict(state)?.std;
-        cars::filter(&self.cfg.qp, state, &sigma, u_nom, self.u_min, self.u_max)
+        self.model.filter(state, &sigma, u_nom, self.u_min, self.u_max)
     }
 
     /// Whether a label is due at global step `total_steps` of episode `episode`.
@@ -118,15 +133,19 @@ impl SafetyLayer {
 
     /// Append the label of one transition; refits when due. Returns whether it refitted.
     pub fn add_label(&mut self, state: &[f64], u: f64, next_state: &[f64], t: f64, dt: f64) -> Result<bool> {
-        let d = cars::disturbance_label(state, u, next_state, t, dt)?;
-        let at = self.position * STATE_DIM;
-        self.inputs[at..at + STATE_DIM].copy_from_slice(state);
-        self.targets[at..at + STATE_DIM].copy_from_slice(&d);
+        let d = self.model.disturbance_label(state, u, next_state, t, dt)?;
+        let sd = self.state_dim;
+        if state.len() != sd || d.len() != sd {
+            return Err(NlbacError::shape("safety-layer label", sd, state.len().max(d.len())));
+        }
+        let at = self.position * sd;
+        self.inputs[at..at + sd].copy_from_slice(state);
+        self.targets[at..at + sd].copy_from_slice(&d);
         self.position = (self.position + 1) % self.cfg.gp_capacity;
         self.len = (self.len + 1).min(self.cfg.gp_capacity);
         self.since_fit += 1;
         if self.since_fit >= self.cfg.gp_capacity / 10 && self.len >= 2 {
-            let n = self.len * STATE_DIM;
+            let n = self.len * sd;
             let (x, y) = (self.inputs[..n].to_vec(), self.targets[..n].to_vec());
             self.gp.fit(&x, &y, None)?;
             self.since_fit = 0;
@@ -138,17 +157,17 @@ impl SafetyLayer {
 
     /// The layer's tensors under `prefix` (f64).
     pub fn export(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
-        let dev = Device::Cpu;
-        let n = self.len * STATE_DIM;
+        let (dev, sd) = (Device::Cpu, self.state_dim);
+        let n = self.len * sd;
         let mut out = vec![
-            (format!("{prefix}.data.inputs"), Tensor::from_vec(self.inputs[..n].to_vec(), (self.len, STATE_DIM), &dev)?),
-            (format!("{prefix}.data.targets"), Tensor::from_vec(self.targets[..n].to_vec(), (self.len, STATE_DIM), &dev)?),
+            (format!("{prefix}.data.inputs"), Tensor::from_vec(self.inputs[..n].to_vec(), (self.len, sd), &dev)?),
+            (format!("{prefix}.data.targets"), Tensor::from_vec(self.targets[..n].to_vec(), (self.len, sd), &dev)?),
         ];
         if let (Some((x, y)), Some(h)) = (self.gp.training_data(), self.gp.hyper()) {
-            let m = x.len() / STATE_DIM;
-            out.push((format!("{prefix}.fit.inputs"), Tensor::from_vec(x.to_vec(), (m, STATE_DIM), &dev)?));
-            out.push((format!("{prefix}.fit.targets"), Tensor::from_vec(y.to_vec(), (m, STATE_DIM), &dev)?));
-            out.push((format!("{prefix}.fit.noise"), Tensor::from_vec(h.noise.clone(), STATE_DIM, &dev)?));
+            let m = x.len() / sd;
+            out.push((format!("{prefix}.fit.inputs"), Tensor::from_vec(x.to_vec(), (m, sd), &dev)?));
+            out.push((format!("{prefix}.fit.targets"), Tensor::from_vec(y.to_vec(), (m, sd), &dev)?));
+            out.push((format!("{prefix}.fit.noise"), Tensor::from_vec(h.noise.clone(), sd, &dev)?));
         }
         Ok(out)
     }
@@ -171,19 +190,20 @@ impl SafetyLayer {
         let values = |name: &str, shape: &[usize]| -> Result<Vec<f64>> {
             Ok(ck.tensor(&format!("{prefix}.{name}"), shape)?.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
         };
-        let n = len * STATE_DIM;
-        self.inputs[..n].copy_from_slice(&values("data.inputs", &[len, STATE_DIM])?);
-        self.targets[..n].copy_from_slice(&values("data.targets", &[len, STATE_DIM])?);
+        let sd = self.state_dim;
+        let n = len * sd;
+        self.inputs[..n].copy_from_slice(&values("data.inputs", &[len, sd])?);
+        self.targets[..n].copy_from_slice(&values("data.targets", &[len, sd])?);
         self.len = len;
         self.position = position;
         self.since_fit = count("since_fit")? as usize;
         self.fits = count("fits")?;
-        self.gp = DisturbanceGp::new(MAX_STD.to_vec());
+        self.gp = DisturbanceGp::new(self.model.prior_std());
         if let Some(t) = ck.get(&format!("{prefix}.fit.inputs")) {
             let m = t.dims().first().copied().unwrap_or(0);
-            let x = values("fit.inputs", &[m, STATE_DIM])?;
-            let y = values("fit.targets", &[m, STATE_DIM])?;
-            let noise = values("fit.noise", &[STATE_DIM])?;
+            let x = values("fit.inputs", &[m, sd])?;
+            let y = values("fit.targets", &[m, sd])?;
+            let noise = values("fit.noise", &[sd])?;
             self.gp.fit(&x, &y, Some(&noise)).map_err(|e| NlbacError::checkpoint(path, format!("its GP does not refit: {e}")))?;
         }
         Ok(())

@@ -40,10 +40,10 @@ pub fn parse_config(config: &Value) -> Result<MbppoLagConfig> {
     crate::algo::parse_config_with(MBPPO_LAG, config, MbppoLagConfig::validate)
 }
 
-/// The full config as JSON: the defaults, overridden by the JSON `text`
-/// (`(text, context for errors)`) if given.
-pub fn resolve_config(text: Option<(&str, &str)>) -> Result<Value> {
-    crate::algo::resolve_config_with(MBPPO_LAG, text, MbppoLagConfig::validate)
+/// The full config as JSON: the defaults with the JSON `layers`
+/// (`(value, context for errors)`: per-task defaults, the user's file) laid over them.
+pub fn resolve_config(layers: &[(Value, String)]) -> Result<Value> {
+    crate::algo::resolve_config_with(MBPPO_LAG, layers, MbppoLagConfig::validate)
 }
 
 /// A fresh run on the environment named `env`.

@@ -25,8 +25,10 @@ use crate::nn::{soft_update, Init, Mlp, TanhGaussianPolicy};
 use crate::ode::NeuralOde;
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::{standard_normal_f32, SeedRng};
+use crate::task::StateMap;
 
-/// What the agent needs to know about the task.
+/// What the agent needs to know about the environment (the NODE's state
+/// width comes from the task's [`StateMap`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct AgentSpec {
     /// Observation width (= state width for NLBAC's NODE).
@@ -39,9 +41,6 @@ pub struct AgentSpec {
     pub action_high: f64,
     /// Control interval, seconds.
     pub dt: f64,
-    /// `state = obs * obs_scale` element-wise (car following: 100 for
-    /// positions, 30 for velocities); the NODE runs on the state.
-    pub obs_scale: Vec<f64>,
     /// Lyapunov-net input width.
     pub lyapunov_dim: usize,
 }
@@ -161,19 +160,17 @@ pub struct NlbacAgent {
     pub penalty: Penalty,
     /// The global update counter.
     pub updates: u64,
-    obs_scale: Tensor,
+    state_map: Box<dyn StateMap>,
 }
 
 impl NlbacAgent {
     /// A fresh agent; the networks are drawn from `rng` in a fixed order
     /// (critic, Lyapunov net, primary policy, backup policy, NODE; targets are
     /// copies). `constraints` is the full list (the primary keeps all, the
-    /// backup only those of kind `Safety`).
-    pub fn new(cfg: NlbacConfig, spec: AgentSpec, constraints: Vec<Box<dyn Constraint>>, rng: &mut SeedRng) -> Result<Self> {
+    /// backup only those of kind `Safety`); `state_map` maps observations to
+    /// the NODE's state and back.
+    pub fn new(cfg: NlbacConfig, spec: AgentSpec, constraints: Vec<Box<dyn Constraint>>, state_map: Box<dyn StateMap>, rng: &mut SeedRng) -> Result<Self> {
         cfg.validate()?;
-        if spec.obs_scale.len() != spec.obs_dim {
-            return Err(NlbacError::shape("AgentSpec.obs_scale", spec.obs_dim, spec.obs_scale.len()));
-        }
         if constraints.is_empty() {
             return Err(NlbacError::Config("NLBAC needs at least one constraint".into()));
         }
@@ -185,7 +182,7 @@ impl NlbacAgent {
         let lyapunov_target = lyapunov.duplicate()?;
         let policy_p = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
         let policy_b = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
-        let node = NeuralOde::new(o, a, &cfg.node_hidden, spec.dt, cfg.node_solver, rng)?;
+        let node = NeuralOde::new(state_map.state_dim(), a, &cfg.node_hidden, spec.dt, cfg.node_solver, rng)?;
 
         let all: Vec<usize> = (0..constraints.len()).collect();
         let safety: Vec<usize> = all.iter().copied().filter(|&i| constraints[i].kind() == ConstraintKind::Safety).collect();
@@ -205,12 +202,11 @@ impl NlbacAgent {
         };
         let primary = controller(policy_p, all, "policy")?;
         let backup = controller(policy_b, safety, "backup_policy")?;
-        let scale: Vec<f32> = spec.obs_scale.iter().map(|&s| s as f32).collect();
         Ok(Self {
             lyapunov_opt: Adam::new(named("lyapunov", &lyapunov), AdamConfig::with_lr(cfg.lyapunov_lr)),
             node_opt: Adam::new(named("node", &node), AdamConfig::with_lr(cfg.node_lr)),
             penalty: Penalty(cfg.lagrangian.penalty_init),
-            obs_scale: Tensor::from_vec(scale, (1, spec.obs_dim), &Device::Cpu)?,
+            state_map,
             cfg,
             spec,
             primary,
@@ -254,14 +250,19 @@ impl NlbacAgent {
         self.constraints.iter().map(|c| c.horizon()).max().unwrap_or(1)
     }
 
-    /// `state = obs * scale` `(B, n)` (f32, as the reference's float32 multiply).
+    /// The task's observation -> NODE-state map, `(B, obs_dim) -> (B, n)`.
     pub fn obs_to_state(&self, obs: &Tensor) -> Result<Tensor> {
-        Ok(obs.broadcast_mul(&self.obs_scale)?)
+        self.state_map.obs_to_state(obs)
     }
 
-    /// `obs = state / scale` `(B, n)` (f32 division, as the reference).
+    /// The task's NODE-state -> observation map, `(B, n) -> (B, obs_dim)`.
     pub fn state_to_obs(&self, state: &Tensor) -> Result<Tensor> {
-        Ok(state.broadcast_div(&self.obs_scale)?)
+        self.state_map.state_to_obs(state)
+    }
+
+    /// The SAC target entropy: the configured one, or `-act_dim`.
+    pub fn target_entropy(&self) -> f64 {
+        self.cfg.target_entropy.unwrap_or(-(self.spec.act_dim as f64))
     }
 
     /// One full-batch Adam step of the NODE on `nb` (observations are mapped
@@ -324,7 +325,7 @@ impl NlbacAgent {
         self.backup.actor.policy_step(&loss_b, k, "backup_policy")?;
 
         // 7. Temperatures, primary then backup.
-        let target_entropy = self.cfg.target_entropy;
+        let target_entropy = self.target_entropy();
         let alpha_loss_p = self.primary.actor.temperature_step(&pi.log_prob, target_entropy, k, "log_alpha")?;
         let alpha_loss_b = self.backup.actor.temperature_step(&pi_b.log_prob, target_entropy, k, "backup_log_alpha")?;
 
@@ -383,9 +384,9 @@ impl NlbacAgent {
         }
         times.truncate(horizon);
         let ctrl = if primary { &self.primary } else { &self.backup };
-        let obs_scale = &self.obs_scale;
+        let state_map = &self.state_map;
         let mut policy = |j: usize, xj: &Tensor| -> Result<Tensor> {
-            let obs = xj.detach().broadcast_div(obs_scale)?;
+            let obs = state_map.state_to_obs(&xj.detach())?;
             Ok(ctrl.actor.policy.sample(&obs, &rollout_noise[j - 1])?.action.detach())
         };
         let (states, actions) = self.node.rollout(x, action, &times, &mut policy)?;

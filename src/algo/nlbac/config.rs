@@ -1,15 +1,22 @@
-//! NLBAC's hyperparameters.
+//! NLBAC's hyperparameters: the agent's, and the task's in the `task` section.
 //!
-//! Defaults are the authors' reference run on Simulated Car Following
-//! (`../shared/spec/nlbac.md`, the README flags `--gamma_b 0.5
-//! --updates_per_step 2 --batch_size 256 --start_steps 200`). Where the paper
-//! and the reference differ, the reference wins; each such field says so.
+//! The agent's defaults are the authors' reference run (`spec/nlbac.md`, the
+//! README flags `--updates_per_step 2 --batch_size 256 --start_steps 200`).
+//! Where the paper and the reference differ, the reference wins; each such
+//! field says so. The task's constants (CBF gains and margins, the CLF rate,
+//! the switching rule) are the task's to define and validate
+//! ([`crate::task::Task::nlbac_parts`]); its per-task defaults fill the
+//! `task` section of a resolved config.
 
 use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
 
 use crate::error::{NlbacError, Result};
 use crate::lagrange::AugmentedLagrangianConfig;
 use crate::ode::SolverKind;
+
+/// Top-level keys of the layout before the task seam that now live in `task`.
+const LEGACY_TASK_KEYS: [&str; 4] = ["gamma_b", "clf_beta", "cbf_margin", "backup"];
 
 /// Which time input the NODE memory stores for the transition of step `k`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -61,44 +68,19 @@ pub struct NlbacConfig {
     /// Temperature used by the very first update (the reference's `--alpha` default);
     /// afterwards `alpha = exp(log_alpha)` with `log_alpha` starting at 0.
     pub initial_alpha: f64,
-    /// SAC target entropy (`-act_dim`).
-    pub target_entropy: f64,
-    /// Linear class-K gain of both CBF levels.
-    pub gamma_b: f64,
-    /// CLF decrease rate `beta` in `L(z1) - L(z) + beta L(z) <= 0`.
-    pub clf_beta: f64,
-    /// CBF safety margin `delta` in `h = gap - delta`, metres (violations count below 2.5 m).
-    pub cbf_margin: f64,
-    /// Target gap of the CLF stage cost, metres (the env's desired region centre).
-    pub desired_gap: f64,
+    /// SAC target entropy; `None` (JSON `null`) means `-act_dim`, which the
+    /// resolved config of a run writes out.
+    pub target_entropy: Option<f64>,
     /// Replay capacity of both memories (never evicts in 200 episodes).
     pub replay_capacity: usize,
     /// Xavier-uniform gain of the policies, critics and Lyapunov net.
     pub init_gain: f64,
     /// Augmented-Lagrangian schedule shared by both controllers.
     pub lagrangian: AugmentedLagrangianConfig,
-    /// Backup switching rule.
-    pub backup: BackupSwitchConfig,
-}
-
-/// The car-following backup switching rule (see [`crate::algo::nlbac::CarFollowingSwitch`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct BackupSwitchConfig {
-    /// Whether the backup controller may take over at all.
-    pub enabled: bool,
-    /// Gap threshold, metres: a gap below it counts as unsafe.
-    pub unsafe_gap: f64,
-    /// The backup hands back after at most this many steps.
-    pub max_steps: usize,
-    /// ... or after at least this many steps once both gaps exceed `unsafe_gap`.
-    pub min_steps: usize,
-}
-
-impl Default for BackupSwitchConfig {
-    fn default() -> Self {
-        Self { enabled: true, unsafe_gap: 2.5, max_steps: 15, min_steps: 5 }
-    }
+    /// The task's parameters (constraint constants, switching rule): a JSON
+    /// object the task reads and validates ([`crate::task::Task::nlbac_parts`]);
+    /// `{}` takes the task's defaults, which a resolved config writes out.
+    pub task: Value,
 }
 
 impl Default for NlbacConfig {
@@ -121,15 +103,11 @@ impl Default for NlbacConfig {
             alpha_lr: 3e-4,
             node_lr: 1e-3,
             initial_alpha: 0.2,
-            target_entropy: -1.0,
-            gamma_b: 0.5,
-            clf_beta: 0.15,
-            cbf_margin: 4.5,
-            desired_gap: 9.5,
+            target_entropy: None,
             replay_capacity: 10_000_000,
             init_gain: 1.0,
             lagrangian: AugmentedLagrangianConfig::default(),
-            backup: BackupSwitchConfig::default(),
+            task: json!({}),
         }
     }
 }
@@ -137,10 +115,43 @@ impl Default for NlbacConfig {
 impl NlbacConfig {
     /// Parse a JSON config; missing fields take their defaults (at every
     /// depth, [`crate::algo::config_over_defaults`]), unknown ones are errors.
+    /// A config in the layout before the task seam is migrated first
+    /// ([`NlbacConfig::migrate_legacy`]).
     pub fn from_json(text: &str, context: &str) -> Result<Self> {
-        let cfg: Self = crate::algo::config_over_defaults(text, context)?;
+        let mut value: Value = serde_json::from_str(text).map_err(|e| NlbacError::json(context, e))?;
+        Self::migrate_legacy(&mut value);
+        let cfg: Self = crate::algo::config_over_defaults(&value.to_string(), context)?;
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// A config from a resolved or saved JSON value (a checkpoint's, a run's
+    /// `config.json`), migrated first; errors name `context`.
+    pub fn from_value(value: &Value, context: &str) -> Result<Self> {
+        let mut value = value.clone();
+        Self::migrate_legacy(&mut value);
+        let cfg: Self = serde_json::from_value(value).map_err(|e| NlbacError::json(context, e))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Move the keys of the layout before the task seam into `task`: the
+    /// task constants `gamma_b`, `clf_beta`, `cbf_margin` and the switching
+    /// rule `backup` stood at the top level (and `desired_gap`,
+    /// which nothing read, is dropped). A config without them is unchanged.
+    pub fn migrate_legacy(value: &mut Value) {
+        let Some(top) = value.as_object_mut() else { return };
+        let moved: Vec<(String, Value)> = LEGACY_TASK_KEYS.iter().filter_map(|&k| top.remove(k).map(|v| (k.to_string(), v))).collect();
+        top.remove("desired_gap");
+        if moved.is_empty() {
+            return;
+        }
+        let task = top.entry("task").or_insert_with(|| json!({}));
+        if let Some(task) = task.as_object_mut() {
+            for (k, v) in moved {
+                task.entry(k).or_insert(v);
+            }
+        }
     }
 
     /// Reject values that cannot work, naming the field.
@@ -179,8 +190,19 @@ impl NlbacConfig {
         if self.replay_capacity < self.batch_size {
             return bad("replay_capacity", "must hold at least one batch");
         }
-        if self.backup.min_steps > self.backup.max_steps {
-            return bad("backup.min_steps", "must not exceed backup.max_steps");
+        if self.updates_per_step == 0 {
+            return bad("updates_per_step", "must be at least 1");
+        }
+        if !(self.init_gain > 0.0 && self.init_gain.is_finite()) {
+            return bad("init_gain", "must be positive and finite");
+        }
+        if let Some(h) = self.target_entropy {
+            if !h.is_finite() {
+                return bad("target_entropy", "must be finite (or null for -act_dim)");
+            }
+        }
+        if !self.task.is_object() {
+            return bad("task", "must be a JSON object");
         }
         self.lagrangian.validate()
     }

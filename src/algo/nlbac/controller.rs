@@ -6,23 +6,22 @@ use std::borrow::Borrow;
 use candle_core::{Device, Tensor};
 
 use super::agent::NlbacAgent;
-use super::switch::{Acting, BackupSwitch, CarFollowingSwitch};
+use super::switch::{Acting, BackupSwitch};
 use crate::algo::Controller;
 use crate::env::Step;
 use crate::error::Result;
 use crate::rng::{standard_normal_f32, SeedRng};
 
 /// The primary and backup policies of an agent (owned or borrowed) with the
-/// car-following switching rule.
+/// task's switching rule.
 pub struct NlbacController<A: Borrow<NlbacAgent>> {
     agent: A,
-    switch: CarFollowingSwitch,
+    switch: Box<dyn BackupSwitch>,
 }
 
 impl<A: Borrow<NlbacAgent>> NlbacController<A> {
-    /// Controllers of `agent`, switching by the agent's configured rule.
-    pub fn new(agent: A) -> Self {
-        let switch = CarFollowingSwitch::new(agent.borrow().config().backup.clone());
+    /// Controllers of `agent`, switching by `switch` (the task's rule, as in training).
+    pub fn new(agent: A, switch: Box<dyn BackupSwitch>) -> Self {
         Self { agent, switch }
     }
 }

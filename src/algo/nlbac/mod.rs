@@ -4,7 +4,7 @@
 //!
 //! - [`config`]: every hyperparameter, defaults = the authors' reference run.
 //! - [`agent`]: networks, optimizers and one update (randomness from outside).
-//! - [`switch`]: the backup switching rule (a trait; car following's rule).
+//! - [`switch`]: the backup switching rule (a trait, supplied by the task; [`NeverSwitch`]).
 //! - [`controller`]: the trained primary + backup policies acting together.
 //! - [`train`]: the training loop, checkpoints and resumption.
 
@@ -17,6 +17,6 @@ pub mod train;
 
 pub use agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
 pub use controller::NlbacController;
-pub use config::{BackupSwitchConfig, NlbacConfig, NodeTime};
-pub use switch::{Acting, BackupSwitch, CarFollowingSwitch};
+pub use config::{NlbacConfig, NodeTime};
+pub use switch::{Acting, BackupSwitch, NeverSwitch};
 pub use train::NlbacTrainer;

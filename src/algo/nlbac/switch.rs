@@ -1,13 +1,15 @@
 //! When the backup controller takes over.
 //!
-//! The rule is task-specific, so it is a small trait. [`CarFollowingSwitch`]
-//! is the reference's rule: after a primary step, hand over to the backup
-//! when the rear gap `p4 - p5` is below `unsafe_gap` while the CLF target is
-//! reached (`|d - 9.5| < 0.5`), i.e. when safety and stability conflict; the
-//! backup hands back after `max_steps`, or after at least `min_steps` once
-//! both gaps exceed `unsafe_gap`.
+//! The rule is task-specific, so it is a small trait that a task supplies
+//! ([`crate::task::NlbacTaskParts::switch`]); [`NeverSwitch`] is the rule of
+//! a task without a backup. The trainer and the controller both ask the rule
+//! who acts before each step and show it each step taken. A rule describes
+//! itself ([`BackupSwitch::describe`]: its name and parameters) and that
+//! description is stored in every NLBAC checkpoint, so a controller rebuilt
+//! from the file can be checked to switch as in training.
 
-use super::config::BackupSwitchConfig;
+use serde_json::{json, Value};
+
 use crate::env::Step;
 
 /// Which controller acts.
@@ -29,58 +31,28 @@ pub trait BackupSwitch: Send {
     fn observe(&mut self, step: &Step);
     /// Steps taken by the backup in the current episode.
     fn backup_steps(&self) -> usize;
+    /// The rule's name and parameters, as JSON (`{"rule": ..., ...}`).
+    fn describe(&self) -> Value;
 }
 
-/// The reference's rule for Simulated Car Following; gaps are read from the
-/// new observation times 100 (positions are observed divided by 100).
-pub struct CarFollowingSwitch {
-    cfg: BackupSwitchConfig,
-    acting: Acting,
-    streak: usize,
-    episode_backup_steps: usize,
-}
+/// The rule of a task without a backup: the primary always acts.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NeverSwitch;
 
-impl CarFollowingSwitch {
-    /// A switch with the given thresholds.
-    pub fn new(cfg: BackupSwitchConfig) -> Self {
-        Self { cfg, acting: Acting::Primary, streak: 0, episode_backup_steps: 0 }
-    }
-}
-
-impl BackupSwitch for CarFollowingSwitch {
-    fn reset(&mut self) {
-        self.acting = Acting::Primary;
-        self.streak = 0;
-        self.episode_backup_steps = 0;
-    }
+impl BackupSwitch for NeverSwitch {
+    fn reset(&mut self) {}
 
     fn acting(&self) -> Acting {
-        self.acting
+        Acting::Primary
     }
 
-    fn observe(&mut self, step: &Step) {
-        let gap_front = step.obs[4] * 100.0 - step.obs[6] * 100.0;
-        let gap_rear = step.obs[6] * 100.0 - step.obs[8] * 100.0;
-        let unsafe_gap = self.cfg.unsafe_gap;
-        match self.acting {
-            Acting::Primary => {
-                if self.cfg.enabled && gap_rear < unsafe_gap && step.reached {
-                    self.acting = Acting::Backup;
-                }
-            }
-            Acting::Backup => {
-                self.streak += 1;
-                self.episode_backup_steps += 1;
-                let both_safe = gap_front > unsafe_gap && gap_rear > unsafe_gap;
-                if self.streak >= self.cfg.max_steps || (self.streak >= self.cfg.min_steps && both_safe) {
-                    self.acting = Acting::Primary;
-                    self.streak = 0;
-                }
-            }
-        }
-    }
+    fn observe(&mut self, _step: &Step) {}
 
     fn backup_steps(&self) -> usize {
-        self.episode_backup_steps
+        0
+    }
+
+    fn describe(&self) -> Value {
+        json!({ "rule": "never" })
     }
 }

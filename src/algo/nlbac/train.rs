@@ -7,7 +7,11 @@
 //! the action box (also while the backup acts); afterwards the acting
 //! controller samples stochastically. The primary memory stores a transition
 //! only while the primary acts; the NODE memory stores every transition.
-//! Every bootstrap mask is 1: the only `done` is the time limit.
+//! Bootstrap masks follow the task's [`MaskConvention`] (by default 0 at a
+//! true terminal, 1 at a time-limit truncation). Constraints, the switching
+//! rule, the observation/state map and the masks come from the task
+//! ([`crate::task::Task::nlbac_parts`]); the checkpoint records the switching
+//! rule's description.
 //!
 //! Randomness: one [`SeedRng`] per run, seeded by the run seed, draws the
 //! initial weights, env resets, warm-up actions, acting noise, batch indices
@@ -26,11 +30,11 @@ use serde_json::{json, Value};
 
 use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
 use super::config::{NlbacConfig, NodeTime};
-use super::switch::{Acting, BackupSwitch, CarFollowingSwitch};
+use super::switch::{Acting, BackupSwitch};
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
 use crate::checkpoint::{self, CheckpointMeta};
-use crate::constraint::{car_following_constraints, Constraint};
-use crate::env::{make_env, Env};
+use crate::env::Env;
+use crate::task::{MaskConvention, NlbacTaskParts};
 use crate::error::{NlbacError, Result};
 use crate::algo::{EpisodeRecord, TrainingRun};
 use crate::record::Row;
@@ -88,6 +92,7 @@ pub struct NlbacTrainer {
     env: Box<dyn Env>,
     env_name: String,
     switch: Box<dyn BackupSwitch>,
+    masks: MaskConvention,
     memory: ReplayMemory,
     node_memory: ReplayMemory,
     rng: SeedRng,
@@ -100,47 +105,47 @@ pub struct NlbacTrainer {
     started: Instant,
 }
 
-/// The agent's view of an environment: dims, bounds and the obs -> state scale.
+/// The agent's view of an environment: dims, bounds and the control interval.
 pub fn agent_spec(env: &dyn Env) -> Result<AgentSpec> {
     let s = env.spec();
     let (low, high) = match (s.action_low.first(), s.action_high.first()) {
         (Some(l), Some(h)) if s.action_low.iter().all(|v| v == l) && s.action_high.iter().all(|v| v == h) => (*l, *h),
         _ => return Err(NlbacError::InvalidArgument(format!("env `{}`: NLBAC needs one action box for all dims", s.name))),
     };
-    let obs_scale = env.obs_to_state(&vec![1.0; s.obs_dim]);
-    Ok(AgentSpec {
-        obs_dim: s.obs_dim,
-        act_dim: s.act_dim,
-        action_low: low,
-        action_high: high,
-        dt: s.dt,
-        obs_scale,
-        lyapunov_dim: s.lyapunov_dim,
-    })
+    Ok(AgentSpec { obs_dim: s.obs_dim, act_dim: s.act_dim, action_low: low, action_high: high, dt: s.dt, lyapunov_dim: s.lyapunov_dim })
 }
 
-/// The default constraints of an environment, from the config's constants.
-pub fn default_constraints(env_name: &str, cfg: &NlbacConfig) -> Result<Vec<Box<dyn Constraint>>> {
-    match env_name {
-        crate::env::car_following::NAME => Ok(car_following_constraints(cfg.cbf_margin, cfg.gamma_b, cfg.clf_beta)),
-        other => Err(NlbacError::InvalidArgument(format!("no default NLBAC constraints for env `{other}`"))),
-    }
+/// The environment of the registered task `env_name` and NLBAC's task side
+/// built from the config's `task` section.
+pub fn task_setup(env_name: &str, cfg: &NlbacConfig) -> Result<(Box<dyn Env>, NlbacTaskParts)> {
+    let task = crate::task::lookup(env_name)?;
+    let env = task.make_env()?;
+    let parts = task.nlbac_parts(&cfg.task, env.spec())?;
+    Ok((env, parts))
+}
+
+/// A fresh agent for `env` with the task's `parts` (its constraints and
+/// state map), drawn from `rng`.
+pub fn build_agent(cfg: NlbacConfig, env: &dyn Env, parts: NlbacTaskParts, rng: &mut SeedRng) -> Result<(NlbacAgent, Box<dyn BackupSwitch>, MaskConvention)> {
+    let NlbacTaskParts { constraints, switch, state_map, masks } = parts;
+    let agent = NlbacAgent::new(cfg, agent_spec(env)?, constraints, state_map, rng)?;
+    Ok((agent, switch, masks))
 }
 
 impl NlbacTrainer {
-    /// A fresh run of `env` with `constraints`, seeded by `seed`.
-    pub fn new(cfg: NlbacConfig, env: Box<dyn Env>, constraints: Vec<Box<dyn Constraint>>, seed: u64) -> Result<Self> {
-        let spec = agent_spec(env.as_ref())?;
+    /// A fresh run of `env` with the task's `parts`, seeded by `seed`.
+    pub fn new(cfg: NlbacConfig, env: Box<dyn Env>, parts: NlbacTaskParts, seed: u64) -> Result<Self> {
         let mut rng = seeded(seed);
-        let dims = TransitionDims { obs: spec.obs_dim, act: spec.act_dim, lyapunov: spec.lyapunov_dim };
         let capacity = cfg.replay_capacity;
-        let switch = Box::new(CarFollowingSwitch::new(cfg.backup.clone()));
-        let agent = NlbacAgent::new(cfg, spec, constraints, &mut rng)?;
+        let (agent, switch, masks) = build_agent(cfg, env.as_ref(), parts, &mut rng)?;
+        let spec = agent.spec();
+        let dims = TransitionDims { obs: spec.obs_dim, act: spec.act_dim, lyapunov: spec.lyapunov_dim };
         Ok(Self {
             agent,
             env_name: env.spec().name.to_string(),
             env,
             switch,
+            masks,
             memory: ReplayMemory::new(dims, capacity),
             node_memory: ReplayMemory::new(dims, capacity),
             rng,
@@ -152,16 +157,21 @@ impl NlbacTrainer {
         })
     }
 
-    /// A fresh run on a named environment with its default constraints.
+    /// A fresh run on the registered task `env_name`, its parts built from
+    /// the config's `task` section.
     pub fn with_defaults(cfg: NlbacConfig, env_name: &str, seed: u64) -> Result<Self> {
-        let env = make_env(env_name)?;
-        let constraints = default_constraints(env_name, &cfg)?;
-        Self::new(cfg, env, constraints, seed)
+        let (env, parts) = task_setup(env_name, &cfg)?;
+        Self::new(cfg, env, parts, seed)
     }
 
-    /// Replace the backup switching rule.
+    /// Replace the backup switching rule (the checkpoint records the new one).
     pub fn set_switch(&mut self, switch: Box<dyn BackupSwitch>) {
         self.switch = switch;
+    }
+
+    /// The backup switching rule.
+    pub fn switch(&self) -> &dyn BackupSwitch {
+        self.switch.as_ref()
     }
 
     /// The run seed.
@@ -225,7 +235,7 @@ impl NlbacTrainer {
     ) -> Result<EpisodeRecord> {
         let names: Vec<String> = self.agent.constraints().iter().map(|c| c.name().to_string()).collect();
         let backup_names: Vec<String> = self.agent.backup.constraint_ids.iter().map(|&i| names[i].clone()).collect();
-        let dt = self.env.spec().dt;
+        let (dt, max_steps) = (self.env.spec().dt, self.env.spec().max_steps);
         let node_time = self.agent.config().node_time;
         self.switch.reset();
         let mut obs = self.env.reset(&mut self.rng)?;
@@ -251,7 +261,8 @@ impl NlbacTrainer {
             lyapunov_cost += step.lyapunov_cost;
             reached += step.reached as u64;
             let k = steps as f64;
-            let transition = |k: f64| Transition::from_step(&obs, &action, &step, k, dt);
+            let mask = self.masks.mask(&step, steps + 1, max_steps);
+            let transition = |k: f64| Transition::from_step(&obs, &action, &step, k, dt, mask);
             if acting == Acting::Primary {
                 self.memory.push(&transition(k))?;
             }
@@ -334,21 +345,23 @@ impl NlbacTrainer {
             "episode": self.episode,
             "rng": crate::rng::state_json(&self.rng),
             "wall_seconds": self.wall_seconds(),
+            "switch": self.switch.describe(),
         });
         checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
     }
 
-    /// Continue the run saved in `dir`; `cfg` must equal the saved config.
-    pub fn resume(cfg: NlbacConfig, env: Box<dyn Env>, constraints: Vec<Box<dyn Constraint>>, dir: &Path) -> Result<Self> {
+    /// Continue the run saved in `dir` with the task's `parts`; `cfg` must
+    /// equal the saved config, and the switching rule the saved one.
+    pub fn resume(cfg: NlbacConfig, env: Box<dyn Env>, parts: NlbacTaskParts, dir: &Path) -> Result<Self> {
         let path: PathBuf = dir.join(CHECKPOINT_FILE);
         let ck = checkpoint::load(&path)?;
         ck.expect_kind(ALGO, env.spec().name)?;
-        let saved: NlbacConfig = serde_json::from_value(ck.meta.config.clone())
-            .map_err(|e| NlbacError::checkpoint(&path, format!("its config does not parse: {e}")))?;
+        let saved = NlbacConfig::from_value(&ck.meta.config, &format!("{}: its config", path.display()))?;
         if saved != cfg {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }
-        let mut run = Self::new(cfg, env, constraints, ck.meta.seed)?;
+        check_switch(&ck, parts.switch.as_ref())?;
+        let mut run = Self::new(cfg, env, parts, ck.meta.seed)?;
         run.agent.import_all(&ck)?;
         let state = &ck.meta.state;
         run.rng = crate::rng::restore_state(state.get("rng").unwrap_or(&Value::Null), &path.display().to_string())?;
@@ -363,6 +376,18 @@ impl NlbacTrainer {
         run.memory = ReplayMemory::load(&dir.join(MEMORY_FILE), dims, capacity)?;
         run.node_memory = ReplayMemory::load(&dir.join(NODE_MEMORY_FILE), dims, capacity)?;
         Ok(run)
+    }
+}
+
+/// Check that `switch` is the rule the checkpoint `ck` was trained with
+/// (checkpoints from before the record was kept pass).
+pub fn check_switch(ck: &checkpoint::Checkpoint, switch: &dyn BackupSwitch) -> Result<()> {
+    match ck.meta.state.get("switch") {
+        Some(saved) if *saved != switch.describe() => Err(NlbacError::checkpoint(
+            &ck.path,
+            format!("was trained with the switching rule {saved}, not {}; build the controller with that rule", switch.describe()),
+        )),
+        _ => Ok(()),
     }
 }
 

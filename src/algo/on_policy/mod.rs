@@ -62,10 +62,10 @@ pub fn parse_config<A: ActorUpdate>(config: &Value) -> Result<A::Config> {
     crate::algo::parse_config_with(A::ALGO, config, A::validate)
 }
 
-/// `A`'s full config as JSON: the defaults, overridden by the JSON `text`
-/// (`(text, context for errors)`) if given.
-pub fn resolve_config<A: ActorUpdate>(text: Option<(&str, &str)>) -> Result<Value> {
-    crate::algo::resolve_config_with(A::ALGO, text, A::validate)
+/// `A`'s full config as JSON: the defaults with the JSON `layers`
+/// (`(value, context for errors)`: per-task defaults, the user's file) laid over them.
+pub fn resolve_config<A: ActorUpdate>(layers: &[(Value, String)]) -> Result<Value> {
+    crate::algo::resolve_config_with(A::ALGO, layers, A::validate)
 }
 
 /// A fresh run of `A` on the environment named `env`.

@@ -195,8 +195,7 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
             }
             let step = self.env.step(&action.env)?;
             self.agent.observe(&ctx, &action, &step)?;
-            let mut transition = Transition::from_step(&obs, &action.stored, &step, k, dt);
-            transition.mask = self.agent.mask(&step);
+            let transition = Transition::from_step(&obs, &action.stored, &step, k, dt, self.agent.mask(&step));
             self.memory.push(&transition)?;
             totals.add(&step);
             self.total_steps += 1;
@@ -291,10 +290,10 @@ pub fn parse_config<A: OffPolicyAgent>(config: &Value) -> Result<A::Config> {
     crate::algo::parse_config_with(A::ALGO, config, A::validate)
 }
 
-/// `A`'s full config as JSON: the defaults, overridden by the JSON `text`
-/// (`(text, context for errors)`) if given.
-pub fn resolve_config<A: OffPolicyAgent>(text: Option<(&str, &str)>) -> Result<Value> {
-    crate::algo::resolve_config_with(A::ALGO, text, A::validate)
+/// `A`'s full config as JSON: the defaults with the JSON `layers`
+/// (`(value, context for errors)`: per-task defaults, the user's file) laid over them.
+pub fn resolve_config<A: OffPolicyAgent>(layers: &[(Value, String)]) -> Result<Value> {
+    crate::algo::resolve_config_with(A::ALGO, layers, A::validate)
 }
 
 /// A fresh run of `A` on the environment named `env`.

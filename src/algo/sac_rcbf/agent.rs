@@ -135,8 +135,9 @@ impl OffPolicyAgent for SacRcbfAgent {
             ([l], [h]) => (*l, *h),
             _ => return Err(NlbacError::InvalidArgument(format!("env `{}`: SAC-RCBF's QP has one action", spec.name))),
         };
-        if spec.state_dim != crate::env::car_following::STATE_DIM || spec.name != crate::env::car_following::NAME {
-            return Err(NlbacError::InvalidArgument(format!("SAC-RCBF's barriers are derived for car following, not `{}`", spec.name)));
+        let model = crate::task::lookup(spec.name)?.robust_cbf(&cfg.safety.qp)?;
+        if model.state_dim() != spec.state_dim {
+            return Err(NlbacError::shape(format!("task `{}`: SAC-RCBF model state", spec.name), spec.state_dim, model.state_dim()));
         }
         let init = Init::XavierUniform { gain: cfg.init_gain };
         let critic = SacCritic::new(spec.obs_dim, spec.act_dim, cfg.hidden, init, cfg.lr, rng)?;
@@ -147,7 +148,7 @@ impl OffPolicyAgent for SacRcbfAgent {
             SacActorConfig { policy_lr: cfg.lr, alpha_lr: cfg.lr, log_alpha_init: 0.0, initial_alpha: cfg.initial_alpha },
         )?;
         Ok(Self {
-            safety: SafetyLayer::new(cfg.safety.clone(), low, high)?,
+            safety: SafetyLayer::new(cfg.safety.clone(), model, low, high)?,
             obs_scale: env.obs_to_state(&vec![1.0; spec.obs_dim]),
             act_dim: spec.act_dim,
             low,
@@ -247,14 +248,14 @@ impl OffPolicyAgent for SacRcbfAgent {
     fn state_columns(&mut self) -> Vec<(String, f64)> {
         let interventions = std::mem::take(&mut self.interventions);
         let noise = |d: usize| self.safety.gp().hyper().map_or(f64::NAN, |h| h.noise[d]);
-        vec![
+        let mut columns = vec![
             ("alpha".into(), self.actor.alpha as f64),
             ("qp_interventions".into(), interventions as f64),
             ("gp_fits".into(), self.safety.fits() as f64),
             ("gp_points".into(), self.safety.gp().len() as f64),
-            ("gp_noise_v3".into(), noise(5)),
-            ("gp_noise_v4".into(), noise(7)),
-        ]
+        ];
+        columns.extend(self.safety.model().logged_noise().into_iter().map(|(name, d)| (name, noise(d))));
+        columns
     }
 
     fn export_tensors(&self) -> Result<Vec<(String, Tensor)>> {

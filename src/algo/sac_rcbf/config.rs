@@ -1,13 +1,12 @@
 //! SAC-RCBF's hyperparameters: the SAC part from the original `main.py`
 //! (`../shared/spec/baselines.md` §3.5), the safety layer's from §3.3-3.4
-//! with the QP constants re-derived for this env ([`CbfQpConfig::retuned`]).
+//! with the QP constants the task's per-task defaults give (`safety.qp`, read
+//! by [`crate::task::Task::robust_cbf`]).
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{NlbacError, Result};
 use crate::rcbf::layer::SafetyLayerConfig;
-#[cfg(doc)]
-use crate::rcbf::CbfQpConfig;
 
 /// Where the CBF-QP acts.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]

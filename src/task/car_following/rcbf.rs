@@ -18,18 +18,19 @@
 //! (`h2` likewise with car 5), enforced as the exponential CBF with a double
 //! pole at `-gamma_b`: `Lf2h - R + 2 gamma_b dh + gamma_b^2 h + LgLfh (u_nom + u_c) + c_eps eps >= 0`.
 //! With the actuator rows `u_min <= u_nom + u_c <= u_max` (no slack, so the
-//! QP is always feasible) this is [`super::qp`]'s problem; the filtered
+//! QP is always feasible) this is [`crate::rcbf::qp`]'s problem; the filtered
 //! action is `clamp(u_nom + u_c, u_min, u_max)`.
 
 use serde::{Deserialize, Serialize};
 
-use super::qp::{self, QpRow, QpSolution};
-use crate::env::car_following::{drift_with_gain, STATE_DIM};
+use super::env::{drift_with_gain, INPUT_INDEX, STATE_DIM};
+use crate::rcbf::qp::{self, QpRow, QpSolution};
+use crate::rcbf::RobustCbfModel;
 use crate::error::{NlbacError, Result};
 
 /// The CBF-QP constants.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct CbfQpConfig {
     /// Pole `gamma_b` (1/s) of the exponential CBF `ddh + 2 gamma_b dh + gamma_b^2 h >= 0`.
     pub gamma_b: f64,
@@ -107,7 +108,7 @@ pub fn state_array(state: &[f64]) -> Result<[f64; STATE_DIM]> {
 /// The nominal drift `f(x, t)` and the input column `g` (`g[v4] = 1`).
 pub fn nominal(state: &[f64; STATE_DIM], t: f64) -> ([f64; STATE_DIM], [f64; STATE_DIM]) {
     let mut g = [0.0; STATE_DIM];
-    g[crate::env::car_following::INPUT_INDEX] = 1.0;
+    g[INPUT_INDEX] = 1.0;
     (drift_with_gain(state, t, 1.0), g)
 }
 
@@ -160,4 +161,38 @@ pub fn filter(cfg: &CbfQpConfig, state: &[f64], sigma: &[f64], u_nom: f64, u_min
     let rows = qp_rows(cfg, state, sigma, u_min, u_max)?;
     let sol = qp::solve([cfg.weight_action, cfg.weight_slack], &rows, u_nom)?;
     Ok(((u_nom + sol.z[0]).clamp(u_min, u_max), sol))
+}
+
+/// The GP outputscale prior means of the original, per state entry
+/// `[p1 v1 ... p5 v5]`: 0.2 for velocities, 0 for positions.
+pub const PRIOR_STD: [f64; STATE_DIM] = [0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2, 0.0, 0.2];
+
+/// The car-following robust CBFs with the QP constants `qp`: SAC-RCBF's
+/// model of this task.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CarFollowingRcbf {
+    /// The QP constants.
+    pub qp: CbfQpConfig,
+}
+
+impl RobustCbfModel for CarFollowingRcbf {
+    fn state_dim(&self) -> usize {
+        STATE_DIM
+    }
+
+    fn prior_std(&self) -> Vec<f64> {
+        PRIOR_STD.to_vec()
+    }
+
+    fn disturbance_label(&self, state: &[f64], u: f64, next_state: &[f64], t: f64, dt: f64) -> Result<Vec<f64>> {
+        Ok(disturbance_label(state, u, next_state, t, dt)?.to_vec())
+    }
+
+    fn filter(&self, state: &[f64], sigma: &[f64], u_nom: f64, u_min: f64, u_max: f64) -> Result<(f64, QpSolution)> {
+        filter(&self.qp, state, sigma, u_nom, u_min, u_max)
+    }
+
+    fn logged_noise(&self) -> Vec<(String, usize)> {
+        vec![("gp_noise_v3".into(), 5), ("gp_noise_v4".into(), 7)]
+    }
 }

@@ -33,8 +33,8 @@
 
 use rand_distr::{Distribution, Normal};
 
-use super::signals::{check_vector, Signals, TransitionSignals};
-use super::{Env, EnvSpec, Step};
+use crate::env::signals::{check_vector, Signals, TransitionSignals};
+use crate::env::{Env, EnvSpec, Step};
 use crate::{NlbacError, Result};
 
 /// CLI name of this environment.

@@ -1,0 +1,203 @@
+//! Tasks: everything that is specific to one system, behind one seam.
+//!
+//! A [`Task`] bundles what the generic algorithms must not know:
+//! - the environment ([`Task::make_env`]) and the closed-form reward and
+//!   costs of a predicted transition ([`Task::signals`], for model-based
+//!   methods);
+//! - NLBAC's task side ([`Task::nlbac_parts`]): the constraints of each
+//!   controller (the primary keeps all of them, the backup those of kind
+//!   `Safety`), the backup switching rule, the map between observations and
+//!   the NODE's state, the NODE's field structure and the bootstrap-mask
+//!   convention of the task's reference;
+//! - SAC-RCBF's nominal model and robust barriers ([`Task::robust_cbf`]);
+//! - each algorithm's per-task defaults ([`Task::algo_defaults`]): a JSON
+//!   object laid over the algorithm's own defaults before the user's config
+//!   (the flags the reference uses for that task).
+//!
+//! Task parameters (constraint constants, switching thresholds) live in the
+//! `task` section of NLBAC's config, so they are resolved, written to
+//! `config.json` and stored in every checkpoint like any other setting; a
+//! task reads and validates its own section.
+//!
+//! The [registry](register) maps CLI names to tasks. It starts with the
+//! built-in tasks ([`car_following`]); user code adds its own with
+//! [`register`] and then uses every entry point (`train`, `eval`, `act`,
+//! `replay`, [`crate::cli::main`]) with the new name, without editing the
+//! library. See `experiments/custom_task.rs` for a task written that way.
+
+pub mod car_following;
+
+use std::sync::{Arc, LazyLock, RwLock};
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use crate::algo::nlbac::switch::BackupSwitch;
+use crate::constraint::Constraint;
+use crate::env::{Env, EnvSpec, Step, TransitionSignals};
+use crate::error::{NlbacError, Result};
+use crate::rcbf::RobustCbfModel;
+
+/// One system the library can learn on. Object safe: tasks are shared as
+/// `Arc<dyn Task>`.
+pub trait Task: Send + Sync {
+    /// The CLI name (`--env`), e.g. `"car-following"`.
+    fn name(&self) -> &str;
+
+    /// A fresh environment of this task.
+    fn make_env(&self) -> Result<Box<dyn Env>>;
+
+    /// Closed-form reward and costs of a (possibly predicted) transition;
+    /// model-based methods (MBPPO-Lag) need it. The default says the task
+    /// has none.
+    fn signals(&self) -> Result<Box<dyn TransitionSignals>> {
+        Err(NlbacError::InvalidArgument(format!("task `{}` defines no closed-form reward and cost of a transition", self.name())))
+    }
+
+    /// Per-task defaults of algorithm `algo` (a JSON object laid over the
+    /// algorithm's defaults, below the user's config). NLBAC's should hold the
+    /// task's `task` section. The default is no change.
+    fn algo_defaults(&self, _algo: &str) -> Value {
+        json!({})
+    }
+
+    /// NLBAC's task side, built from the resolved `task` section of its
+    /// config (`params`), for the task's environment `spec`. Errors name a
+    /// bad or unknown parameter. The default says the task has none.
+    fn nlbac_parts(&self, _params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
+        Err(NlbacError::InvalidArgument(format!("task `{}` defines no NLBAC constraints", self.name())))
+    }
+
+    /// SAC-RCBF's nominal model and robust barriers, from the `qp` section of
+    /// its safety-layer config. The default says the task has none.
+    fn robust_cbf(&self, _params: &Value) -> Result<Arc<dyn RobustCbfModel>> {
+        Err(NlbacError::InvalidArgument(format!("task `{}` defines no robust CBFs (SAC-RCBF's nominal model and barriers)", self.name())))
+    }
+}
+
+/// What NLBAC takes from a task.
+pub struct NlbacTaskParts {
+    /// Every constraint, in order; the primary keeps all, the backup those of
+    /// kind [`crate::constraint::ConstraintKind::Safety`].
+    pub constraints: Vec<Box<dyn Constraint>>,
+    /// When the backup takes over ([`crate::algo::nlbac::NeverSwitch`] for a
+    /// task without a backup).
+    pub switch: Box<dyn BackupSwitch>,
+    /// Observations to and from the NODE's state.
+    pub state_map: Box<dyn StateMap>,
+    /// The bootstrap mask the task's memories store.
+    pub masks: MaskConvention,
+}
+
+/// The map between the observations the networks see and the state the
+/// NODE predicts and the constraints read, on f32 tensors `(B, obs_dim)` and
+/// `(B, state_dim)`. Both directions must be differentiable where the policy
+/// gradient passes (the constraints see `obs -> state`; the rollout feeds
+/// `state -> obs` to the policy).
+pub trait StateMap: Send + Sync {
+    /// Width of the NODE's state.
+    fn state_dim(&self) -> usize;
+    /// `(B, obs_dim) -> (B, state_dim)`.
+    fn obs_to_state(&self, obs: &Tensor) -> Result<Tensor>;
+    /// `(B, state_dim) -> (B, obs_dim)`.
+    fn state_to_obs(&self, state: &Tensor) -> Result<Tensor>;
+}
+
+/// `state = obs * scale` element-wise (f32 multiply) and `obs = state /
+/// scale` (f32 division), the reference's float32 arithmetic.
+pub struct ScaleMap {
+    scale: Tensor,
+}
+
+impl ScaleMap {
+    /// A map with per-entry `scale` (length = observation width = state width).
+    pub fn new(scale: &[f64]) -> Result<Self> {
+        if scale.is_empty() || scale.iter().any(|s| !(s.is_finite() && *s != 0.0)) {
+            return Err(NlbacError::InvalidArgument(format!("ScaleMap: every scale must be finite and non-zero, got {scale:?}")));
+        }
+        let s: Vec<f32> = scale.iter().map(|&s| s as f32).collect();
+        Ok(Self { scale: Tensor::from_vec(s, (1, scale.len()), &candle_core::Device::Cpu)? })
+    }
+
+    /// The scale of an environment whose `obs_to_state` is linear and
+    /// diagonal: its image of the all-ones observation.
+    pub fn of_env(env: &dyn Env) -> Result<Self> {
+        Self::new(&env.obs_to_state(&vec![1.0; env.spec().obs_dim]))
+    }
+
+    fn on(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.scale.to_device(x.device())?)
+    }
+}
+
+impl StateMap for ScaleMap {
+    fn state_dim(&self) -> usize {
+        self.scale.dims()[1]
+    }
+
+    fn obs_to_state(&self, obs: &Tensor) -> Result<Tensor> {
+        Ok(obs.broadcast_mul(&self.on(obs)?)?)
+    }
+
+    fn state_to_obs(&self, state: &Tensor) -> Result<Tensor> {
+        Ok(state.broadcast_div(&self.on(state)?)?)
+    }
+}
+
+/// Which bootstrap mask a memory stores with a transition.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaskConvention {
+    /// 0 at a true terminal state (`Step::terminated`), 1 otherwise: a
+    /// time-limit truncation bootstraps.
+    #[default]
+    Terminal,
+    /// The convention of the authors' Unicycle and PVTOL code: `1 if step ==
+    /// max_steps else not done`, with `done` = terminal or time limit.
+    Reference,
+}
+
+impl MaskConvention {
+    /// The mask of `step`, the `steps`-th step of its episode (1-based) in an
+    /// episode of at most `max_steps` steps.
+    pub fn mask(self, step: &Step, steps: usize, max_steps: usize) -> f32 {
+        match self {
+            MaskConvention::Terminal => (!step.terminated) as u8 as f32,
+            MaskConvention::Reference => {
+                if steps == max_steps {
+                    1.0
+                } else {
+                    (!(step.terminated || step.done)) as u8 as f32
+                }
+            }
+        }
+    }
+}
+
+static REGISTRY: LazyLock<RwLock<Vec<Arc<dyn Task>>>> =
+    LazyLock::new(|| RwLock::new(vec![Arc::new(car_following::CarFollowingTask) as Arc<dyn Task>]));
+
+/// Add `task` to the registry (process-wide). Errors when its name is taken.
+pub fn register(task: Arc<dyn Task>) -> Result<()> {
+    let mut tasks = REGISTRY.write().map_err(|_| NlbacError::InvalidArgument("the task registry is poisoned".into()))?;
+    if tasks.iter().any(|t| t.name() == task.name()) {
+        return Err(NlbacError::InvalidArgument(format!("a task named `{}` is already registered", task.name())));
+    }
+    tasks.push(task);
+    Ok(())
+}
+
+/// The task named `name`; the error lists the registered names.
+pub fn lookup(name: &str) -> Result<Arc<dyn Task>> {
+    let tasks = REGISTRY.read().map_err(|_| NlbacError::InvalidArgument("the task registry is poisoned".into()))?;
+    tasks.iter().find(|t| t.name() == name).cloned().ok_or_else(|| {
+        let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
+        NlbacError::InvalidArgument(format!("unknown environment {name:?}; known environments: {}", names.join(", ")))
+    })
+}
+
+/// The registered task names, in registration order.
+pub fn names() -> Vec<String> {
+    REGISTRY.read().map(|t| t.iter().map(|t| t.name().to_string()).collect()).unwrap_or_default()
+}
