@@ -62,7 +62,11 @@ pub fn resolve_config(algo: &str, env: &str, file: Option<&Path>) -> Result<Valu
         TRPO_LAG => on_policy::resolve_config::<TrpoLag>(&layers),
         CPO => on_policy::resolve_config::<Cpo>(&layers),
         LAC => off_policy::resolve_config::<LacAgent>(&layers),
-        SAC_RCBF => off_policy::resolve_config::<SacRcbfAgent>(&layers),
+        SAC_RCBF => {
+            let cfg = off_policy::resolve_config::<SacRcbfAgent>(&layers)?;
+            task.robust_cbf(&cfg["safety"]["qp"])?;
+            Ok(cfg)
+        }
         MBPPO_LAG => mbppo_lag::resolve_config(&layers),
         other => Err(unknown(other)),
     }

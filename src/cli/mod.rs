@@ -1,12 +1,204 @@
-//! The `nlbac` command's subcommands, as library functions (so that tests and
-//! experiments call exactly what the binary runs).
+//! The `nlbac` subcommands as library functions, and the command line itself.
 //!
-//! - [`train`]: `nlbac train`, resumable runs in an output directory.
-//! - [`eval`]: `nlbac eval` and `nlbac act`, running trained controllers.
-//! - [`check_update`]: `nlbac check-update`, update-level parity with a record
-//!   of the authors' code.
-//! - `nlbac replay` lives in [`crate::env::replay`].
+//! - [`train`]: `nlbac train`, a resumable run in a directory;
+//! - [`eval`]: `nlbac eval` and `nlbac act` on a checkpoint;
+//! - [`check_update`]: `nlbac check-update`, a recorded reference update replayed;
+//! - [`main`]: the whole command line (`replay`, `train`, `eval`, `act`,
+//!   `check-update`), so that a user binary that registers its own tasks
+//!   runs every subcommand on them. Errors are printed as one line naming the
+//!   problem and the process exits with status 1 (2 for `check-update`
+//!   beyond tolerance).
 
 pub mod check_update;
 pub mod eval;
 pub mod train;
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use crate::{NlbacError, Result};
+
+#[derive(Parser)]
+#[command(name = "nlbac", version, about = "Stable and safe RL with neural-ODE dynamics (NLBAC)")]
+struct Cli {
+    /// Threads for tensor operations (sets RAYON_NUM_THREADS). One is fastest
+    /// at these sizes; run seeds in parallel processes to use more cores.
+    #[arg(long, global = true, default_value_t = 1)]
+    threads: usize,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Step an environment through a JSON action list; print one JSON object per step.
+    Replay {
+        /// Environment name.
+        #[arg(long, default_value = "car-following")]
+        env: String,
+        /// JSON file `{"initial_state": [...], "t0": 0.0, "actions": [[u0], ...]}`.
+        #[arg(long)]
+        input: PathBuf,
+    },
+    /// Train an agent; resumable.
+    Train {
+        /// Algorithm.
+        #[arg(long, default_value = "nlbac")]
+        algo: String,
+        /// Environment name.
+        #[arg(long, default_value = "car-following")]
+        env: String,
+        /// Run seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Total episodes.
+        #[arg(long, default_value_t = 200)]
+        episodes: u64,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// JSON config overriding the defaults (unknown keys are errors).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Continue the run in --out from its last checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Overwrite an existing run in --out.
+        #[arg(long)]
+        force: bool,
+        /// Checkpoint every K episodes (and at the end).
+        #[arg(long, default_value_t = 10)]
+        checkpoint_every: u64,
+        /// Hide the progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Evaluate a checkpoint (primary controller with backup switching).
+    Eval {
+        /// Checkpoint file.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Episodes.
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+        /// Seed of the env resets (and of the action noise with --stochastic).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Sample actions instead of using the deterministic mean action.
+        #[arg(long)]
+        stochastic: bool,
+    },
+    /// Print the deterministic primary action for one observation.
+    Act {
+        /// Checkpoint file.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Observation, comma-separated (e.g. 0.42,0.1,...).
+        #[arg(long, allow_hyphen_values = true)]
+        obs: String,
+    },
+    /// Replay a recorded update of the reference code through this library's update.
+    CheckUpdate {
+        /// The record's .safetensors (its .json must sit beside it).
+        #[arg(long)]
+        record: PathBuf,
+        /// Relative tolerance of losses and constraint internals.
+        #[arg(long, default_value_t = check_update::DEFAULT_VALUE_TOL)]
+        value_tol: f64,
+        /// Tolerance of the 99.9th-percentile weight deviation, in learning rates.
+        #[arg(long, default_value_t = check_update::DEFAULT_WEIGHT_TOL)]
+        weight_tol: f64,
+    },
+}
+
+fn parse_obs(text: &str) -> Result<Vec<f64>> {
+    text.split(',')
+        .enumerate()
+        .map(|(i, s)| {
+            s.trim()
+                .parse::<f64>()
+                .map_err(|e| NlbacError::InvalidArgument(format!("--obs entry {i} `{}`: {e}", s.trim())))
+        })
+        .collect()
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    let io = |e| NlbacError::io("<stdout>", e);
+    match cli.command {
+        Command::Replay { env, input } => {
+            crate::env::replay::run_replay(&env, &input, &mut out)?;
+        }
+        Command::Train { algo, env, seed, episodes, out: dir, config, resume, force, checkpoint_every, quiet } => {
+            let opts = train::TrainOptions {
+                algo,
+                env,
+                seed,
+                episodes,
+                out: dir.clone(),
+                config,
+                resume,
+                force,
+                checkpoint_every,
+                progress: !quiet,
+            };
+            let done = train::run_train(&opts)?;
+            eprintln!("{} episodes done in {}", done, dir.display());
+        }
+        Command::Eval { checkpoint, episodes, seed, stochastic } => {
+            let summary = eval::evaluate(&checkpoint, episodes, seed, stochastic, &mut out)?;
+            writeln!(out, "{summary}").map_err(io)?;
+        }
+        Command::Act { checkpoint, obs } => {
+            let action = eval::act(&checkpoint, &parse_obs(&obs)?)?;
+            writeln!(out, "{}", serde_json::json!({ "action": action })).map_err(io)?;
+        }
+        Command::CheckUpdate { record, value_tol, weight_tol } => {
+            if !check_update::run_check_update(&record, value_tol, weight_tol, &mut out)? {
+                eprintln!("check-update: deviations beyond tolerance (value {value_tol}, weight {weight_tol} lr)");
+                return Ok(ExitCode::from(2));
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The `nlbac` command line on the process arguments: parse them, run the
+/// subcommand, print an error as one line. A user binary that registers its
+/// own tasks ([`crate::task::register`]) and then calls this gets every
+/// subcommand for them.
+pub fn main() -> ExitCode {
+    main_from(std::env::args_os())
+}
+
+/// [`main`] on the given arguments (the first is the program name).
+pub fn main_from<I, T>(args: I) -> ExitCode
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    crate::allocator::keep_freed_memory();
+    let cli = match Cli::try_parse_from(args) {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+        }
+    };
+    // Candle sizes its thread pool from this variable on first use; an
+    // explicit environment setting wins over the flag's default.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", cli.threads.max(1).to_string());
+    }
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
