@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor, Var};
 use nlbac::constraint::{
-    car_following_constraints, linear_barrier, Barrier, Clf, Constraint, ConstraintBatch, ConstraintKind, HighOrderCbf,
+    linear_barrier, Barrier, Clf, Constraint, ConstraintBatch, ConstraintKind, HighOrderCbf,
 };
 use nlbac::nn::{Init, Mlp, Parameterized};
 use nlbac::rng::seeded;
@@ -411,13 +411,14 @@ fn clf_errors() {
 }
 
 // ---------------------------------------------------------------------------
-// car_following_constraints
+// the car-following task's constraints
 // ---------------------------------------------------------------------------
 
 #[test]
 fn car_following_constraint_set() {
     let (delta, gamma, beta) = (9.0, 0.1, 0.1);
-    let cs = car_following_constraints(delta, gamma, beta);
+    let params = nlbac::task::car_following::CarFollowingParams { cbf_margin: delta, gamma_b: gamma, clf_beta: beta, ..Default::default() };
+    let cs = params.constraints();
     let names: Vec<&str> = cs.iter().map(|c| c.name()).collect();
     assert_eq!(names, ["cbf_3_4", "cbf_4_5", "clf"]);
     let kinds: Vec<ConstraintKind> = cs.iter().map(|c| c.kind()).collect();

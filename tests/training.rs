@@ -438,7 +438,11 @@ fn checkpoint_holds_every_network_optimizer_and_scalar_state() {
     assert_eq!(ck.meta.step, 300);
     assert_eq!(ck.meta.seed, 3);
     let cfg: NlbacConfig = serde_json::from_value(ck.meta.config.clone()).unwrap();
-    assert_eq!(cfg, NlbacConfig::from_json(TINY, "tiny").unwrap());
+    // The saved config is the resolved one: TINY over the defaults, with the
+    // task's section and `target_entropy = -act_dim` written out.
+    let resolved = nlbac::cli::train::load_config("car-following", Some(&dir.file("again.json", TINY))).unwrap();
+    assert_eq!(cfg, resolved);
+    assert_eq!((cfg.task["gamma_b"].as_f64(), cfg.target_entropy), (Some(0.5), Some(-1.0)));
     let saved_json = std::fs::read_to_string(path.with_file_name("config.json")).unwrap();
     assert_eq!(NlbacConfig::from_json(&saved_json, "config.json").unwrap(), cfg);
     let agent = &ck.meta.state["agent"];

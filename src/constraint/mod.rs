@@ -10,7 +10,8 @@
 //! state `x_k`, the NODE-predicted states `x_{k+1}, ..., x_{k+H}` and the
 //! actions that produced them, and (for CLFs) the agent's Lyapunov network.
 //! New constraints are new `impl Constraint` in user code; see
-//! `experiments/custom_constraint.rs` for a speed limit written that way.
+//! `experiments/custom_constraint.rs` for a speed limit written that way. A
+//! task's own constraint list is its business ([`crate::task::Task::nlbac_parts`]).
 
 mod cbf;
 mod clf;
@@ -42,7 +43,7 @@ pub struct ConstraintBatch<'a> {
     /// `actions[0]` carries the gradient to the policy being trained.
     pub actions: Vec<Tensor>,
     /// The measured Lyapunov-net input at step `k` `(B, l)`, when the memory
-    /// stores it (NLBAC stores `[p3, v3, p4, v4]` of the unscaled state).
+    /// stores it (NLBAC stores the env's `Step::lyapunov_input_before`).
     pub lyapunov_input: Option<Tensor>,
     /// The agent's current Lyapunov network, for CLF constraints.
     pub lyapunov: Option<&'a Mlp>,
@@ -94,16 +95,4 @@ pub trait Constraint: Send + Sync {
         let b = batch.batch_size()? as f64;
         Ok((self.hinge(batch)?.sum_all()? / b)?)
     }
-}
-
-/// The Simulated Car Following constraints of the reference run: the two
-/// relative-degree-2 CBFs `h = p3 - p4 - delta` and `h = p4 - p5 - delta`
-/// (state indices 4, 6, 8) with class-K gain `gamma_b`, and the CLF on
-/// `[p3, v3, p4, v4]` (indices 4..8) with coefficient `beta`.
-pub fn car_following_constraints(delta: f64, gamma_b: f64, beta: f64) -> Vec<Box<dyn Constraint>> {
-    vec![
-        Box::new(HighOrderCbf::new("cbf_3_4", 2, gamma_b, linear_barrier(4, 6, delta))),
-        Box::new(HighOrderCbf::new("cbf_4_5", 2, gamma_b, linear_barrier(6, 8, delta))),
-        Box::new(Clf::new("clf", vec![4, 5, 6, 7], beta)),
-    ]
 }

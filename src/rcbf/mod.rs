@@ -7,8 +7,8 @@
 //! - [`qp`]: the 2-variable QP solved exactly by active-set enumeration,
 //!   with the affine form of its solution in the nominal action;
 //! - [`RobustCbfModel`]: what a task supplies (its nominal model, the
-//!   disturbance label of a transition, the barriers' QP); the car-following
-//!   one is `crate::task::car_following::rcbf`;
+//!   disturbance label of a transition, the barriers' QP), through
+//!   [`crate::task::Task::robust_cbf`];
 //! - [`layer`]: [`SafetyLayer`], the GP, its data and the QP together, as
 //!   acting, training and evaluation use them.
 

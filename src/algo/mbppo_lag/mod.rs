@@ -14,7 +14,7 @@
 //!
 //! What is new here: the pool of real transitions and the imagined rollouts
 //! ([`imagine`]), the outer epoch with its validation rule ([`run`]), and
-//! the car-following adaptation of the schedule ([`config`]).
+//! the car following adaptation of the schedule ([`config`]).
 
 pub mod config;
 pub mod imagine;

@@ -15,7 +15,7 @@
 //! A_t     = sum_k (gamma lam)^k delta_{t+k}
 //! R_t     = sum_k gamma^k r_{t+k} + gamma^(T-t) last_value   (value target)
 //! ```
-//! `last_value = V(s_T)` when the path ends by the time limit (the car-following
+//! `last_value = V(s_T)` when the path ends by the time limit (the car following
 //! episodes always do) and 0 at a true terminal state.
 
 use candle_core::{Device, Tensor};

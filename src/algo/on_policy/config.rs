@@ -2,7 +2,7 @@
 //!
 //! Defaults are safety-starter-agents' (`run_polopt_agent`, `agents.py`; see
 //! `../shared/spec/baselines.md` §2 and §6-8) adapted to 300-step
-//! car-following episodes. The paper states neither the cost limit, the epoch
+//! car following episodes. The paper states neither the cost limit, the epoch
 //! size nor the network width of these baselines; the three choices below are
 //! ours, with the reason in each field's doc, and are the same for all three
 //! methods (they live in the shared [`OnPolicyConfig`]).

@@ -1,0 +1,218 @@
+//! The task seam: generic modules hold no task facts, tasks plug in through
+//! the registry, NLBAC's switching rule and masks come from the task, and the
+//! refactor kept every shipped checkpoint's behaviour.
+
+use std::path::{Path, PathBuf};
+
+use nlbac::algo::nlbac::switch::{Acting, BackupSwitch, NeverSwitch};
+use nlbac::algo::nlbac::train::{check_switch, task_setup};
+use nlbac::algo::nlbac::{NlbacConfig, NlbacTrainer};
+use nlbac::algo::registry::{load_controller, resolve_config};
+use nlbac::checkpoint;
+use nlbac::cli::eval::evaluate;
+use nlbac::env::{make_env, Step};
+use nlbac::task::car_following::{CarFollowingSwitch, CarFollowingSwitchConfig};
+use nlbac::task::MaskConvention;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Every `.rs` file under `dir` (or `dir` itself if it is a file).
+fn sources(dir: &Path, out: &mut Vec<PathBuf>) {
+    if dir.is_file() {
+        out.push(dir.to_path_buf());
+        return;
+    }
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_dir() {
+            sources(&p, out);
+        } else if p.extension().is_some_and(|e| e == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+/// The generic modules name no task: no car-following identifier anywhere
+/// (docs included), no constant of its module, and no literal index into an
+/// observation or a state in code. Prose may still say where a default came
+/// from; the facts themselves live in `src/task/`.
+#[test]
+fn generic_modules_hold_no_car_following_fact() {
+    let mut files = Vec::new();
+    for m in ["src/algo", "src/constraint", "src/ode", "src/nn", "src/lagrange", "src/buffer.rs", "src/model", "src/optim", "src/rcbf"] {
+        sources(&root().join(m), &mut files);
+    }
+    assert!(files.len() > 40, "found only {} source files", files.len());
+    let identifiers = ["car_following", "CarFollowing", "car-following", "STATE_DIM", "POS_SCALE", "VEL_SCALE", "D_DESIRED", "VIOLATION_GAP", "CBF_DELTA", "INPUT_INDEX"];
+    let mut hits = Vec::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        for (n, line) in text.lines().enumerate() {
+            let at = format!("{}:{}: {}", f.strip_prefix(root()).unwrap().display(), n + 1, line.trim());
+            if identifiers.iter().any(|id| line.contains(id)) {
+                hits.push(at);
+                continue;
+            }
+            let code = line.split("//").next().unwrap_or("");
+            for pattern in ["obs[", "state[", ".obs[", "step.state["] {
+                let mut rest = code;
+                while let Some(i) = rest.find(pattern) {
+                    rest = &rest[i + pattern.len()..];
+                    if rest.starts_with(|c: char| c.is_ascii_digit()) {
+                        hits.push(at.clone());
+                    }
+                }
+            }
+        }
+    }
+    assert!(hits.is_empty(), "task facts in generic modules:\n{}", hits.join("\n"));
+}
+
+/// The check above is not vacuous: the car-following task module trips it.
+#[test]
+fn the_fact_scan_finds_the_facts_where_they_live() {
+    let text = std::fs::read_to_string(root().join("src/task/car_following/mod.rs")).unwrap();
+    assert!(text.contains("step.obs[4]") && text.contains("CarFollowing"));
+}
+
+/// An unknown environment names the registered ones; a duplicate
+/// registration is refused.
+#[test]
+fn the_registry_names_its_tasks() {
+    let err = make_env("unicycle").err().unwrap().to_string();
+    assert!(err.contains("car-following") && err.contains("unicycle"), "{err}");
+    let err = nlbac::task::register(std::sync::Arc::new(nlbac::task::car_following::CarFollowingTask)).unwrap_err().to_string();
+    assert!(err.contains("already registered"), "{err}");
+    assert!(nlbac::task::names().contains(&"car-following".to_string()));
+}
+
+/// The resolved NLBAC config holds the task's section and an explicit
+/// `target_entropy = -act_dim`; a config in the old flat layout reads the same.
+#[test]
+fn resolved_config_holds_the_task_section_and_old_layouts_migrate() {
+    let v = resolve_config("nlbac", "car-following", None).unwrap();
+    assert_eq!(v["task"]["gamma_b"], 0.5);
+    assert_eq!(v["task"]["backup"]["unsafe_gap"], 2.5);
+    assert_eq!(v["target_entropy"], -1.0);
+    assert!(v.get("gamma_b").is_none() && v.get("desired_gap").is_none());
+    let old = NlbacConfig::from_json(r#"{"gamma_b": 0.3, "desired_gap": 9.5, "backup": {"max_steps": 9}, "batch_size": 64}"#, "old").unwrap();
+    assert_eq!(old.task["gamma_b"], 0.3);
+    assert_eq!(old.task["backup"]["max_steps"], 9);
+    assert_eq!(old.batch_size, 64);
+    // Task values are checked by the task, naming the field.
+    let dir = std::env::temp_dir().join(format!("nlbac-seam-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (text, needle) in [
+        (r#"{"task": {"gamma_b": -1}}"#, "task.gamma_b"),
+        (r#"{"task": {"gama_b": 0.5}}"#, "gama_b"),
+        (r#"{"task": {"backup": {"max_steps": 0}}}"#, "backup.max_steps"),
+        (r#"{"task": 3}"#, "task"),
+        (r#"{"updates_per_step": 0}"#, "updates_per_step"),
+    ] {
+        let p = dir.join("bad.json");
+        std::fs::write(&p, text).unwrap();
+        let err = resolve_config("nlbac", "car-following", Some(&p)).unwrap_err().to_string();
+        assert!(err.contains(needle), "{text}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn step_with(obs: Vec<f64>, reached: bool, done: bool, terminated: bool) -> Step {
+    Step {
+        state: obs.clone(),
+        obs,
+        reward: 0.0,
+        lyapunov_cost: 0.0,
+        safety_cost: 0.0,
+        violations: 0,
+        reached,
+        done,
+        terminated,
+        lyapunov_input_before: vec![],
+        lyapunov_input_after: vec![],
+    }
+}
+
+/// Masks: 0 only at a true terminal by default; the reference convention of
+/// the authors' other tasks bootstraps at the last step even when terminal.
+#[test]
+fn masks_follow_the_task_convention() {
+    let terminal = step_with(vec![0.0], true, false, true);
+    let truncated = step_with(vec![0.0], false, true, false);
+    let plain = step_with(vec![0.0], false, false, false);
+    assert_eq!(MaskConvention::Terminal.mask(&terminal, 10, 300), 0.0);
+    assert_eq!(MaskConvention::Terminal.mask(&truncated, 300, 300), 1.0);
+    assert_eq!(MaskConvention::Terminal.mask(&plain, 10, 300), 1.0);
+    assert_eq!(MaskConvention::Reference.mask(&terminal, 10, 300), 0.0);
+    assert_eq!(MaskConvention::Reference.mask(&step_with(vec![0.0], true, true, true), 300, 300), 1.0);
+    assert_eq!(MaskConvention::Reference.mask(&plain, 10, 300), 1.0);
+}
+
+/// The car-following rule hands over when the rear gap is unsafe at the
+/// CLF target and back after `max_steps`; `NeverSwitch` never does.
+#[test]
+fn switching_rules_hand_over_and_back() {
+    let mut rule = CarFollowingSwitch::new(CarFollowingSwitchConfig { max_steps: 3, ..CarFollowingSwitchConfig::default() });
+    rule.reset();
+    // Positions / 100: p3 = 0.3, p4 = 0.2, p5 = 0.19 (rear gap 1 m < 2.5 m).
+    let unsafe_rear = step_with(vec![0.0, 0.0, 0.0, 0.0, 0.30, 0.0, 0.20, 0.0, 0.19, 0.0], true, false, false);
+    rule.observe(&unsafe_rear);
+    assert_eq!(rule.acting(), Acting::Backup);
+    for _ in 0..3 {
+        rule.observe(&unsafe_rear);
+    }
+    assert_eq!((rule.acting(), rule.backup_steps()), (Acting::Primary, 3));
+    let mut never = NeverSwitch;
+    never.observe(&unsafe_rear);
+    assert_eq!(never.acting(), Acting::Primary);
+    assert_eq!(rule.describe()["rule"], "car_following");
+}
+
+/// A run records its switching rule; a controller built with another rule
+/// is refused with a one-line error, and `set_switch` is what gets recorded.
+#[test]
+fn the_checkpoint_records_the_switching_rule() {
+    let dir = std::env::temp_dir().join(format!("nlbac-seam-switch-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = NlbacConfig::from_json(r#"{"hidden": 16, "node_hidden": [8], "batch_size": 16, "start_steps": 20, "replay_capacity": 4096}"#, "tiny").unwrap();
+    let mut run = NlbacTrainer::with_defaults(cfg.clone(), "car-following", 1).unwrap();
+    run.save(&dir).unwrap();
+    let ck = checkpoint::load(&dir.join("checkpoint.safetensors")).unwrap();
+    assert_eq!(ck.meta.state["switch"]["rule"], "car_following");
+    assert_eq!(ck.meta.state["switch"]["max_steps"], 15);
+    check_switch(&ck, task_setup("car-following", &cfg).unwrap().1.switch.as_ref()).unwrap();
+    let err = check_switch(&ck, &NeverSwitch).unwrap_err().to_string();
+    assert!(err.contains("switching rule") && !err.contains('\n'), "{err}");
+    run.set_switch(Box::new(NeverSwitch));
+    run.save(&dir).unwrap();
+    let ck = checkpoint::load(&dir.join("checkpoint.safetensors")).unwrap();
+    assert_eq!(ck.meta.state["switch"]["rule"], "never");
+    let err = load_controller(&dir.join("checkpoint.safetensors")).err().unwrap().to_string();
+    assert!(err.contains("switching rule"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Every shipped checkpoint (NLBAC's in the config layout before the task
+/// seam) loads and evaluates to the numbers the code before the refactor
+/// printed (`nlbac eval --checkpoint F --episodes 2 --seed 5` at e5fc524, on
+/// an AVX2 machine; another CPU kind may differ in the last digits).
+#[test]
+fn shipped_checkpoints_evaluate_as_before_the_refactor() {
+    for (algo, reward_mean, violations_mean) in [
+        ("cpo", -0.0450901351362204, 22.0),
+        ("lac", 54.589121584158754, 4.0),
+        ("mbppo-lag", -0.0735625112264996, 0.0),
+        ("nlbac", 243.48790635687482, 0.0),
+        ("ppo-lag", 70.62809512631077, 0.0),
+        ("sac-rcbf", 71.90673141450613, 0.0),
+        ("trpo-lag", -0.0578566759614645, 23.0),
+    ] {
+        let path = root().join(format!("checkpoints/{algo}__car-following__s0.safetensors"));
+        let s = evaluate(&path, 2, 5, false, &mut std::io::sink()).unwrap()["summary"].clone();
+        let r = s["reward_mean"].as_f64().unwrap();
+        assert!((r - reward_mean).abs() <= 1e-9 * reward_mean.abs().max(1.0), "{algo}: reward {r} vs {reward_mean}");
+        assert_eq!(s["violations_mean"].as_f64().unwrap(), violations_mean, "{algo}");
+    }
+}
