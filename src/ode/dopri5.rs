@@ -1,24 +1,30 @@
-//! Adaptive Dormand-Prince 5(4) with a standard error-per-step controller.
+//! Adaptive Dormand-Prince 5(4), with its step-size controller as a
+//! separate piece ([`super::controller`]).
 //!
 //! Each attempted step from `(t, x)` with size `dt` evaluates the seven
 //! Dormand-Prince stages; the 5th-order solution `x1` is propagated and the
 //! difference to the embedded 4th-order solution is the local error
-//! estimate `err`. The first stage of the next step is the last stage of the
-//! accepted one (FSAL), so an accepted step costs six field evaluations.
+//! estimate `err = dt * sum_i (b_i - bhat_i) k_i` (detached, in `f64`). The
+//! first stage of the next step is the last stage of the accepted one
+//! (FSAL), so an accepted step costs six field evaluations.
 //!
-//! Controller (computed on detached values, in `f64`):
-//! - `scale_i = atol + rtol * max(|x_i|, |x1_i|)`;
-//! - `norm = sqrt(mean_i (err_i / scale_i)^2)` over all `B * n` elements
-//!   (one norm for the whole batch, so all rows share the step sizes);
-//! - accept if `norm <= 1`;
-//! - next `dt = dt * clamp(SAFETY * norm^(-1/5), MIN_FACTOR, MAX_FACTOR)`
-//!   (`MAX_FACTOR` when `norm == 0`);
-//! - the last step is clipped to land exactly on `t1`.
+//! The controller (a [`StepSizeController`]; [`Dopri5With`] is generic over
+//! it) picks the first step, turns `err` into a norm, accepts or rejects,
+//! and picks the next step; the local error is `O(dt^5)`, so it is told
+//! `error_order = 5`. The last step is clipped to land exactly on `t1`.
+//!
+//! [`Dopri5`] is the classic front end: tolerances, `max_steps` and
+//! `first_dt` only, with the default [`PiController`] rule
+//! `dt * clamp(0.9 norm^(-1/5), 0.2, 10)` (`10` when `norm == 0`), where
+//! `norm = sqrt(mean_i (err_i / (atol + rtol * max(|x_i|, |x1_i|)))^2)` over
+//! all `B * n` elements (so all rows share the step sizes).
+//! `Dopri5::with_controller` gives the same method with any controller.
 //!
 //! Failures: [`NlbacError::Numerical`] when `max_steps` attempts (accepted
-//! plus rejected) do not reach `t1`, or the step size underflows;
-//! [`NlbacError::NonFinite`] when the state or the error estimate becomes
-//! NaN or infinite.
+//! plus rejected) do not reach `t1`, or the step size underflows, or the
+//! controller gives up; [`NlbacError::NonFinite`] when the state or the
+//! error estimate becomes NaN or infinite; [`NlbacError::InvalidArgument`]
+//! for invalid settings (non-positive `atol`, ...).
 //!
 //! Gradients flow through the accepted steps only; the step sizes are
 //! constants (they are computed from detached values), as in torchdiffeq's
@@ -26,25 +32,30 @@
 
 use candle_core::{DType, Tensor};
 
+use super::controller::{PiController, StepSizeController};
 use super::tableau::{combine, DOPRI5_A, DOPRI5_B, DOPRI5_B_HAT, DOPRI5_C};
 use super::{check_field_output, check_inputs, time_tensor, Solver, VectorField};
 use crate::{NlbacError, Result};
 
-/// Safety factor of the step-size update.
+/// Safety factor of the default step-size update ([`PiController::default`]).
 pub const SAFETY: f64 = 0.9;
-/// Smallest allowed ratio of consecutive step sizes.
+/// Smallest allowed ratio of consecutive step sizes (default controller).
 pub const MIN_FACTOR: f64 = 0.2;
-/// Largest allowed ratio of consecutive step sizes.
+/// Largest allowed ratio of consecutive step sizes (default controller).
 pub const MAX_FACTOR: f64 = 10.0;
 
-/// The adaptive Dormand-Prince 5(4) solver.
+/// Order of Dormand-Prince 5(4)'s local error estimate: `err = O(dt^5)`.
+const ERROR_ORDER: usize = 5;
+
+/// The adaptive Dormand-Prince 5(4) solver with the default controller rule.
 ///
 /// `rtol >= 0` and `atol > 0` are the relative and absolute tolerances of
 /// the error norm (see the module docs); `max_steps` bounds the number of
 /// attempted steps (accepted + rejected) per integration; `first_dt` is the
 /// magnitude of the first attempted step (`None`: chosen automatically by
 /// the Hairer-Norsett-Wanner initial-step heuristic, at the cost of one
-/// extra field evaluation).
+/// extra field evaluation). It integrates exactly as
+/// `Dopri5::with_controller(d.controller())`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Dopri5 {
     /// Relative tolerance.
@@ -61,11 +72,12 @@ impl Default for Dopri5 {
     /// torchdiffeq's default tolerances: `rtol = 1e-7`, `atol = 1e-9`;
     /// `max_steps = 10_000`; automatic first step.
     fn default() -> Self {
+        let c = PiController::default();
         Self {
-            rtol: 1e-7,
-            atol: 1e-9,
-            max_steps: 10_000,
-            first_dt: None,
+            rtol: c.rtol,
+            atol: c.atol,
+            max_steps: c.max_steps,
+            first_dt: c.first_dt,
         }
     }
 }
@@ -79,6 +91,13 @@ pub struct Dopri5Stats {
     pub rejected: usize,
 }
 
+/// Dormand-Prince 5(4) with the step-size controller `C`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Dopri5With<C> {
+    /// The step-size controller.
+    pub controller: C,
+}
+
 impl Dopri5 {
     /// Default settings with the given tolerances.
     pub fn new(rtol: f64, atol: f64) -> Self {
@@ -89,12 +108,45 @@ impl Dopri5 {
         }
     }
 
+    /// The default [`PiController`] with this solver's tolerances,
+    /// `max_steps` and `first_dt` (as a magnitude: a negative `first_dt`
+    /// means the same step; zero or non-finite is rejected when integrating).
+    pub fn controller(&self) -> PiController {
+        PiController {
+            rtol: self.rtol,
+            atol: self.atol,
+            max_steps: self.max_steps,
+            first_dt: self.first_dt.map(f64::abs),
+            ..PiController::default()
+        }
+    }
+
+    /// Dormand-Prince 5(4) with the step-size controller `controller`.
+    pub fn with_controller<C: StepSizeController>(controller: C) -> Dopri5With<C> {
+        Dopri5With { controller }
+    }
+
     /// Integrate `x0` from `t0` to `t1` (`t1 < t0` integrates backward)
     /// with `u` held constant, and return the final state with the step
     /// statistics.
     ///
     /// Shapes: `x0 (B,n)`, `u (B,m)`; the field sees `t (B,1)`. Returns
     /// `(B,n)` in the dtype of `x0`. `t0 == t1` returns `x0` unchanged.
+    pub fn integrate(
+        &self,
+        field: &dyn VectorField,
+        x0: &Tensor,
+        u: &Tensor,
+        t0: f64,
+        t1: f64,
+    ) -> Result<(Tensor, Dopri5Stats)> {
+        Self::with_controller(self.controller()).integrate(field, x0, u, t0, t1)
+    }
+}
+
+impl<C: StepSizeController> Dopri5With<C> {
+    /// Integrate `x0` from `t0` to `t1` (`t1 < t0` integrates backward)
+    /// with `u` held constant; as [`Dopri5::integrate`].
     pub fn integrate(
         &self,
         field: &dyn VectorField,
@@ -115,25 +167,6 @@ impl Dopri5 {
         self.solve(field, &t_base, t0, x0, u, t1 - t0)
     }
 
-    fn check_settings(&self) -> Result<()> {
-        let bad = |msg: String| Err(NlbacError::InvalidArgument(format!("dopri5: {msg}")));
-        if !(self.rtol.is_finite() && self.rtol >= 0.0) {
-            return bad(format!("rtol must be finite and >= 0, got {}", self.rtol));
-        }
-        if !(self.atol.is_finite() && self.atol > 0.0) {
-            return bad(format!("atol must be finite and > 0, got {}", self.atol));
-        }
-        if self.max_steps == 0 {
-            return bad("max_steps must be at least 1".into());
-        }
-        if let Some(h) = self.first_dt {
-            if !(h.is_finite() && h != 0.0) {
-                return bad(format!("first_dt must be finite and non-zero, got {h}"));
-            }
-        }
-        Ok(())
-    }
-
     /// Core loop. Times seen by the field are `t_base + offset` with
     /// `offset` in `[0, span]` (or `[span, 0]`); `t_origin` is the scalar
     /// start time used only in messages.
@@ -146,7 +179,8 @@ impl Dopri5 {
         u: &Tensor,
         span: f64,
     ) -> Result<(Tensor, Dopri5Stats)> {
-        self.check_settings()?;
+        let ctrl = &self.controller;
+        ctrl.validate()?;
         check_inputs(t_base, x0, u)?;
         let mut stats = Dopri5Stats::default();
         if !span.is_finite() {
@@ -170,20 +204,19 @@ impl Dopri5 {
         let mut x = x0.clone();
         let mut k1 = field.eval(t_base, &x, u)?;
         check_field_output(&k1, &x, "dopri5")?;
-        let mut h = match self.first_dt {
-            Some(h) => h.abs(),
-            None => self.initial_step(field, t_base, &x, u, &k1, dir)?,
-        }
-        .min(total);
+        let mut h = ctrl
+            .initial_step(field, t_base, &x, u, &k1, dir, ERROR_ORDER)?
+            .min(total);
+        let mut memory = C::State::default();
         // Elapsed |t - t0|.
         let mut s = 0.0_f64;
         let mut attempts = 0_usize;
 
         while s < total {
-            if attempts >= self.max_steps {
+            if attempts >= ctrl.max_steps() {
                 return Err(NlbacError::Numerical(format!(
                     "dopri5: max_steps = {} exceeded ({} accepted, {} rejected); reached t = {} of [{}, {}]",
-                    self.max_steps,
+                    ctrl.max_steps(),
                     stats.accepted,
                     stats.rejected,
                     t_origin + dir * s,
@@ -221,7 +254,7 @@ impl Dopri5 {
             check_field_output(&k7, &x, "dopri5")?;
             ks.push(Some(k7));
 
-            let norm = self.error_norm(&x, &x1, &ks, dt)?;
+            let norm = ctrl.error_norm(&error_estimate(&ks, dt)?, &x, &x1)?;
             if !norm.is_finite() {
                 return Err(NlbacError::NonFinite(format!(
                     "dopri5: error estimate is {norm} for the step from t = {} with dt = {dt:e} \
@@ -229,12 +262,8 @@ impl Dopri5 {
                     t_origin + t_off
                 )));
             }
-            let factor = if norm == 0.0 {
-                MAX_FACTOR
-            } else {
-                (SAFETY * norm.powf(-0.2)).clamp(MIN_FACTOR, MAX_FACTOR)
-            };
-            if norm <= 1.0 {
+            let decision = ctrl.adapt(&mut memory, h_step, norm, ERROR_ORDER)?;
+            if decision.accept {
                 stats.accepted += 1;
                 x = x1;
                 k1 = ks.pop().flatten().ok_or_else(|| {
@@ -244,92 +273,39 @@ impl Dopri5 {
             } else {
                 stats.rejected += 1;
             }
-            h = h_step * factor;
+            h = decision.next_dt;
         }
         Ok((x, stats))
     }
-
-    /// RMS of `err / (atol + rtol * max(|x|, |x1|))` over all elements, on
-    /// detached values in `f64`, where `err = dt * sum_i (b_i - bhat_i) k_i`.
-    fn error_norm(&self, x: &Tensor, x1: &Tensor, ks: &[Option<Tensor>], dt: f64) -> Result<f64> {
-        let mut err: Option<Tensor> = None;
-        for (i, k) in ks.iter().enumerate() {
-            let e = DOPRI5_B[i] - DOPRI5_B_HAT[i];
-            if e == 0.0 {
-                continue;
-            }
-            let k = k
-                .as_ref()
-                .ok_or_else(|| NlbacError::Numerical(format!("dopri5: stage {i} missing")))?;
-            let term = k.detach().to_dtype(DType::F64)?.affine(e * dt, 0.0)?;
-            err = Some(match err {
-                None => term,
-                Some(acc) => acc.add(&term)?,
-            });
-        }
-        let err = match err {
-            Some(e) => e,
-            None => return Ok(0.0),
-        };
-        let xa = x.detach().to_dtype(DType::F64)?.abs()?;
-        let x1a = x1.detach().to_dtype(DType::F64)?.abs()?;
-        let scale = xa.maximum(&x1a)?.affine(self.rtol, self.atol)?;
-        rms(&err, &scale)
-    }
-
-    /// Hairer-Norsett-Wanner initial step (as in torchdiffeq), on detached
-    /// values; returns a positive magnitude.
-    fn initial_step(
-        &self,
-        field: &dyn VectorField,
-        t_base: &Tensor,
-        x0: &Tensor,
-        u: &Tensor,
-        f0: &Tensor,
-        dir: f64,
-    ) -> Result<f64> {
-        let x0d = x0.detach();
-        let f0d = f0.detach();
-        let x64 = x0d.to_dtype(DType::F64)?;
-        let f64t = f0d.to_dtype(DType::F64)?;
-        let scale = x64.abs()?.affine(self.rtol, self.atol)?;
-        let d0 = rms(&x64, &scale)?;
-        let d1 = rms(&f64t, &scale)?;
-        let h0 = if d0 < 1e-5 || d1 < 1e-5 {
-            1e-6
-        } else {
-            0.01 * d0 / d1
-        };
-        let x_e = x0d.add(&f0d.affine(dir * h0, 0.0)?)?;
-        let t_e = t_base.affine(1.0, dir * h0)?;
-        let f1 = field.eval(&t_e, &x_e, u)?.detach();
-        check_field_output(&f1, x0, "dopri5")?;
-        let diff = f1.to_dtype(DType::F64)?.sub(&f64t)?;
-        let d2 = rms(&diff, &scale)? / h0;
-        let dmax = d1.max(d2);
-        let h1 = if !dmax.is_finite() {
-            return Err(NlbacError::NonFinite(
-                "dopri5: the vector field is not finite at the initial state".into(),
-            ));
-        } else if dmax <= 1e-15 {
-            (h0 * 1e-3).max(1e-6)
-        } else {
-            (0.01 / dmax).powf(0.2)
-        };
-        Ok((100.0 * h0).min(h1))
-    }
 }
 
-/// `sqrt(mean((v / scale)^2))` of two same-shaped F64 tensors.
-fn rms(v: &Tensor, scale: &Tensor) -> Result<f64> {
-    if v.elem_count() == 0 {
-        return Ok(0.0);
+/// `err = dt * sum_i (b_i - bhat_i) k_i` on detached values in `f64`.
+fn error_estimate(ks: &[Option<Tensor>], dt: f64) -> Result<Tensor> {
+    let mut err: Option<Tensor> = None;
+    for (i, k) in ks.iter().enumerate() {
+        let e = DOPRI5_B[i] - DOPRI5_B_HAT[i];
+        if e == 0.0 {
+            continue;
+        }
+        let k = k
+            .as_ref()
+            .ok_or_else(|| NlbacError::Numerical(format!("dopri5: stage {i} missing")))?;
+        let term = k.detach().to_dtype(DType::F64)?.affine(e * dt, 0.0)?;
+        err = Some(match err {
+            None => term,
+            Some(acc) => acc.add(&term)?,
+        });
     }
-    Ok(v.div(scale)?
-        .sqr()?
-        .mean_all()?
-        .sqrt()?
-        .to_scalar::<f64>()?)
+    err.ok_or_else(|| NlbacError::Numerical("dopri5: no stage enters the error estimate".into()))
+}
+
+/// The scalar start time of per-row times `t (B,1)` (row 0), for messages.
+fn first_time(t: &Tensor) -> f64 {
+    t.flatten_all()
+        .and_then(|v| v.get(0))
+        .and_then(|v| v.to_dtype(DType::F64))
+        .and_then(|v| v.to_scalar::<f64>())
+        .unwrap_or(f64::NAN)
 }
 
 impl Solver for Dopri5 {
@@ -343,13 +319,30 @@ impl Solver for Dopri5 {
         x: &Tensor,
         u: &Tensor,
     ) -> Result<Tensor> {
-        let t0 = t
-            .flatten_all()?
-            .get(0)
-            .and_then(|v| v.to_dtype(DType::F64))
-            .and_then(|v| v.to_scalar::<f64>())
-            .unwrap_or(f64::NAN);
-        Ok(self.solve(field, t, t0, x, u, dt)?.0)
+        Self::with_controller(self.controller()).step(field, t, dt, x, u)
+    }
+
+    fn order(&self) -> usize {
+        5
+    }
+
+    fn name(&self) -> &str {
+        "dopri5"
+    }
+}
+
+impl<C: StepSizeController> Solver for Dopri5With<C> {
+    /// Integrate adaptively over `[t, t + dt]` (per-row times `t (B,1)`);
+    /// the step statistics are discarded.
+    fn step(
+        &self,
+        field: &dyn VectorField,
+        t: &Tensor,
+        dt: f64,
+        x: &Tensor,
+        u: &Tensor,
+    ) -> Result<Tensor> {
+        Ok(self.solve(field, t, first_time(t), x, u, dt)?.0)
     }
 
     fn order(&self) -> usize {

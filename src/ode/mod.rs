@@ -1,5 +1,6 @@
-//! ODE toolkit: vector fields, fixed-step Runge-Kutta solvers, and an
-//! adaptive Dormand-Prince 5(4) solver, all on Candle tensors.
+//! ODE toolkit: vector fields, fixed-step Runge-Kutta solvers, an adaptive
+//! Dormand-Prince 5(4) solver with pluggable step-size control, neural
+//! vector fields, and the neural ODE dynamics model with two adjoints.
 //!
 //! The design follows diffrax: the pieces are separate.
 //! - A [`VectorField`] is the right-hand side `dx/dt = F(t, x, u)`. Any
@@ -9,8 +10,16 @@
 //!   method is data: a [`ButcherTableau`] and its order, wrapped in
 //!   [`ExplicitRungeKutta`].
 //! - Step-size control is separate again: [`odeint_fixed`] takes `n` equal
-//!   steps; [`Dopri5`] adapts the step with an embedded error estimate.
-//! - [`SolverKind`] is the serde-friendly name of a solver used in configs.
+//!   steps; [`Dopri5With`] adapts the step with an embedded error estimate
+//!   and any [`StepSizeController`] (the default is the [`PiController`]
+//!   rule of [`Dopri5`]).
+//! - A [`NeuralField`] is a parameterised field `F_theta(x, u, t_in)`
+//!   ([`MlpField`], [`ControlAffineField`], or your own); [`NeuralOde`]
+//!   combines any field with any solver and an [`Adjoint`] (how gradients
+//!   are computed: [`backsolve`] is the continuous adjoint).
+//! - [`SolverKind`] is the serde-friendly name of a solver used in configs;
+//!   [`SolverConfig`] adds the controller settings, [`NodeConfig`] picks the
+//!   whole model.
 //!
 //! Shape conventions (everywhere in this module): a batch of `B` states
 //! `x (B,n)`, controls `u (B,m)`, times `t (B,1)`; all of the same dtype
@@ -18,18 +27,26 @@
 //!
 //! Gradients: every solver is written with differentiable Candle tensor
 //! ops, so calling `backward()` on a loss of the final state backpropagates
-//! through the solver steps (discretise-then-optimise) to `x0`, `u`, and any
-//! parameters of the field. Step sizes (including the adaptive ones of
-//! [`Dopri5`]) are treated as constants.
+//! through the solver steps (discretise-then-optimise, [`Adjoint::Backprop`])
+//! to `x0`, `u`, and any parameters of the field. Step sizes (including the
+//! adaptive ones of [`Dopri5`]) are treated as constants.
 
+pub mod adjoint;
+pub mod controller;
 pub mod dopri5;
+pub mod field;
+pub mod neural;
 pub mod tableau;
 
 use candle_core::{DType, Device, Tensor};
 
 use crate::{NlbacError, Result};
 
-pub use dopri5::{Dopri5, Dopri5Stats};
+pub use adjoint::{backsolve, Adjoint, NodeGradients};
+pub use controller::{PiController, PiState, StepDecision, StepSizeController};
+pub use dopri5::{Dopri5, Dopri5Stats, Dopri5With};
+pub use field::{ControlAffineField, MlpField, NeuralField, NodeFieldKind};
+pub use neural::{NeuralOde, NodeConfig, NodeLoss};
 pub use tableau::{ButcherTableau, ExplicitRungeKutta};
 
 /// The right-hand side of `dx/dt = F(t, x, u)`.
@@ -141,8 +158,9 @@ impl SolverKind {
         matches!(self, SolverKind::Dopri5)
     }
 
-    /// Build the solver. `Dopri5` uses [`Dopri5::default`]; construct a
-    /// [`Dopri5`] directly for other tolerances.
+    /// Build the solver. `Dopri5` uses [`Dopri5::default`]; use a
+    /// [`SolverConfig`] (or construct a [`Dopri5`] / [`Dopri5With`]
+    /// directly) for other tolerances or controllers.
     pub fn solver(self) -> Box<dyn Solver + Send + Sync> {
         match self {
             SolverKind::Euler => Box::new(ExplicitRungeKutta::euler()),
@@ -173,6 +191,58 @@ impl std::str::FromStr for SolverKind {
                     "unknown ODE solver '{s}'; expected one of euler, midpoint, rk4, dopri5"
                 ))
             })
+    }
+}
+
+/// A solver with its settings, as written in configuration files.
+///
+/// JSON: `{"kind": "rk4"}`, or for the adaptive solver
+/// `{"kind": "dopri5", "controller": {"rtol": 1e-5, "atol": 1e-7}}` (any
+/// [`PiController`] field; omitted ones keep their defaults). Without
+/// `controller`, [`SolverConfig::solver`] builds exactly
+/// [`SolverKind::solver`]. Unknown fields are rejected.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SolverConfig {
+    /// Which method.
+    pub kind: SolverKind,
+    /// Step-size controller of an adaptive `kind` (`dopri5` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller: Option<PiController>,
+}
+
+impl From<SolverKind> for SolverConfig {
+    fn from(kind: SolverKind) -> Self {
+        Self {
+            kind,
+            controller: None,
+        }
+    }
+}
+
+impl SolverConfig {
+    /// Check the settings: a controller only for an adaptive kind, and a
+    /// valid one.
+    pub fn validate(&self) -> Result<()> {
+        match (self.kind.is_adaptive(), &self.controller) {
+            (false, Some(_)) => Err(NlbacError::Config(format!(
+                "ODE solver {}: a step-size controller is given but {} takes fixed steps",
+                self.kind, self.kind
+            ))),
+            (true, Some(c)) => c
+                .validate()
+                .map_err(|e| NlbacError::Config(format!("ODE solver {}: {e}", self.kind))),
+            _ => Ok(()),
+        }
+    }
+
+    /// Build the solver after [`SolverConfig::validate`].
+    pub fn solver(&self) -> Result<Box<dyn Solver + Send + Sync>> {
+        self.validate()?;
+        Ok(match self.controller {
+            Some(c) => Box::new(Dopri5::with_controller(c)),
+            None => self.kind.solver(),
+        })
     }
 }
 
@@ -332,6 +402,3 @@ pub(crate) fn check_field_output(k: &Tensor, x: &Tensor, solver: &str) -> Result
     }
     Ok(())
 }
-
-pub mod neural;
-pub use neural::NeuralOde;
