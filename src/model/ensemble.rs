@@ -30,6 +30,12 @@
 //!
 //! Randomness (init, holdout split, row orders, predictive samples) comes from
 //! the caller's [`SeedRng`], so a fit is a deterministic function of the seed.
+//!
+//! Devices: the layers, the L2 penalty and Adam run their fused CPU kernels,
+//! or their plain Candle compositions off the CPU or with
+//! [`crate::nn::Kernels::Plain`] selected ([`crate::nn::dispatch`]); the
+//! minibatches are built on the weights' device. The weights are created on
+//! the CPU.
 
 use std::time::Instant;
 
@@ -398,6 +404,11 @@ impl Ensemble {
         self.head(&h)
     }
 
+    /// The device of the weights, where batches are built.
+    fn device(&self) -> &Device {
+        self.layers[0].weight.device()
+    }
+
     /// `(E, rows, in)` standardised inputs: member `e` gets rows `idx[e]`.
     fn gather(&self, x: &[f32], idx: &[&[usize]]) -> Result<Tensor> {
         let (e, b) = (idx.len(), idx.first().map_or(0, |i| i.len()));
@@ -409,7 +420,7 @@ impl Ensemble {
                 self.scaler.apply(&mut out[start..]);
             }
         }
-        Ok(Tensor::from_vec(out, (e, b, self.in_dim), &Device::Cpu)?)
+        Ok(Tensor::from_vec(out, (e, b, self.in_dim), self.device())?)
     }
 
     fn gather_targets(&self, y: &[f32], idx: &[&[usize]]) -> Result<Tensor> {
@@ -420,7 +431,7 @@ impl Ensemble {
                 out.extend_from_slice(&y[r * d..(r + 1) * d]);
             }
         }
-        Ok(Tensor::from_vec(out, (e, b, d), &Device::Cpu)?)
+        Ok(Tensor::from_vec(out, (e, b, d), self.device())?)
     }
 
     fn check_data(&self, x: &[f32], y: &[f32]) -> Result<usize> {

@@ -32,13 +32,19 @@
 //! [`member_linear`] `x (E, B, in)`, `W (E, in, out)`, `b (E, 1, out)`; f32 or f64.
 //! The gemms run on the calling thread (`Parallelism::None`): training
 //! processes are single-threaded and parallel seeds use the other cores.
+//!
+//! The kernels are CPU-only. Off the CPU, or with [`super::Kernels::Plain`]
+//! selected, each public function runs its composition of Candle ops in
+//! [`super::plain`] instead ([`super::dispatch`]).
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor, WithDType};
 use gemm::Parallelism;
 
 use std::sync::Mutex;
 
+use super::dispatch::use_fused;
 use super::ops::{add_column_sums, add_rows_in_place, add_rows_relu_in_place, contiguous as slice, relu_backward, silu_backward, silu_in_place, Real};
+use super::plain;
 
 /// Checks that `lhs (m, k)` and `rhs (k, n)` with element strides `(row
 /// stride, column stride)` lie inside their slices and `dst` holds `m n`.
@@ -461,31 +467,44 @@ impl CustomOp3 for FusedLinear {
     }
 }
 
+/// Runs `op` on `(x, W, b)` when the fused kernels apply
+/// ([`super::dispatch`]), else `plain(x, W, b)`.
+fn dispatch(x: &Tensor, w: &Tensor, b: &Tensor, op: FusedLinear, plain: impl FnOnce(&Tensor, &Tensor, &Tensor) -> candle_core::Result<Tensor>) -> candle_core::Result<Tensor> {
+    if use_fused(&[x, w, b]) {
+        x.contiguous()?.apply_op3(w, b, op)
+    } else {
+        plain(x, w, b)
+    }
+}
+
 /// `x W^T + b` as one op; gradients flow to `x`, and to `W` and `b` unless
-/// `track_params` is false.
+/// `track_params` is false. [`plain::linear`] off the fused kernels.
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear::new(track_params, Activation::Identity, WeightLayout::OutIn))
+    dispatch(x, w, b, FusedLinear::new(track_params, Activation::Identity, WeightLayout::OutIn), |x, w, b| plain::linear(x, w, b, track_params))
 }
 
 /// `relu(x W^T + b)` as one op, with the values of `relu(linear(..))` and
 /// gradient 0 where the output is 0; gradients as in [`linear`].
+/// [`plain::linear_relu`] off the fused kernels.
 pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor, track_params: bool) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear::new(track_params, Activation::Relu, WeightLayout::OutIn))
+    dispatch(x, w, b, FusedLinear::new(track_params, Activation::Relu, WeightLayout::OutIn), |x, w, b| plain::linear_relu(x, w, b, track_params))
 }
 
 /// `x_e W_e + b_e` for every member `e` of an ensemble, as one op: `x (E, B,
 /// in)`, `W (E, in, out)`, `b (E, 1, out)` give `(E, B, out)`, with the values
 /// of `x.matmul(W).broadcast_add(b)` (the same gemm per member accumulates
-/// into the bias rows). Gradients flow to all three.
+/// into the bias rows). Gradients flow to all three. [`plain::member_linear`]
+/// off the fused kernels.
 pub fn member_linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear::new(true, Activation::Identity, WeightLayout::InOut))
+    dispatch(x, w, b, FusedLinear::new(true, Activation::Identity, WeightLayout::InOut), plain::member_linear)
 }
 
 /// `silu(x_e W_e + b_e)` for every member, as one op (shapes as
 /// [`member_linear`]), with the values and gradients of Candle's
 /// `x.matmul(W).broadcast_add(b).silu()`: the SiLU of [`super::ops`]
 /// applied in place, its backward (from the forward's kept `1 + exp(-z)`)
-/// before the three products.
+/// before the three products. [`plain::member_linear_silu`] off the fused
+/// kernels.
 pub fn member_linear_silu(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op3(w, b, FusedLinear::new(true, Activation::Silu, WeightLayout::InOut))
+    dispatch(x, w, b, FusedLinear::new(true, Activation::Silu, WeightLayout::InOut), plain::member_linear_silu)
 }

@@ -27,13 +27,19 @@
 //! with `relu_last`; f32 or f64 on the CPU. The op keeps the hidden layers'
 //! outputs from its forward for its backward; it (and they) live as long as
 //! the graph that holds it, as the per-layer graph's activations would.
+//!
+//! Off the CPU, or with [`super::Kernels::Plain`] selected, both forms run
+//! [`super::plain::mlp`], the per-layer composition of Candle ops
+//! ([`super::dispatch`]); the widths are checked first either way.
 
 use std::sync::{Mutex, MutexGuard};
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 
 use super::fused::{append_affine, backward_slices, Geometry, Wanted, WeightLayout};
+use super::dispatch::use_fused;
 use super::ops::{contiguous, mask_and_column_sums, mask_by_positive_in_place, masked_slice, Real};
+use super::plain;
 
 /// Rows per block of the forward: it runs every layer on one block of rows
 /// before the next block, so a block's activations are still in the core's
@@ -309,16 +315,24 @@ fn widths(params: &[(Tensor, Tensor)]) -> candle_core::Result<Vec<usize>> {
 
 /// The MLP of layers `params = [(W (out, in), b (out)), ...]` on `x (B, in)`
 /// with the parameters as constants: the gradient reaches `x` only.
+/// [`plain::mlp`] (untracked parameters) off the fused kernels.
 pub fn mlp_frozen(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool) -> candle_core::Result<Tensor> {
     let dims = widths(params)?;
+    if !fused_applies(x, params) {
+        return plain::mlp(x, params, relu_last, false);
+    }
     let frozen = params.iter().map(|(w, b)| Ok((w.detach().contiguous()?, b.detach().contiguous()?))).collect::<candle_core::Result<Vec<_>>>()?;
     x.contiguous()?.apply_op1(FusedMlp { dims, relu_last, frozen: Some(frozen), hidden: Mutex::new(None) })
 }
 
 /// The MLP of layers `params` on `x (B, in)` with gradients to `x` and to
 /// every parameter (through one packed tensor; see the module docs).
+/// [`plain::mlp`] (tracked parameters, no packing) off the fused kernels.
 pub fn mlp_packed(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool) -> candle_core::Result<Tensor> {
     let dims = widths(params)?;
+    if !fused_applies(x, params) {
+        return plain::mlp(x, params, relu_last, true);
+    }
     let mut flat = Vec::with_capacity(2 * params.len());
     for (w, b) in params {
         flat.push(w.flatten_all()?);
@@ -326,4 +340,10 @@ pub fn mlp_packed(x: &Tensor, params: &[(Tensor, Tensor)], relu_last: bool) -> c
     }
     let packed = Tensor::cat(&flat, 0)?;
     x.contiguous()?.apply_op2(&packed, FusedMlp { dims, relu_last, frozen: None, hidden: Mutex::new(None) })
+}
+
+/// Whether the fused op runs on `x` and every parameter ([`use_fused`]).
+fn fused_applies(x: &Tensor, params: &[(Tensor, Tensor)]) -> bool {
+    let operands: Vec<&Tensor> = std::iter::once(x).chain(params.iter().flat_map(|(w, b)| [w, b])).collect();
+    use_fused(&operands)
 }

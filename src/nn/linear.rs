@@ -14,6 +14,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Tensor, Var};
 
+use super::dispatch::use_fused;
 use super::init::Init;
 use crate::error::{NlbacError, Result};
 use crate::rng::SeedRng;
@@ -81,7 +82,11 @@ pub trait Parameterized {
 
 /// Polyak averaging `target <- (1 - tau) target + tau source`, in f32 with the
 /// reference's operation order (`t * (1 - tau) + s * tau`), written in place
-/// into the target's storage (no temporaries; [`PolyakInPlace`]).
+/// into the target's storage (no temporaries; [`PolyakInPlace`]). Off the
+/// fused kernels ([`super::dispatch`]: another device, or
+/// [`super::Kernels::Plain`]) the same products and sum as Candle ops
+/// (`affine`, `+`) into a fresh tensor, then `Var::set`: the same f32
+/// operations, so the same values.
 pub fn soft_update(target: &dyn Parameterized, source: &dyn Parameterized, tau: f64) -> Result<()> {
     let op = PolyakInPlace { keep: (1.0 - tau) as f32, take: tau as f32 };
     let (targets, sources) = (target.named_vars(), source.named_vars());
@@ -100,7 +105,12 @@ pub fn soft_update(target: &dyn Parameterized, source: &dyn Parameterized, tau: 
                 sv.dims()
             )));
         }
-        tv.as_tensor().inplace_op2(sv.as_tensor(), &op)?;
+        let (t, s) = (tv.as_tensor(), sv.as_tensor());
+        if use_fused(&[t, s]) {
+            t.inplace_op2(s, &op)?;
+        } else {
+            tv.set(&(t.affine(op.keep.into(), 0.0)? + s.affine(op.take.into(), 0.0)?)?)?;
+        }
     }
     Ok(())
 }

@@ -13,18 +13,25 @@
 //!   ReLU) and its ensemble forms [`fused::member_linear`] and
 //!   [`fused::member_linear_silu`]; [`fused_mlp`]: a whole MLP as one op
 //!   (frozen, or with packed parameters), which [`Mlp`] uses where it pays.
+//! - [`Kernels`], [`kernels`], [`set_kernels`], [`with_kernels`], [`kernels_from_env`]:
+//!   whether those ops run their fused CPU kernels or [`plain`], the same
+//!   math in ordinary Candle ops, which runs on any device (chosen
+//!   automatically off the CPU; `NLBAC_KERNELS=plain|fused`; see [`dispatch`]).
 
 pub mod critic;
 pub mod fused;
 pub mod fused_mlp;
 pub mod gaussian;
 pub mod init;
+pub mod dispatch;
 pub mod linear;
 pub mod normalize;
 pub mod ops;
+pub mod plain;
 pub mod policy;
 
 pub use critic::TwinQ;
 pub use init::Init;
+pub use dispatch::{kernels, kernels_from_env, set_kernels, with_kernels, Kernels, KERNELS_ENV};
 pub use linear::{soft_update, Linear, Mlp, Parameterized};
 pub use policy::{PolicySample, TanhGaussianPolicy};

@@ -21,9 +21,18 @@
 //! *selection* (`where(g > 0, g, 0)`), so its backward sends exactly zero
 //! gradient where `g <= 0` even if the incoming gradient is NaN. This is the
 //! semantics of the reference's `torch.where` hinge.
+//!
+//! These kernels are CPU-only; off the CPU, or with [`super::Kernels::Plain`]
+//! selected, [`relu`], [`hinge`] and [`sum_of_squares`] run their
+//! compositions in [`super::plain`] ([`super::dispatch`]). The mask kernels
+//! (`relu_backward`) serve only the backward passes of fused ops, which run
+//! on the CPU tensors of their forward.
 
 use candle_core::cpu::kernels::VecOps;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Storage, Tensor, WithDType};
+
+use super::dispatch::use_fused;
+use super::plain;
 
 fn relu_slice<T: Copy + PartialOrd + Default>(src: &[T]) -> Vec<T> {
     src.iter().map(|&v| relu_value(v)).collect()
@@ -263,18 +272,27 @@ impl CustomOp1 for SumOfSquares {
 }
 
 /// `sum(w^2)` as a scalar, with the value and gradient of Candle's
-/// `w.sqr()?.sum_all()` and a one-pass backward.
+/// `w.sqr()?.sum_all()` and a one-pass backward ([`plain::sum_of_squares`]
+/// off the fused kernels).
 pub fn sum_of_squares(w: &Tensor) -> candle_core::Result<Tensor> {
+    if !use_fused(&[w]) {
+        return plain::sum_of_squares(w);
+    }
     w.contiguous()?.apply_op1(SumOfSquares)
 }
 
-/// ReLU with a fused one-pass backward and PyTorch's gradient 0 at 0.
+/// ReLU with a fused one-pass backward and PyTorch's gradient 0 at 0
+/// ([`plain::relu`], a selection, off the fused kernels).
 pub fn relu(x: &Tensor) -> candle_core::Result<Tensor> {
+    if !use_fused(&[x]) {
+        return plain::relu(x);
+    }
     x.contiguous()?.apply_op1(Relu)
 }
 
 /// Constraint hinge `where(g > 0, g, 0)`. Same values as [`relu`]; the backward
-/// is a selection, so a NaN cotangent cannot leak into entries with `g <= 0`.
+/// is a selection, so a NaN cotangent cannot leak into entries with `g <= 0`
+/// (on either kernels: it is [`relu`]).
 pub fn hinge(g: &Tensor) -> candle_core::Result<Tensor> {
     relu(g)
 }

@@ -23,11 +23,22 @@
 //! moves `p` by at most `1.2e-38 / eps * lr / (1 - b1) ~ 1e-32`, which changes
 //! only a parameter with `|p| < 2e-25`. Only the stored moments differ
 //! (sub-normal against 0). `tests/adam.rs` checks both statements.
+//!
+//! **Devices.** The update above runs as a CPU kernel on the parameter's
+//! storage. For a parameter (or gradient) off the CPU, or with
+//! [`crate::nn::Kernels::Plain`] selected ([`crate::nn::dispatch`]), the same
+//! f32 operations in the same order run as Candle ops on the parameter's
+//! device (so on the CPU the same values), the subnormal flush as a
+//! selection, and `Var::set` commits. The moments stay host vectors either
+//! way (the checkpointable state of [`Adam::state`]), so the plain path
+//! uploads them and downloads the new ones on every step, and reads one
+//! scalar back for the finiteness check: fine for a fallback, not for speed.
 
-use candle_core::{backprop::GradStore, CpuStorage, Layout, Storage, Tensor, Var};
+use candle_core::{backprop::GradStore, CpuStorage, DType, Layout, Storage, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{NlbacError, Result};
+use crate::nn::dispatch::use_fused;
 
 /// Adam hyperparameters (PyTorch defaults except the learning rate).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -181,6 +192,71 @@ fn with_f32_slice<R>(t: &Tensor, what: &dyn Fn() -> String, f: impl FnOnce(&[f32
     }
 }
 
+impl Slot {
+    /// Stages the step on CPU storage: [`adam_update`] on the values in
+    /// place, the new parameter into `staged.param`.
+    fn stage_fused(&mut self, c: &StepCoefficients, g: &Tensor) -> Result<()> {
+        let n = self.exp_avg.len();
+        let Staged { param, exp_avg, exp_avg_sq } = &mut self.staged;
+        param.resize(n, 0.0);
+        exp_avg.resize(n, 0.0);
+        exp_avg_sq.resize(n, 0.0);
+        let (m_old, v_old, name) = (&self.exp_avg, &self.exp_avg_sq, &self.name);
+        let first_bad = with_f32_slice(g, &|| format!("the gradient of `{name}`"), |g| {
+            with_f32_slice(self.var.as_tensor(), &|| format!("parameter `{name}`"), |p| {
+                let old = Moments { param: p, grad: g, exp_avg: m_old, exp_avg_sq: v_old };
+                let new = NewValues { param, exp_avg, exp_avg_sq };
+                if adam_update(c, old, new) {
+                    None
+                } else {
+                    param.iter().position(|x| !x.is_finite()).map(|bad| (bad, param[bad], g[bad]))
+                }
+            })
+        })??;
+        match first_bad {
+            Some(bad) => Err(self.non_finite(bad)),
+            None => Ok(()),
+        }
+    }
+
+    /// Stages the step with Candle ops on the parameter's device (the plain
+    /// path, see the module doc) and returns the new parameter; the new
+    /// moments go to `staged` (the host copies).
+    fn stage_plain(&mut self, c: &StepCoefficients, g: &Tensor) -> Result<Tensor> {
+        let p = self.var.as_tensor().detach();
+        for (t, what) in [(&p, "parameter"), (g, "the gradient of")] {
+            if t.dtype() != DType::F32 {
+                return Err(NlbacError::InvalidArgument(format!("{what} `{}` must be an f32 tensor (it is {:?} on {:?})", self.name, t.dtype(), t.device())));
+            }
+        }
+        let (shape, dev) = (p.shape(), p.device());
+        let g = g.detach().reshape(shape)?;
+        let (m_old, v_old) = (Tensor::from_slice(&self.exp_avg, shape, dev)?, Tensor::from_slice(&self.exp_avg_sq, shape, dev)?);
+        // The operations of `adam_kernel`, in its order; `affine(a, 0.0)` is
+        // the product by `a` (adding 0 changes at most the sign of a zero).
+        let m = (&m_old + (&g - &m_old)?.affine(c.b1.into(), 0.0)?)?;
+        let v = (v_old.affine(c.b2.into(), 0.0)? + (g.affine(c.one_minus_b2.into(), 0.0)? * &g)?)?;
+        let denom = v.sqrt()?.broadcast_div(&Tensor::new(c.bc2_sqrt, dev)?)?.affine(1.0, c.eps.into())?;
+        let updated = (&p + m.div(&denom)?.affine((-c.step_size).into(), 0.0)?)?;
+        // `u - u` is 0 for a finite `u` and NaN otherwise; NaN survives the sum.
+        if !(&updated - &updated)?.sum_all()?.to_scalar::<f32>()?.is_finite() {
+            let (u, g) = (updated.flatten_all()?.to_vec1::<f32>()?, g.flatten_all()?.to_vec1::<f32>()?);
+            let bad = u.iter().position(|x| !x.is_finite()).unwrap_or(0);
+            return Err(self.non_finite((bad, u[bad], g[bad])));
+        }
+        let flush = |t: &Tensor| -> candle_core::Result<Vec<f32>> { t.abs()?.lt(f64::from(f32::MIN_POSITIVE))?.where_cond(&t.zeros_like()?, t)?.flatten_all()?.to_vec1() };
+        self.staged.exp_avg = flush(&m)?;
+        self.staged.exp_avg_sq = flush(&v)?;
+        Ok(updated)
+    }
+
+    /// The error of a step that would make element `bad` of the parameter
+    /// `value` (from gradient `grad`).
+    fn non_finite(&self, (bad, value, grad): (usize, f32, f32)) -> NlbacError {
+        NlbacError::NonFinite(format!("parameter `{}` element {bad} would become {value} (gradient {grad}); the step was not applied", self.name))
+    }
+}
+
 /// Copies a staged parameter into the variable's own storage (Candle's
 /// `InplaceOp1`; the same write `Var::set` makes, without a source tensor).
 struct WriteStaged<'a>(&'a [f32]);
@@ -235,13 +311,16 @@ impl Adam {
     /// (into buffers each parameter keeps for this), and nothing (values,
     /// moments, step counts) changes if any parameter would become
     /// non-finite. Committing swaps the moment buffers and copies the new
-    /// values into the variable's storage in place: no tensor is allocated.
+    /// values into the variable's storage in place: no tensor is allocated
+    /// (on the plain path of the module doc, `Var::set` copies them from the
+    /// computed tensor).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         let AdamConfig { lr, beta1, beta2, eps } = self.config;
         let (b1, b2) = ((1.0 - beta1) as f32, beta2 as f32);
         let one_minus_b2 = (1.0 - beta2) as f32;
         let eps = eps as f32;
-        let mut staged = Vec::with_capacity(self.slots.len());
+        // (slot, the new parameter as a tensor when the plain path made it)
+        let mut staged: Vec<(usize, Option<Tensor>)> = Vec::with_capacity(self.slots.len());
         for (idx, slot) in self.slots.iter_mut().enumerate() {
             let Some(g) = grads.get(slot.var.as_tensor()) else { continue };
             // Candle's backward gives contiguous gradients; anything else is copied once.
@@ -253,35 +332,21 @@ impl Adam {
             let k = (slot.step + 1) as i32;
             let step_size = (lr / (1.0 - beta1.powi(k))) as f32;
             let bc2_sqrt = ((1.0 - beta2.powi(k)).sqrt()) as f32;
-            let Staged { param, exp_avg, exp_avg_sq } = &mut slot.staged;
-            param.resize(n, 0.0);
-            exp_avg.resize(n, 0.0);
-            exp_avg_sq.resize(n, 0.0);
-            let (m_old, v_old) = (&slot.exp_avg, &slot.exp_avg_sq);
-            let name = &slot.name;
             let coefficients = StepCoefficients { b1, b2, one_minus_b2, bc2_sqrt, step_size, eps };
-            let first_bad = with_f32_slice(&g, &|| format!("the gradient of `{name}`"), |g| {
-                with_f32_slice(slot.var.as_tensor(), &|| format!("parameter `{name}`"), |p| {
-                    let old = Moments { param: p, grad: g, exp_avg: m_old, exp_avg_sq: v_old };
-                    let new = NewValues { param, exp_avg, exp_avg_sq };
-                    if adam_update(&coefficients, old, new) {
-                        None
-                    } else {
-                        param.iter().position(|x| !x.is_finite()).map(|bad| (bad, g[bad]))
-                    }
-                })
-            })??;
-            if let Some((bad, g_bad)) = first_bad {
-                return Err(NlbacError::NonFinite(format!(
-                    "parameter `{}` element {bad} would become {} (gradient {g_bad}); the step was not applied",
-                    slot.name, slot.staged.param[bad]
-                )));
-            }
-            staged.push(idx);
+            let new_param = if use_fused(&[slot.var.as_tensor(), &g]) {
+                slot.stage_fused(&coefficients, &g)?;
+                None
+            } else {
+                Some(slot.stage_plain(&coefficients, &g)?)
+            };
+            staged.push((idx, new_param));
         }
-        for idx in staged {
+        for (idx, new_param) in staged {
             let slot = &mut self.slots[idx];
-            slot.var.as_tensor().inplace_op1(&WriteStaged(&slot.staged.param))?;
+            match new_param {
+                Some(p) => slot.var.set(&p)?,
+                None => slot.var.as_tensor().inplace_op1(&WriteStaged(&slot.staged.param))?,
+            }
             std::mem::swap(&mut slot.exp_avg, &mut slot.staged.exp_avg);
             std::mem::swap(&mut slot.exp_avg_sq, &mut slot.staged.exp_avg_sq);
             slot.step += 1;
