@@ -257,6 +257,47 @@ impl ReplayMemory {
         })
     }
 
+    /// Whether row `i + 1` continues row `i` in one episode: it was stored
+    /// right after it (not across the ring's write position) and starts
+    /// where row `i` ended (`obs == next_obs` and `t == next_t`, exactly).
+    fn continues(&self, i: usize) -> bool {
+        let j = i + 1;
+        if j >= self.len || (self.len == self.capacity && j == self.position) {
+            return false;
+        }
+        let w = self.dims.obs;
+        self.columns[NEXT_OBS][i * w..(i + 1) * w] == self.columns[OBS][j * w..(j + 1) * w] && self.columns[NEXT_T][i] == self.columns[T][j]
+    }
+
+    /// The rows that start a window of `h` consecutive steps of one episode
+    /// (see [`ReplayMemory::gather_windows`]), in row order.
+    pub fn window_starts(&self, h: usize) -> Vec<usize> {
+        if h == 0 || self.len < h {
+            return Vec::new();
+        }
+        let cont: Vec<bool> = (0..self.len).map(|i| self.continues(i)).collect();
+        let mut run = 0usize; // consecutive continuations ending at row i
+        let mut starts = Vec::new();
+        for i in (0..self.len).rev() {
+            run = if cont[i] { run + 1 } else { 0 };
+            if run + 1 >= h {
+                starts.push(i);
+            }
+        }
+        starts.reverse();
+        starts
+    }
+
+    /// The windows of `h` steps starting at the rows `first` (from
+    /// [`ReplayMemory::window_starts`]): `h` dynamics batches, batch `j`
+    /// holding row `first[b] + j` in row `b`.
+    pub fn gather_windows(&self, first: &[usize], h: usize) -> Result<Vec<DynamicsBatch>> {
+        if let Some(&bad) = first.iter().find(|&&i| (0..h.saturating_sub(1)).any(|j| !self.continues(i + j))) {
+            return Err(NlbacError::InvalidArgument(format!("row {bad} does not start {h} consecutive steps of one episode")));
+        }
+        (0..h).map(|j| self.gather_dynamics(&first.iter().map(|&i| i + j).collect::<Vec<_>>())).collect()
+    }
+
     fn check_rows(&self, idx: &[usize]) -> Result<()> {
         match idx.iter().find(|&&i| i >= self.len) {
             Some(i) => Err(NlbacError::InvalidArgument(format!("row {i} is beyond the memory length {}", self.len))),

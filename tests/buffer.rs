@@ -381,3 +381,49 @@ fn load_into_another_capacity_is_refused() {
     let l = ReplayMemory::load(&path, DIMS, 3).unwrap();
     assert_eq!(l.len(), 3);
 }
+
+/// Step `k` of an episode `e` of a chain: `obs = [e, k, 0]`, times `k`, `k + 1`.
+fn chain_step(e: usize, k: usize) -> Transition {
+    Transition {
+        obs: vec![e as f32, k as f32, 0.0],
+        action: vec![k as f32, 0.0],
+        reward: 0.0,
+        lyapunov_cost: 0.0,
+        lyapunov_input: vec![0.0; 4],
+        next_lyapunov_input: vec![0.0; 4],
+        next_obs: vec![e as f32, (k + 1) as f32, 0.0],
+        mask: 1.0,
+        t: k as f32,
+        next_t: (k + 1) as f32,
+    }
+}
+
+/// Windows of `h` steps never cross an episode boundary or the ring's write
+/// position, and `gather_windows` hands out step `j` of each window in batch `j`.
+#[test]
+fn windows_stay_inside_one_episode_and_the_ring_order() {
+    let mut m = ReplayMemory::new(DIMS, 100);
+    for e in 0..2 {
+        for k in 0..5 {
+            m.push(&chain_step(e, k)).unwrap();
+        }
+    }
+    assert_eq!(m.window_starts(1), (0..10).collect::<Vec<_>>());
+    assert_eq!(m.window_starts(3), vec![0, 1, 2, 5, 6, 7]);
+    assert_eq!(m.window_starts(5), vec![0, 5]);
+    assert!(m.window_starts(6).is_empty());
+    let w = m.gather_windows(&[1, 6], 3).unwrap();
+    assert_eq!(w.len(), 3);
+    for (j, b) in w.iter().enumerate() {
+        assert_eq!(rows(&b.obs), vec![vec![0.0, (1 + j) as f32, 0.0], vec![1.0, (1 + j) as f32, 0.0]]);
+    }
+    let err = m.gather_windows(&[3], 3).unwrap_err().to_string();
+    assert!(err.contains("row 3"), "{err}");
+    // A full ring: the newest row (position - 1) is not continued by the oldest.
+    let mut ring = ReplayMemory::new(DIMS, 4);
+    for k in 0..6 {
+        ring.push(&chain_step(0, k)).unwrap();
+    }
+    // Rows hold steps [4, 5, 2, 3]; position = 2.
+    assert_eq!(ring.window_starts(2), vec![0, 2]);
+}

@@ -573,3 +573,31 @@ fn resume_without_a_checkpoint_starts_over_and_keeps_the_old_log() {
     assert_eq!(fresh.lines().count(), 2, "header and one episode");
     assert!(fresh.starts_with("episode,steps,"));
 }
+
+/// The NODE options train through NLBAC's loop: a control-affine field, a
+/// horizon of 3 steps with the paper's MAE, the continuous adjoint, and
+/// Dopri5 with user tolerances; the NODE loss stays finite and falls.
+#[test]
+fn node_options_train_through_the_loop() {
+    for extra in [
+        r#""node_field": {"kind": "control_affine", "f_hidden": [16], "g_hidden": [16]}"#,
+        r#""node_horizon": 3, "node_loss": "mae""#,
+        r#""node_adjoint": "backsolve""#,
+        r#""node_solver": "dopri5", "node_step_control": {"rtol": 1e-4, "atol": 1e-6}"#,
+    ] {
+        let text = TINY.replace('}', &format!(", {extra}}}"));
+        let cfg = NlbacConfig::from_json(&text, "node options").unwrap();
+        let mut run = nlbac::algo::nlbac::NlbacTrainer::with_defaults(cfg, "car-following", 2).unwrap();
+        let mut losses = Vec::new();
+        for _ in 0..2 {
+            let rec = run.run_episode(&mut |_, _| {}).unwrap();
+            losses.push(rec.row.get("loss_node").unwrap().parse::<f64>().unwrap());
+        }
+        assert!(losses.iter().all(|l| l.is_finite()), "{extra}: {losses:?}");
+        assert!(losses[1] < losses[0], "{extra}: the NODE loss falls: {losses:?}");
+    }
+    let err = NlbacConfig::from_json(r#"{"node_horizon": 0}"#, "h0").unwrap_err().to_string();
+    assert!(err.contains("node_horizon"), "{err}");
+    let err = NlbacConfig::from_json(r#"{"node_step_control": {"rtol": 1e-4}}"#, "euler").unwrap_err().to_string();
+    assert!(err.contains("fixed steps"), "{err}");
+}

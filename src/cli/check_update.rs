@@ -269,7 +269,7 @@ pub fn run_check_update(record: &Path, value_tol: f64, weight_tol: f64, out: &mu
     for k in 0..n {
         let mut agent = agent_before(&rec, k)?;
         let batch = rec.batch(&format!("u{k}.batch"))?;
-        let node_batch = if agent.node_step_due() { Some(rec.batch(&format!("u{k}.node_batch"))?.dynamics()) } else { None };
+        let node_batch = if agent.node_step_due() { Some(vec![rec.batch(&format!("u{k}.node_batch"))?.dynamics()]) } else { None };
         let noise = UpdateNoise {
             target: rec.column(&format!("u{k}.noise.0"))?,
             primary: rec.column(&format!("u{k}.noise.1"))?,
@@ -277,7 +277,7 @@ pub fn run_check_update(record: &Path, value_tol: f64, weight_tol: f64, out: &mu
             primary_rollout: vec![rec.column(&format!("u{k}.noise.3"))?],
             backup_rollout: vec![rec.column(&format!("u{k}.noise.4"))?],
         };
-        let r = agent.update(&UpdateInputs { batch: &batch, node_batch: node_batch.as_ref(), noise: &noise })?;
+        let r = agent.update(&UpdateInputs { batch: &batch, node_batch: node_batch.as_deref(), noise: &noise })?;
         let values = compare(&rec, k, &r)?;
         let weights = weight_deviation(&agent, &rec, k)?;
         let worst_value = values

@@ -22,7 +22,7 @@ use crate::lagrange::{AugmentedLagrangian, Penalty};
 use crate::algo::sac::{context, finite, named, scalar, SacActor, SacActorConfig, SacCritic};
 use crate::algo::sac::critic::mse;
 use crate::nn::{soft_update, Init, Mlp, TanhGaussianPolicy};
-use crate::ode::NeuralOde;
+use crate::ode::{NeuralOde, NodeLoss};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::{standard_normal_f32, SeedRng};
 use crate::task::StateMap;
@@ -78,8 +78,10 @@ impl UpdateNoise {
 pub struct UpdateInputs<'a> {
     /// The primary-memory batch.
     pub batch: &'a Batch,
-    /// The NODE-memory batch; required when a NODE step is due.
-    pub node_batch: Option<&'a DynamicsBatch>,
+    /// The NODE-memory batches of a NODE step, one per step of the horizon
+    /// (`node_horizon` of them: row `b` of batch `j` is step `j` of window
+    /// `b`); required when a NODE step is due.
+    pub node_batch: Option<&'a [DynamicsBatch]>,
     /// The noise.
     pub noise: &'a UpdateNoise,
 }
@@ -108,7 +110,7 @@ pub struct ControllerRecord {
 pub struct UpdateRecord {
     /// The update counter value this update ran with.
     pub update: u64,
-    /// NODE MSE before its step, when a NODE step ran.
+    /// NODE loss before its step (MSE at `node_horizon` 1), when a NODE step ran.
     pub node_mse: Option<f32>,
     /// Critic losses `MSE(Q1, y)`, `MSE(Q2, y)`.
     pub qf1_loss: f32,
@@ -182,7 +184,7 @@ impl NlbacAgent {
         let lyapunov_target = lyapunov.duplicate()?;
         let policy_p = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
         let policy_b = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
-        let node = NeuralOde::new(state_map.state_dim(), a, &cfg.node_hidden, spec.dt, cfg.node_solver, rng)?;
+        let node = NeuralOde::from_config(&cfg.node_config(), state_map.state_dim(), a, spec.dt, rng)?;
 
         let all: Vec<usize> = (0..constraints.len()).collect();
         let safety: Vec<usize> = all.iter().copied().filter(|&i| constraints[i].kind() == ConstraintKind::Safety).collect();
@@ -268,11 +270,27 @@ impl NlbacAgent {
     /// One full-batch Adam step of the NODE on `nb` (observations are mapped
     /// to states); returns the MSE before the step.
     pub fn node_step(&mut self, nb: &DynamicsBatch) -> Result<f32> {
+        self.node_step_window(std::slice::from_ref(nb))
+    }
+
+    /// One full-batch Adam step of the NODE on the windows `nb` (one batch
+    /// per horizon step, see [`UpdateInputs::node_batch`]) with the
+    /// configured loss; returns the loss before the step. One step of MSE is
+    /// the reference's update.
+    pub fn node_step_window(&mut self, nb: &[DynamicsBatch]) -> Result<f32> {
         let k = self.updates;
-        let x = self.obs_to_state(&nb.obs)?;
-        let x_next = self.obs_to_state(&nb.next_obs)?;
-        let mse = self.node.train_step(&mut self.node_opt, &x, &nb.action, &nb.t, &x_next).map_err(|e| context(k, "node", e))?;
-        finite(mse, k, "node", "node_mse")
+        let first = nb.first().ok_or_else(|| NlbacError::InvalidArgument(format!("update {k}: an empty NODE window")))?;
+        let x = self.obs_to_state(&first.obs)?;
+        let loss = if let ([one], NodeLoss::Mse) = (nb, self.cfg.node_loss) {
+            let x_next = self.obs_to_state(&one.next_obs)?;
+            self.node.train_step(&mut self.node_opt, &x, &one.action, &one.t, &x_next)
+        } else {
+            let actions: Vec<Tensor> = nb.iter().map(|b| b.action.clone()).collect();
+            let times: Vec<Tensor> = nb.iter().map(|b| b.t.clone()).collect();
+            let targets = nb.iter().map(|b| self.obs_to_state(&b.next_obs)).collect::<Result<Vec<_>>>()?;
+            self.node.train_step_multi(&mut self.node_opt, &x, &actions, &times, &targets, self.cfg.node_loss)
+        };
+        finite(loss.map_err(|e| context(k, "node", e))?, k, "node", "node_loss")
     }
 
     /// One NLBAC update. See the module doc for the order of operations.
@@ -287,7 +305,7 @@ impl NlbacAgent {
             let nb = inputs.node_batch.ok_or_else(|| {
                 NlbacError::InvalidArgument(format!("update {k} is a NODE step but no NODE batch was given"))
             })?;
-            Some(self.node_step(nb)?)
+            Some(self.node_step_window(nb)?)
         } else {
             None
         };

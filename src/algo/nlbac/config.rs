@@ -13,7 +13,7 @@ use serde_json::{json, Value};
 
 use crate::error::{NlbacError, Result};
 use crate::lagrange::AugmentedLagrangianConfig;
-use crate::ode::SolverKind;
+use crate::ode::{Adjoint, NodeConfig, NodeFieldKind, NodeLoss, PiController, SolverConfig, SolverKind};
 
 /// Top-level keys of the layout before the task seam that now live in `task`.
 const LEGACY_TASK_KEYS: [&str; 4] = ["gamma_b", "clf_beta", "cbf_margin", "backup"];
@@ -53,6 +53,22 @@ pub struct NlbacConfig {
     pub node_solver: SolverKind,
     /// Time input stored in the NODE memory (see [`NodeTime`]; ours is a documented deviation).
     pub node_time: NodeTime,
+    /// The NODE's field structure; `null` (the default) is the reference's
+    /// MLP on `[x, u, t]` with `node_hidden`, e.g. `{"kind":
+    /// "control_affine"}` for `f(x) + g(x) u` (the authors' Unicycle/PVTOL model).
+    pub node_field: Option<NodeFieldKind>,
+    /// Dopri5's step-size controller (tolerances), for `node_solver: "dopri5"`
+    /// only; `null` keeps the solver's defaults.
+    pub node_step_control: Option<PiController>,
+    /// How the NODE's training gradients are computed (backprop through the
+    /// solver, or the continuous adjoint).
+    pub node_adjoint: Adjoint,
+    /// Prediction horizon `h` of the NODE loss: `h` recorded steps of one
+    /// episode rolled out open loop from their first state (1: the reference).
+    pub node_horizon: usize,
+    /// The NODE loss over the horizon: `mse` (the reference, `h = 1`) or
+    /// `mae` (the paper's mean absolute error).
+    pub node_loss: NodeLoss,
     /// Uniformly random actions for the first `start_steps` environment steps.
     pub start_steps: u64,
     /// Critic learning rate (the reference hard-codes 4e-4).
@@ -96,6 +112,11 @@ impl Default for NlbacConfig {
             node_batch_cap: 32768,
             node_solver: SolverKind::Euler,
             node_time: NodeTime::StepStart,
+            node_field: None,
+            node_step_control: None,
+            node_adjoint: Adjoint::Backprop,
+            node_horizon: 1,
+            node_loss: NodeLoss::Mse,
             start_steps: 200,
             critic_lr: 4e-4,
             lyapunov_lr: 4e-4,
@@ -113,6 +134,15 @@ impl Default for NlbacConfig {
 }
 
 impl NlbacConfig {
+    /// The NODE's structure, solver and adjoint as [`NodeConfig`].
+    pub fn node_config(&self) -> NodeConfig {
+        NodeConfig {
+            field: self.node_field.clone().unwrap_or(NodeFieldKind::Mlp { hidden: self.node_hidden.clone() }),
+            solver: SolverConfig { kind: self.node_solver, controller: self.node_step_control },
+            adjoint: self.node_adjoint,
+        }
+    }
+
     /// Parse a JSON config; missing fields take their defaults (at every
     /// depth, [`crate::algo::config_over_defaults`]), unknown ones are errors.
     /// A config in the layout before the task seam is migrated first
@@ -190,6 +220,10 @@ impl NlbacConfig {
         if self.replay_capacity < self.batch_size {
             return bad("replay_capacity", "must hold at least one batch");
         }
+        if self.node_horizon == 0 {
+            return bad("node_horizon", "must be at least 1");
+        }
+        self.node_config().solver.validate()?;
         if self.updates_per_step == 0 {
             return bad("updates_per_step", "must be at least 1");
         }

@@ -189,16 +189,26 @@ impl NlbacTrainer {
         let (batch_size, node_cap) = (cfg.batch_size, cfg.node_batch_cap);
         let idx = self.memory.sample_indices(&mut self.rng, batch_size)?;
         let batch = self.memory.gather(&idx)?;
-        let node_batch = if self.agent.node_step_due() {
+        let horizon = cfg.node_horizon;
+        let node_batch = if !self.agent.node_step_due() {
+            None
+        } else if horizon == 1 {
             let n = self.node_memory.len().min(node_cap);
             let idx = self.node_memory.sample_indices(&mut self.rng, n)?;
-            Some(self.node_memory.gather_dynamics(&idx)?)
+            Some(vec![self.node_memory.gather_dynamics(&idx)?])
         } else {
-            None
+            let starts = self.node_memory.window_starts(horizon);
+            if starts.is_empty() {
+                return Err(NlbacError::InvalidArgument(format!("node_horizon {horizon}: the NODE memory holds no run of {horizon} consecutive steps")));
+            }
+            let n = starts.len().min(node_cap);
+            let picks = rand::seq::index::sample(&mut self.rng, starts.len(), n).into_vec();
+            let first: Vec<usize> = picks.iter().map(|&p| starts[p]).collect();
+            Some(self.node_memory.gather_windows(&first, horizon)?)
         };
         let act_dim = self.agent.spec().act_dim;
         let noise = UpdateNoise::draw(&mut self.rng, batch_size, act_dim, self.agent.rollout_draws())?;
-        self.agent.update(&UpdateInputs { batch: &batch, node_batch: node_batch.as_ref(), noise: &noise })
+        self.agent.update(&UpdateInputs { batch: &batch, node_batch: node_batch.as_deref(), noise: &noise })
     }
 
     fn choose_action(&mut self, obs: &[f64], acting: Acting) -> Result<Vec<f32>> {
