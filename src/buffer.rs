@@ -324,7 +324,7 @@ impl ReplayMemory {
                 out
             }
         };
-        Ok(Tensor::from_vec(rows, (idx.len(), w), &Device::Cpu)?)
+        Ok(Tensor::from_vec(rows, (idx.len(), w), &crate::device::current())?)
     }
 
     /// Write the memory to a safetensors side file (atomically).

@@ -15,6 +15,7 @@
 //!   [`task::car_following`], the paper's Simulated Car Following, exact.
 //! - [`env`](mod@env): the `Env` trait, `make_env`, replay and closed-form signals.
 //! - [`ode`]: vector fields, Butcher-tableau and adaptive solvers, the `NeuralOde`.
+//! - [`device`]: the device new tensors are created on (CPU by default).
 //! - [`nn`]: MLPs, the tanh-Gaussian policy, twin Q, seeded init, fused ReLU.
 //! - [`optim`]: a PyTorch-exact, checkpointable Adam.
 //! - [`rng`]: the seeded generator every random draw comes from.
@@ -47,6 +48,7 @@ pub mod buffer;
 pub mod checkpoint;
 pub mod cli;
 pub mod constraint;
+pub mod device;
 pub mod env;
 pub mod error;
 pub mod lagrange;

@@ -410,3 +410,22 @@ fn invalid_environment_warns_once() {
     let warning = "nlbac: invalid configuration: NLBAC_KERNELS=\"bogus\": expected `fused` or `plain`; running the fused kernels";
     assert_eq!(stderr.lines().filter(|l| *l == warning).count(), 1, "stderr: {stderr}");
 }
+
+/// Device names: `cpu` parses; CUDA names say what is missing in a build
+/// without the `cuda` feature; other names are refused with the accepted ones;
+/// a thread override is restored afterwards.
+#[test]
+fn device_names_and_the_thread_override() {
+    use nlbac::device;
+    assert!(matches!(device::parse("cpu").unwrap(), candle_core::Device::Cpu));
+    let err = device::parse("cuda:x").unwrap_err().to_string();
+    assert!(err.contains("cuda:N"), "{err}");
+    let err = device::parse("gpu").unwrap_err().to_string();
+    assert!(err.contains("`cpu`, `cuda` or `cuda:N`"), "{err}");
+    if !cfg!(feature = "cuda") {
+        let err = device::parse("cuda").unwrap_err().to_string();
+        assert!(err.contains("--features cuda"), "{err}");
+    }
+    let inner = device::with_device(candle_core::Device::Cpu, || device::current().is_cpu());
+    assert!(inner && device::current().is_cpu());
+}

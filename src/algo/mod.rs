@@ -122,7 +122,7 @@ pub fn observation_row(obs: &[f64], dim: usize) -> Result<candle_core::Tensor> {
     if obs.len() != dim {
         return Err(crate::error::NlbacError::shape("observation", dim, obs.len()));
     }
-    Ok(candle_core::Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &candle_core::Device::Cpu)?)
+    Ok(candle_core::Tensor::from_vec(obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, dim), &crate::device::current())?)
 }
 
 /// A config of type `C` from a resolved JSON value, checked by `validate`;

@@ -28,6 +28,10 @@ struct Cli {
     /// at these sizes; run seeds in parallel processes to use more cores.
     #[arg(long, global = true, default_value_t = 1)]
     threads: usize,
+    /// Device for tensors: `cpu`, `cuda` or `cuda:N` (CUDA needs a build with
+    /// `--features cuda`; untested here, no GPU was available).
+    #[arg(long, global = true, default_value = "cpu")]
+    device: String,
     #[command(subcommand)]
     command: Command,
 }
@@ -193,6 +197,12 @@ where
     // explicit environment setting wins over the flag's default.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", cli.threads.max(1).to_string());
+    }
+    // NLBAC_KERNELS=plain|fused picks the ops (crate::nn::Kernels); a typo is an error.
+    let setup = crate::nn::kernels_from_env().map(crate::nn::set_kernels).and_then(|()| crate::device::parse(&cli.device).map(crate::device::set_default));
+    if let Err(e) = setup {
+        eprintln!("error: {e}");
+        return ExitCode::from(1);
     }
     match run(cli) {
         Ok(code) => code,

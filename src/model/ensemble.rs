@@ -315,8 +315,8 @@ impl Ensemble {
             let normal = Normal::new(0.0f64, 1.0 / (2.0 * (fi as f64).sqrt()))
                 .map_err(|err| NlbacError::InvalidArgument(format!("ensemble init: {err}")))?;
             let values: Vec<f32> = (0..e * fi * fo).map(|_| normal.sample(rng) as f32).collect();
-            let weight = Var::from_tensor(&Tensor::from_vec(values, (e, fi, fo), &Device::Cpu)?)?;
-            let bias = Var::from_tensor(&Tensor::zeros((e, 1, fo), DType::F32, &Device::Cpu)?)?;
+            let weight = Var::from_tensor(&Tensor::from_vec(values, (e, fi, fo), &crate::device::current())?)?;
+            let bias = Var::from_tensor(&Tensor::zeros((e, 1, fo), DType::F32, &crate::device::current())?)?;
             params.push((format!("layer{l}.weight"), weight.clone()));
             params.push((format!("layer{l}.bias"), bias.clone()));
             layers.push(Layer { weight, bias });
@@ -637,8 +637,8 @@ impl Ensemble {
         let fits = state.get("fits").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&ck.path, "model state lacks a count `fits`"))?;
         self.opt.import(&format!("{prefix}_optim"), &|name, shape| ck.tensor(name, shape))?;
         for (layer, (w, b)) in self.layers.iter().zip(values) {
-            layer.weight.set(&w)?;
-            layer.bias.set(&b)?;
+            crate::nn::set_var(&layer.weight, &w)?;
+            crate::nn::set_var(&layer.bias, &b)?;
         }
         self.scaler = Scaler { mean, std };
         self.elites = elites;

@@ -21,7 +21,7 @@
 //! The policies pass the current policy as `0` and the old one as `1`
 //! (`KL(pi_theta || pi_old)`), as safety-starter-agents does.
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Tensor, Var};
 
 use super::fused;
 use super::init::Init;
@@ -164,7 +164,7 @@ impl DiagGaussianPolicy {
         dims.extend_from_slice(hidden);
         dims.push(act_dim);
         let mean = TanhMlp::new(&dims, init, rng)?;
-        let log_std = Var::from_tensor(&Tensor::from_vec(vec![log_std_init as f32; act_dim], act_dim, &Device::Cpu)?)?;
+        let log_std = Var::from_tensor(&Tensor::from_vec(vec![log_std_init as f32; act_dim], act_dim, &crate::device::current())?)?;
         Ok(Self { mean, log_std })
     }
 

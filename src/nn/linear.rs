@@ -12,7 +12,7 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 
 use super::dispatch::use_fused;
 use super::init::Init;
@@ -56,7 +56,7 @@ pub trait Parameterized {
                     format!("{:?}", t.dims()),
                 ));
             }
-            values.push(t.to_dtype(DType::F32)?);
+            values.push(t.to_dtype(DType::F32)?.to_device(var.device())?);
         }
         for ((_, var), value) in vars.iter().zip(&values) {
             var.set(value)?;
@@ -158,11 +158,17 @@ pub struct Linear {
     bias: Var,
 }
 
+/// Set `var` to `value`, moved to the variable's device first (checkpoints
+/// are read on the CPU).
+pub fn set_var(var: &Var, value: &Tensor) -> Result<()> {
+    Ok(var.set(&value.to_device(var.device())?)?)
+}
+
 impl Linear {
     /// A fresh layer named `name` (e.g. `linear1`), drawn with `init` from `rng`.
     pub fn new(name: &str, fan_in: usize, fan_out: usize, init: Init, rng: &mut SeedRng) -> Result<Self> {
         let (w, b) = init.draw(rng, fan_in, fan_out);
-        let dev = Device::Cpu;
+        let dev = crate::device::current();
         Ok(Self {
             name: name.to_string(),
             weight: Var::from_tensor(&Tensor::from_vec(w, (fan_out, fan_in), &dev)?)?,

@@ -33,5 +33,5 @@ pub mod policy;
 pub use critic::TwinQ;
 pub use init::Init;
 pub use dispatch::{kernels, kernels_from_env, set_kernels, with_kernels, Kernels, KERNELS_ENV};
-pub use linear::{soft_update, Linear, Mlp, Parameterized};
+pub use linear::{set_var, soft_update, Linear, Mlp, Parameterized};
 pub use policy::{PolicySample, TanhGaussianPolicy};

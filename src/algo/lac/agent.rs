@@ -24,7 +24,7 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Tensor, Var};
 use rand::Rng;
 use serde_json::{json, Value};
 
@@ -77,8 +77,8 @@ impl LyapunovCritic {
         let bb = (6.0 / (1 + n1) as f64).sqrt();
         let b: Vec<f32> = (0..n1).map(|_| rng.random_range(-bb..bb) as f32).collect();
         let vars = first.named_vars();
-        vars[0].1.set(&Tensor::from_vec(w, (n1, obs_dim + act_dim), &Device::Cpu)?)?;
-        vars[1].1.set(&Tensor::from_vec(b, n1, &Device::Cpu)?)?;
+        vars[0].1.set(&Tensor::from_vec(w, (n1, obs_dim + act_dim), &crate::device::current())?)?;
+        vars[1].1.set(&Tensor::from_vec(b, n1, &crate::device::current())?)?;
         Ok(Self { net })
     }
 
@@ -143,7 +143,7 @@ impl LacAgent {
     }
 
     fn noise(&self, rng: &mut SeedRng, rows: usize) -> Result<Tensor> {
-        Ok(Tensor::from_vec(standard_normal_f32(rng, rows * self.act_dim), (rows, self.act_dim), &Device::Cpu)?)
+        Ok(Tensor::from_vec(standard_normal_f32(rng, rows * self.act_dim), (rows, self.act_dim), &crate::device::current())?)
     }
 }
 
@@ -180,7 +180,7 @@ impl OffPolicyAgent for LacAgent {
             },
         )?;
         let named = |prefix: &str, net: &dyn Parameterized| crate::algo::sac::named(prefix, net);
-        let log_lambda = Var::from_tensor(&Tensor::full(cfg.initial_lambda.ln() as f32, 1, &Device::Cpu)?)?;
+        let log_lambda = Var::from_tensor(&Tensor::full(cfg.initial_lambda.ln() as f32, 1, &crate::device::current())?)?;
         Ok(Self {
             lyapunov_opt: Adam::new(named("lyapunov", &lyapunov), AdamConfig::with_lr(cfg.lyapunov_lr)),
             lambda_opt: Adam::new(vec![("log_lambda".into(), log_lambda.clone())], AdamConfig::with_lr(cfg.lambda_lr)),
@@ -262,7 +262,7 @@ impl OffPolicyAgent for LacAgent {
     }
 
     fn act(&mut self, ctx: &ActContext, rng: &mut SeedRng) -> Result<StepAction> {
-        let obs = Tensor::from_vec(ctx.obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, ctx.obs.len()), &Device::Cpu)?;
+        let obs = Tensor::from_vec(ctx.obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, ctx.obs.len()), &crate::device::current())?;
         let eps = self.noise(rng, 1)?;
         let stored = self.actor.policy.sample(&obs, &eps)?.action.flatten_all()?.to_vec1::<f32>()?;
         Ok(StepAction { env: self.env_action(&stored), stored })
@@ -337,8 +337,8 @@ impl OffPolicyAgent for LacAgent {
             let group: BTreeMap<String, Tensor> = ck.group(prefix);
             net.import(&format!("{}: {prefix}", path.display()), &group)?;
         }
-        self.actor.log_alpha.set(&ck.tensor("log_alpha", &[1])?)?;
-        self.log_lambda.set(&ck.tensor("log_lambda", &[1])?)?;
+        crate::nn::set_var(&self.actor.log_alpha, &ck.tensor("log_alpha", &[1])?)?;
+        crate::nn::set_var(&self.log_lambda, &ck.tensor("log_lambda", &[1])?)?;
         let lookup = |name: &str, shape: &[usize]| ck.tensor(name, shape);
         for opt in [&mut self.actor.policy_opt, &mut self.actor.alpha_opt, &mut self.lyapunov_opt, &mut self.lambda_opt] {
             opt.import("optim", &lookup)?;

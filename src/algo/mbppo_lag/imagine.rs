@@ -198,8 +198,8 @@ impl Imagination<'_> {
                 let o = obs_norm.normalize(&self.env.state_to_obs(&states[r * sd..(r + 1) * sd]))?;
                 obs[r * od..(r + 1) * od].copy_from_slice(&o);
             }
-            let obs_t = Tensor::from_vec(obs.clone(), (n, od), &Device::Cpu)?;
-            let eps = Tensor::from_vec(standard_normal_f32(rng, n * ad), (n, ad), &Device::Cpu)?;
+            let obs_t = Tensor::from_vec(obs.clone(), (n, od), &crate::device::current())?;
+            let eps = Tensor::from_vec(standard_normal_f32(rng, n * ad), (n, ad), &crate::device::current())?;
             let raw = policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
             if let Some(bad) = raw.iter().find(|v| !v.is_finite()) {
                 return Err(NlbacError::NonFinite(format!("imagined rollout step {k}: the policy produced action {bad}")));

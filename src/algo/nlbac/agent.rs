@@ -12,7 +12,7 @@
 //! code serves seeded training and the replay of a recorded update
 //! (`nlbac check-update`).
 
-use candle_core::{Device, Tensor};
+use candle_core::{Tensor};
 
 use super::config::NlbacConfig;
 use crate::buffer::{Batch, DynamicsBatch};
@@ -64,7 +64,7 @@ pub struct UpdateNoise {
 impl UpdateNoise {
     /// Fresh draws from `rng`, in the order of the fields.
     pub fn draw(rng: &mut SeedRng, batch: usize, act_dim: usize, rollout_draws: usize) -> Result<Self> {
-        let mut next = || Tensor::from_vec(standard_normal_f32(rng, batch * act_dim), (batch, act_dim), &Device::Cpu);
+        let mut next = || Tensor::from_vec(standard_normal_f32(rng, batch * act_dim), (batch, act_dim), &crate::device::current());
         let target = next()?;
         let primary = next()?;
         let backup = next()?;

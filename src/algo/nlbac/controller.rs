@@ -3,7 +3,7 @@
 
 use std::borrow::Borrow;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Tensor};
 
 use super::agent::NlbacAgent;
 use super::switch::{Acting, BackupSwitch};
@@ -40,7 +40,7 @@ impl<A: Borrow<NlbacAgent>> Controller for NlbacController<A> {
         let o = crate::algo::observation_row(obs, agent.spec().obs_dim)?;
         let a = if stochastic {
             let m = agent.spec().act_dim;
-            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;
+            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &crate::device::current())?;
             policy.sample(&o, &eps)?.action
         } else {
             policy.deterministic(&o)?

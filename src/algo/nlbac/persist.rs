@@ -122,8 +122,8 @@ impl NlbacAgent {
         self.import_networks(ck)?;
         let path = ck.path.clone();
         let lookup = |name: &str, shape: &[usize]| ck.tensor(name, shape);
-        self.primary.actor.log_alpha.set(&lookup("log_alpha", &[1])?)?;
-        self.backup.actor.log_alpha.set(&lookup("backup_log_alpha", &[1])?)?;
+        crate::nn::set_var(&self.primary.actor.log_alpha, &lookup("log_alpha", &[1])?)?;
+        crate::nn::set_var(&self.backup.actor.log_alpha, &lookup("backup_log_alpha", &[1])?)?;
         for opt in [
             &mut self.critic.opt,
             &mut self.lyapunov_opt,

@@ -24,7 +24,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Tensor};
 use rand::Rng;
 use serde_json::{json, Value};
 
@@ -217,8 +217,8 @@ impl NlbacTrainer {
             return Ok((0..spec.act_dim).map(|_| self.rng.random_range(spec.action_low..spec.action_high) as f32).collect());
         }
         let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-        let obs_t = Tensor::from_vec(obs32, (1, spec.obs_dim), &Device::Cpu)?;
-        let eps = Tensor::from_vec(standard_normal_f32(&mut self.rng, spec.act_dim), (1, spec.act_dim), &Device::Cpu)?;
+        let obs_t = Tensor::from_vec(obs32, (1, spec.obs_dim), &crate::device::current())?;
+        let eps = Tensor::from_vec(standard_normal_f32(&mut self.rng, spec.act_dim), (1, spec.act_dim), &crate::device::current())?;
         let policy = match acting {
             Acting::Primary => &self.agent.primary.actor.policy,
             Acting::Backup => &self.agent.backup.actor.policy,

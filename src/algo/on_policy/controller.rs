@@ -7,7 +7,7 @@
 //! clipped to the action box (`[-3, 3]` for car following), as in training:
 //! the environment does not clip.
 
-use candle_core::{Device, Tensor};
+use candle_core::{Tensor};
 
 use crate::algo::Controller;
 use crate::env::Step;
@@ -46,10 +46,10 @@ impl Controller for OnPolicyController {
     fn reset(&mut self) {}
 
     fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>> {
-        let o = Tensor::from_vec(self.obs_norm.normalize(obs)?, (1, self.policy.obs_dim()), &Device::Cpu)?;
+        let o = Tensor::from_vec(self.obs_norm.normalize(obs)?, (1, self.policy.obs_dim()), &crate::device::current())?;
         let a = if stochastic {
             let m = self.policy.act_dim();
-            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;
+            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &crate::device::current())?;
             self.policy.sample(&o, &eps)?
         } else {
             self.policy.mean(&o)?

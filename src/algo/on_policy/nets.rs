@@ -177,7 +177,7 @@ impl OnPolicyNets {
                 buffer.open_len()
             )));
         }
-        let dev = Device::Cpu;
+        let dev = crate::device::current();
         let (n, od, ad) = (buffer.len(), buffer.obs_dim(), buffer.act_dim());
         let obs = Tensor::from_vec(buffer.obs().to_vec(), (n, od), &dev)?;
         let act = Tensor::from_vec(buffer.actions().to_vec(), (n, ad), &dev)?;

@@ -37,7 +37,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Tensor};
 use serde_json::{json, Value};
 
 use super::actor::ActorUpdate;
@@ -286,8 +286,8 @@ pub fn collect_episode(
     let mut obs32 = obs_norm.observe(&env.reset(rng)?)?;
     let mut t = CostedTotals::default();
     loop {
-        let obs_t = Tensor::from_vec(obs32.clone(), (1, obs_dim), &Device::Cpu)?;
-        let eps = Tensor::from_vec(standard_normal_f32(rng, act_dim), (1, act_dim), &Device::Cpu)?;
+        let obs_t = Tensor::from_vec(obs32.clone(), (1, obs_dim), &crate::device::current())?;
+        let eps = Tensor::from_vec(standard_normal_f32(rng, act_dim), (1, act_dim), &crate::device::current())?;
         let raw = policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
         if let Some(bad) = raw.iter().find(|v| !v.is_finite()) {
             return Err(NlbacError::NonFinite(format!("episode {episode}: the policy produced action {bad}")));

@@ -12,7 +12,7 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 
 use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};
@@ -78,7 +78,7 @@ impl SacActor {
     /// A fresh actor around `policy`; `tag` names its optimizer parameters
     /// (`policy` gives `policy.linear1.weight` and `policy_log_alpha`).
     pub fn new(policy: TanhGaussianPolicy, tag: &str, cfg: SacActorConfig) -> Result<Self> {
-        let log_alpha = Var::from_tensor(&Tensor::full(cfg.log_alpha_init as f32, 1, &Device::Cpu)?)?;
+        let log_alpha = Var::from_tensor(&Tensor::full(cfg.log_alpha_init as f32, 1, &crate::device::current())?)?;
         Ok(Self {
             policy_opt: Adam::new(named(tag, &policy), AdamConfig::with_lr(cfg.policy_lr)),
             alpha_opt: Adam::new(vec![(format!("{tag}_log_alpha"), log_alpha.clone())], AdamConfig::with_lr(cfg.alpha_lr)),

@@ -6,7 +6,7 @@
 //! LAC's `[-1, 1]` policy on car following). A filter ([`ActionFilter`])
 //! then replaces the env action by a safe one, given the unscaled state.
 
-use candle_core::{Device, Tensor};
+use candle_core::{Tensor};
 
 use crate::algo::Controller;
 use crate::env::Step;
@@ -65,7 +65,7 @@ impl Controller for PolicyController {
         let o = crate::algo::observation_row(obs, self.policy.obs_dim())?;
         let a = if stochastic {
             let m = self.policy.act_dim();
-            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &Device::Cpu)?;
+            let eps = Tensor::from_vec(standard_normal_f32(rng, m), (1, m), &crate::device::current())?;
             self.policy.sample(&o, &eps)?.action
         } else {
             self.policy.deterministic(&o)?

@@ -23,7 +23,7 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Tensor};
 use rand::Rng;
 use serde_json::{json, Value};
 
@@ -77,7 +77,7 @@ impl ActionFilter for SafetyLayer {
 
 impl SacRcbfAgent {
     fn noise(&self, rng: &mut SeedRng, rows: usize) -> Result<Tensor> {
-        Ok(Tensor::from_vec(standard_normal_f32(rng, rows * self.act_dim), (rows, self.act_dim), &Device::Cpu)?)
+        Ok(Tensor::from_vec(standard_normal_f32(rng, rows * self.act_dim), (rows, self.act_dim), &crate::device::current())?)
     }
 
     /// Unscaled states of a batch of observations `(B, obs_dim)`.
@@ -104,7 +104,7 @@ impl SacRcbfAgent {
             slope.push((1.0 + sol.c1) as f32);
         }
         let b = u.len();
-        let dev = &Device::Cpu;
+        let dev = &crate::device::current();
         Ok((Tensor::from_vec(c0, (b, 1), dev)?, Tensor::from_vec(slope, (b, 1), dev)?, active as f64 / b.max(1) as f64))
     }
 
@@ -216,7 +216,7 @@ impl OffPolicyAgent for SacRcbfAgent {
         let u_nom = if ctx.total_steps < self.cfg.start_steps {
             rng.random_range(self.low..self.high)
         } else {
-            let obs = Tensor::from_vec(ctx.obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, ctx.obs.len()), &Device::Cpu)?;
+            let obs = Tensor::from_vec(ctx.obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, ctx.obs.len()), &crate::device::current())?;
             let eps = self.noise(rng, 1)?;
             self.actor.policy.sample(&obs, &eps)?.action.flatten_all()?.to_vec1::<f32>()?[0] as f64
         };
@@ -286,7 +286,7 @@ impl OffPolicyAgent for SacRcbfAgent {
             let group: BTreeMap<String, Tensor> = ck.group(prefix);
             net.import(&format!("{}: {prefix}", path.display()), &group)?;
         }
-        self.actor.log_alpha.set(&ck.tensor("log_alpha", &[1])?)?;
+        crate::nn::set_var(&self.actor.log_alpha, &ck.tensor("log_alpha", &[1])?)?;
         let lookup = |name: &str, shape: &[usize]| ck.tensor(name, shape);
         for opt in [&mut self.critic.opt, &mut self.actor.policy_opt, &mut self.actor.alpha_opt] {
             opt.import("optim", &lookup)?;
