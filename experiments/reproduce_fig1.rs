@@ -1,5 +1,6 @@
 //! Reproduce the paper's Fig. 1: per-episode reward and safety violations on
-//! Simulated Car Following, mean +- std over seeds.
+//! Simulated Car Following, mean +- std over seeds (or the same comparison on
+//! another registered task, `--env`).
 //!
 //! ```text
 //! cargo run --release --example reproduce_fig1                 # short: 2 seeds x 25 episodes -> experiments/results_short, paper/fig1_short.*
@@ -13,6 +14,10 @@
 //! `experiments/results/` and rewrite the generated table and claims of
 //! `paper/REPRODUCTION.md`, no training; `--plot-only` also draws runs still
 //! going),
+//! `--env NAME` (a registered task, default `car-following`; another task
+//! writes to `experiments/results_<NAME>` and `paper/fig_<NAME>` unless
+//! `--results`/`--figure` say otherwise; `--report` and `--reference-check`
+//! are car following's),
 //! `--jobs J` (parallel processes, default: the number of cores),
 //! `--shard K/N` (run only every N-th job starting at the K-th, 1-based, for
 //! job arrays), `--results DIR`, `--figure STEM`.
@@ -37,6 +42,7 @@ use serde_json::json;
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 struct Args {
+    env: String,
     seeds: Vec<u64>,
     episodes: u64,
     methods: Vec<String>,
@@ -58,7 +64,7 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         }
     };
     let known = [
-        "--full", "--plot-only", "--reference-check", "--report", "--seeds", "--episodes", "--methods", "--jobs", "--shard", "--results", "--figure",
+        "--full", "--plot-only", "--reference-check", "--report", "--env", "--seeds", "--episodes", "--methods", "--jobs", "--shard", "--results", "--figure",
     ];
     let mut i = 0;
     while i < argv.len() {
@@ -100,7 +106,17 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         }
     };
     let full = has("--full") || report;
-    let default_figure = if reference_check {
+    let env = value("--env")?.unwrap_or_else(|| "car-following".into());
+    nlbac::task::lookup(&env)?;
+    let paper_task = env == "car-following";
+    if !paper_task && (report || reference_check) {
+        return Err(bad(format!("--report and --reference-check are Fig. 1's (car following), not `{env}`'s")));
+    }
+    let task_results = format!("experiments/results_{env}");
+    let task_figure = format!("paper/fig_{env}");
+    let default_figure = if !paper_task {
+        task_figure.as_str()
+    } else if reference_check {
         "paper/reference_check"
     } else if full {
         "paper/fig1"
@@ -109,8 +125,15 @@ fn parse_args(argv: &[String]) -> Result<Args> {
     };
     // The short default run keeps its own results, so that it always trains
     // (and never mixes with the full runs' 200-episode CSVs).
-    let default_results = if full || reference_check { "experiments/results" } else { "experiments/results_short" };
+    let default_results = if !paper_task {
+        task_results.as_str()
+    } else if full || reference_check {
+        "experiments/results"
+    } else {
+        "experiments/results_short"
+    };
     Ok(Args {
+        env: env.clone(),
         seeds: (0..n_seeds).collect(),
         episodes,
         methods,
@@ -146,10 +169,11 @@ fn worker(argv: &[String]) -> Result<()> {
     let out = PathBuf::from(get("--out"));
     let seed: u64 = get("--seed").parse().map_err(|_| NlbacError::InvalidArgument("worker --seed".into()))?;
     let episodes: u64 = get("--episodes").parse().map_err(|_| NlbacError::InvalidArgument("worker --episodes".into()))?;
+    let env = get("--env");
     let started = Instant::now();
     let opts = TrainOptions {
         algo: get("--method"),
-        env: "car-following".into(),
+        env: env.clone(),
         seed,
         episodes,
         out: out.clone(),
@@ -162,7 +186,7 @@ fn worker(argv: &[String]) -> Result<()> {
     run_train(&opts)?;
     let wall = read_csv_columns(&out.join("progress.csv"))?.get("wall_seconds").and_then(|v| v.last().copied()).unwrap_or(f64::NAN);
     let info = json!({
-        "command": format!("nlbac train --algo {} --env car-following --seed {seed} --episodes {episodes} --out {} --resume", opts.algo, out.display()),
+        "command": format!("nlbac train --algo {} --env {env} --seed {seed} --episodes {episodes} --out {} --resume", opts.algo, out.display()),
         "launched_by": "cargo run --release --example reproduce_fig1",
         "commit": std::env::var("NLBAC_COMMIT").unwrap_or_else(|_| commit()),
         "episodes": episodes,
@@ -197,9 +221,9 @@ impl Drop for WorkerExe {
     }
 }
 
-fn spawn(exe: &WorkerExe, method: &str, seed: u64, episodes: u64, dir: &Path) -> Result<Child> {
+fn spawn(exe: &WorkerExe, env: &str, method: &str, seed: u64, episodes: u64, dir: &Path) -> Result<Child> {
     Command::new(&exe.path)
-        .args(["--worker", "--method", method, "--seed", &seed.to_string(), "--episodes", &episodes.to_string()])
+        .args(["--worker", "--env", env, "--method", method, "--seed", &seed.to_string(), "--episodes", &episodes.to_string()])
         .arg("--out")
         .arg(dir)
         .env("RAYON_NUM_THREADS", "1")
@@ -239,7 +263,7 @@ fn train_all(args: &Args) -> Result<()> {
             let (m, s) = pending.remove(0);
             let dir = run_dir(&args.results, &m, s);
             std::fs::create_dir_all(&dir).map_err(|e| NlbacError::io(&dir, e))?;
-            running.push((m.clone(), s, spawn(&exe, &m, s, args.episodes, &dir)?));
+            running.push((m.clone(), s, spawn(&exe, &args.env, &m, s, args.episodes, &dir)?));
         }
         let (m, s, mut child) = running.remove(0);
         let status = child.wait().map_err(|e| NlbacError::io("wait worker", e))?;
@@ -361,7 +385,8 @@ fn orchestrate(argv: &[String]) -> Result<()> {
         series.push(reference);
         title = "NLBAC (ours, Rust) vs the authors' PyTorch code, Simulated Car Following".to_string();
     } else {
-        title = "Simulated Car Following: mean +- 1 std over seeds (seeds per method in the legend)".to_string();
+        let task = if args.env == "car-following" { "Simulated Car Following".to_string() } else { args.env.clone() };
+        title = format!("{task}: mean +- 1 std over seeds (seeds per method in the legend)");
     }
     plot_reward_violations(&args.figure, &title, &series, args.episodes as usize)?;
     let meta = json!({ "command": command, "commit": code_commit, "seeds": args.seeds, "episodes": args.episodes,

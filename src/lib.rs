@@ -14,19 +14,27 @@
 //!   rule, state map, per-task defaults) and its registry; the built-in
 //!   [`task::car_following`], the paper's Simulated Car Following, exact.
 //! - [`env`](mod@env): the `Env` trait, `make_env`, replay and closed-form signals.
-//! - [`ode`]: vector fields, Butcher-tableau and adaptive solvers, the `NeuralOde`.
+//! - [`ode`]: vector fields, Butcher-tableau and adaptive solvers with a
+//!   separate step-size controller, the `NeuralOde` over any `NeuralField`
+//!   (MLP on `[x, u, t]`, control-affine `f(x) + g(x) u`) and any `Solver`,
+//!   backprop or continuous-adjoint gradients, multi-step losses.
 //! - [`device`]: the device new tensors are created on (CPU by default).
-//! - [`nn`]: MLPs, the tanh-Gaussian policy, twin Q, seeded init, fused ReLU.
-//! - [`optim`]: a PyTorch-exact, checkpointable Adam.
+//! - [`nn`]: MLPs, the tanh-Gaussian policy, twin Q, seeded init, fused CPU
+//!   kernels with plain-Candle fallbacks (`Kernels`), observation normalisation.
+//! - [`optim`]: a PyTorch-exact, checkpointable Adam; conjugate gradient, line search.
 //! - [`rng`]: the seeded generator every random draw comes from.
 //! - [`constraint`]: the `Constraint` trait (`g <= 0` satisfied), high-order CBFs, CLFs.
 //! - [`lagrange`]: multipliers (augmented Lagrangian, gradient ascent).
 //! - [`model`]: learned dynamics models (the probabilistic ensemble of MBPPO-Lag).
 //! - [`buffer`]: column-wise replay memories with Rust-side batch gathering.
-//! - [`algo`]: NLBAC (agent, update, switching rule, trainer).
+//! - [`algo`]: NLBAC (agent, update, switching-rule trait, trainer), the SAC
+//!   core, SAC-RCBF, LAC, PPO-Lag / TRPO-Lag / CPO, MBPPO-Lag, and the registry.
+//! - [`rcbf`]: SAC-RCBF's GP disturbance model, CBF-QP and the `RobustCbfModel` a task supplies.
 //! - [`record`]: `progress.csv` rows.
 //! - [`report`]: reading runs back, seed aggregation, the two-panel figures.
-//! - [`cli`]: the `nlbac` subcommands as library functions.
+//! - [`cli`]: the `nlbac` subcommands as library functions, and `cli::main`
+//!   (the whole command line, for a binary that registers its own tasks).
+//! - [`reproduction`]: Fig. 1's table and the paper's claims from committed runs.
 //! - [`checkpoint`]: safetensors checkpoints with a metadata header.
 
 //! ```

@@ -3,7 +3,7 @@
 //! Defaults follow MBPPO-Lagrangian's code (`mbppo_lagrangian.py`,
 //! `model.py`; `../shared/spec/baselines.md` §4) where it transfers, and the
 //! on-policy baselines of this crate where the car env needs a choice the
-//! paper does not make. Fields marked **[ours]** are not from the paper or its
+//! paper does not make. Fields marked **\[ours\]** are not from the paper or its
 //! code; each says why.
 //!
 //! JSON layout: `{"agent": <PPO-Lag config>, "model": <ensemble config>,
@@ -64,7 +64,7 @@ pub struct MbppoLagConfig {
     /// steps at 3e-4 with KL stop 1.2 x 0.01, 80 value steps (at 1e-2 and on
     /// normalised observations, as for the model-free three: issue 22), clip
     /// 0.1 (MBPPO-Lag's, not safety-starter-agents' 0.2), lambda_0 =
-    /// softplus(0.5) = 0.974 and Adam lr 0.05 on xi. **[ours]**:
+    /// softplus(0.5) = 0.974 and Adam lr 0.05 on xi. **\[ours\]**:
     /// `epoch_steps` = 6000 imagined steps = 20 imagined episodes of 300 (the
     /// original's 30 000 costs about 70 s per update here and 3x the real
     /// epoch in the original becomes 2x the 3000-step real epoch below);
@@ -76,7 +76,7 @@ pub struct MbppoLagConfig {
     /// The dynamics ensemble: MBPPO-Lag's 8 members / 6 elites, four hidden
     /// layers with Swish, soft log-variance bounds [-10, 0.5], per-layer L2
     /// (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4), 20 % holdout, batch 256, Adam
-    /// 1e-3, patience 5 at 1 %. **[ours]**, both compute guards for issue 7's
+    /// 1e-3, patience 5 at 1 %. **\[ours\]**, both compute guards for issue 7's
     /// budget of one 200-episode seed in 1 h on one core: hidden width 128
     /// (the original 200; 53k instead of 127k multiply-adds per member and
     /// row) and at most 15 epochs per fit (the original has no cap). Measured
@@ -85,11 +85,11 @@ pub struct MbppoLagConfig {
     /// the 20 fits of a run.
     pub model: EnsembleConfig,
     /// Real env steps per outer epoch (one model fit, then the inner loop).
-    /// **[ours]** 3000 = 10 episodes, a multiple of the 300-step episode:
+    /// **\[ours\]** 3000 = 10 episodes, a multiple of the 300-step episode:
     /// the original's 10 000 leaves only 6 model fits in the 200-episode
     /// budget (§4.5); 3000 gives 20.
     pub real_steps_per_epoch: usize,
-    /// Imagined rollout length, steps. **[ours]** 300, the real episode:
+    /// Imagined rollout length, steps. **\[ours\]** 300, the real episode:
     /// rollouts start at fresh `env.reset()` states, as in the original, so
     /// with the original's 80 steps they would only cover t in [0, 1.6 s] of
     /// the 6 s episode, and the car's gaps only get tight later. A full
@@ -97,19 +97,19 @@ pub struct MbppoLagConfig {
     /// real constraint `J_c <= cost_limit`, and at H = 300 the path ends at a
     /// time-out exactly like a real episode (both bootstrap `V`, `V_c`).
     pub horizon: usize,
-    /// The time feature of the model's input. **[ours]** `time` (t before
+    /// The time feature of the model's input. **\[ours\]** `time` (t before
     /// the step, as NLBAC's NODE gets): the observation lacks t, yet car 1's
     /// target speed is `3 - 4 sin t`; rollouts start at reset, so t is known
     /// exactly in imagination.
     pub time_input: TimeInput,
     /// Whether the real episodes of the outer epoch (collected by the current
     /// policy, so on-policy) join the first megaiter's PPO batch. The
-    /// original mixes its first 1500 real steps; **[ours]** all of the
+    /// original mixes its first 1500 real steps; **\[ours\]** all of the
     /// epoch's real episodes (3000 steps), since here they are whole
     /// episodes with time-out bootstraps.
     pub mix_real: bool,
     /// Most megaiters (PPO-Lag updates) per outer epoch. The original has no
-    /// cap; **[ours]** 6, a compute guard for the 1 h budget (the validation
+    /// cap; **\[ours\]** 6, a compute guard for the 1 h budget (the validation
     /// rule usually ends the loop earlier).
     pub max_megaiters: usize,
     /// The validation rule: after each megaiter but the first, one imagined
@@ -117,7 +117,7 @@ pub struct MbppoLagConfig {
     /// stochastic, same start states and noise for every validation of an
     /// outer epoch); if fewer than this many elites see a higher imagined
     /// return than at the previous validation, pi, V and V_c are reverted
-    /// and the inner loop ends (original: 4 of 6). **[ours]**: the
+    /// and the inner loop ends (original: 4 of 6). **\[ours\]**: the
     /// original uses raw member indices 0..5 rather than the elites, and
     /// compares the first validation of an epoch against 0; here the
     /// baseline is the validation of the first megaiter's policy.
