@@ -456,3 +456,48 @@ fn car_following_constraint_set() {
     let l1 = l(29.0, 19.5);
     close(&col(&cs[2].violation(&b).unwrap()), &[l1 - l0 + beta * l0], 1e-5, "clf");
 }
+
+// ---------------------------------------------------------------------------
+// per-second forms (differences divided by the control interval)
+// ---------------------------------------------------------------------------
+
+/// `(h(x1) - h(x)) / dt + gamma h(x) >= 0`, the form of the authors' Unicycle
+/// CBFs, by hand; the discrete form is its `dt = 1` case.
+#[test]
+fn per_second_cbf_divides_each_difference_by_dt() {
+    let (gamma, dt, margin) = (50.0, 0.02, 0.5);
+    let cbf = HighOrderCbf::new("ps", 1, gamma, linear_barrier(0, 1, margin)).per_second(dt);
+    let g = col(&cbf.violation(&batch(vec![to_t(&X0), to_t(&X1)])).unwrap());
+    let (h0, h1) = (h(&X0, margin), h(&X1, margin));
+    let want: Vec<f64> = h0.iter().zip(&h1).map(|(a, b)| -((b - a) / dt + gamma * a)).collect();
+    close(&g, &want, 1e-6, "per-second rd1");
+    let unit = HighOrderCbf::new("u", 1, 0.3, linear_barrier(0, 1, margin)).per_second(1.0);
+    let plain = HighOrderCbf::new("p", 1, 0.3, linear_barrier(0, 1, margin));
+    let b = batch(vec![to_t(&X0), to_t(&X1)]);
+    assert_eq!(col(&unit.violation(&b).unwrap()), col(&plain.violation(&b).unwrap()));
+}
+
+/// `(L(S(x1)) - L(S(x))) / dt + beta L(S(x)) <= 0` with a nonlinear input map
+/// `S(x) = [x0 + x1, x0 x1]`, by hand with a linear `L`.
+#[test]
+fn per_second_clf_with_an_input_map() {
+    let (w, b0, beta, dt) = ([0.5f32, -0.25], 0.125f32, 1.0, 0.02);
+    let net = linear_lyapunov(&w, b0);
+    let map: nlbac::constraint::LyapunovInput = std::sync::Arc::new(|x: &Tensor| {
+        let (a, c) = (x.narrow(1, 0, 1)?, x.narrow(1, 1, 1)?);
+        Ok(Tensor::cat(&[(&a + &c)?, (&a * &c)?], 1)?)
+    });
+    let clf = Clf::with_input("clf_map", map, beta).per_second(dt);
+    let cb = ConstraintBatch { states: vec![to_t(&X0), to_t(&X1)], actions: vec![], lyapunov_input: None, lyapunov: Some(&net) };
+    let g = col(&clf.violation(&cb).unwrap());
+    let s = |r: &[f64; 2]| [r[0] + r[1], r[0] * r[1]];
+    let want: Vec<f64> = X0
+        .iter()
+        .zip(&X1)
+        .map(|(x0, x1)| {
+            let (l0, l1) = (lin(&[0.5, -0.25], 0.125, &s(x0)), lin(&[0.5, -0.25], 0.125, &s(x1)));
+            (l1 - l0) / dt + beta * l0
+        })
+        .collect();
+    close(&g, &want, 1e-5, "per-second clf");
+}

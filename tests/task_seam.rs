@@ -155,7 +155,7 @@ fn masks_follow_the_task_convention() {
 #[test]
 fn switching_rules_hand_over_and_back() {
     let mut rule = CarFollowingSwitch::new(CarFollowingSwitchConfig { max_steps: 3, ..CarFollowingSwitchConfig::default() });
-    rule.reset();
+    rule.reset(Some(0));
     // Positions / 100: p3 = 0.3, p4 = 0.2, p5 = 0.19 (rear gap 1 m < 2.5 m).
     let unsafe_rear = step_with(vec![0.0, 0.0, 0.0, 0.0, 0.30, 0.0, 0.20, 0.0, 0.19, 0.0], true, false, false);
     rule.observe(&unsafe_rear);

@@ -6,7 +6,11 @@
 //! psi_0(j) = h(x_{k+j})
 //! psi_i(j) = psi_{i-1}(j+1) - psi_{i-1}(j) + gamma_i psi_{i-1}(j)
 //! ```
-//! The constraint is `psi_r(0) >= 0`, i.e. `g = -psi_r(0) <= 0`. For `r = 2`
+//! The constraint is `psi_r(0) >= 0`, i.e. `g = -psi_r(0) <= 0`. In the
+//! per-second form ([`HighOrderCbf::per_second`]) each difference is divided
+//! by the control interval: `psi_i(j) = (psi_{i-1}(j+1) - psi_{i-1}(j)) / dt
+//! + gamma_i psi_{i-1}(j)` (gains in 1/s), e.g. a relative-degree-1
+//! `(h(x1) - h(x)) / dt + gamma h(x) >= 0`. For `r = 2`
 //! this is NLBAC's `Phi_2 = psi1(k+1) - psi1(k) + gamma_b psi1(k)` with
 //! `psi1(k) = h(x1) - h(x) + gamma_b h(x)`. `h(x_k)` is evaluated on the
 //! measured state and carries no gradient.
@@ -35,6 +39,7 @@ pub struct HighOrderCbf {
     name: String,
     gains: Vec<f64>,
     barrier: Barrier,
+    dt: Option<f64>,
 }
 
 impl HighOrderCbf {
@@ -45,7 +50,13 @@ impl HighOrderCbf {
 
     /// One gain per level; the relative degree is `gains.len()`.
     pub fn with_gains(name: &str, gains: Vec<f64>, barrier: Barrier) -> Self {
-        Self { name: name.to_string(), gains, barrier }
+        Self { name: name.to_string(), gains, barrier, dt: None }
+    }
+
+    /// The per-second form: differences divided by `dt` seconds.
+    pub fn per_second(mut self, dt: f64) -> Self {
+        self.dt = Some(dt);
+        self
     }
 
     /// The relative degree `r`.
@@ -68,7 +79,13 @@ impl HighOrderCbf {
         for gamma in &self.gains {
             level = level
                 .windows(2)
-                .map(|w| Ok(((&w[1] - &w[0])? + w[0].affine(*gamma, 0.0)?)?))
+                .map(|w| {
+                    let change = match self.dt {
+                        None => (&w[1] - &w[0])?,
+                        Some(dt) => ((&w[1] - &w[0])? / dt)?,
+                    };
+                    Ok((change + w[0].affine(*gamma, 0.0)?)?)
+                })
                 .collect::<Result<_>>()?;
         }
         level.pop().ok_or_else(|| NlbacError::Numerical("empty CBF recursion".into()))

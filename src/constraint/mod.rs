@@ -17,7 +17,7 @@ mod cbf;
 mod clf;
 
 pub use cbf::{linear_barrier, Barrier, HighOrderCbf};
-pub use clf::Clf;
+pub use clf::{select_entries, Clf, LyapunovInput};
 
 use candle_core::Tensor;
 

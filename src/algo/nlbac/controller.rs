@@ -28,7 +28,7 @@ impl<A: Borrow<NlbacAgent>> NlbacController<A> {
 
 impl<A: Borrow<NlbacAgent>> Controller for NlbacController<A> {
     fn reset(&mut self) {
-        self.switch.reset();
+        self.switch.reset(None);
     }
 
     fn act(&mut self, obs: &[f64], stochastic: bool, rng: &mut SeedRng) -> Result<Vec<f64>> {

@@ -23,8 +23,11 @@ pub enum Acting {
 
 /// A backup-switching rule.
 pub trait BackupSwitch: Send {
-    /// Start of an episode: the primary acts and counters reset.
-    fn reset(&mut self);
+    /// Start of an episode: the primary acts and counters reset. `episode`
+    /// is the 0-based index of a training episode (rules that only switch
+    /// after some episodes read it), `None` when a trained controller acts
+    /// (evaluation: the rule as at the end of training).
+    fn reset(&mut self, episode: Option<u64>);
     /// Who acts at the next step.
     fn acting(&self) -> Acting;
     /// Observe the step just taken by `acting()`.
@@ -40,7 +43,7 @@ pub trait BackupSwitch: Send {
 pub struct NeverSwitch;
 
 impl BackupSwitch for NeverSwitch {
-    fn reset(&mut self) {}
+    fn reset(&mut self, _episode: Option<u64>) {}
 
     fn acting(&self) -> Acting {
         Acting::Primary

@@ -247,7 +247,7 @@ impl NlbacTrainer {
         let backup_names: Vec<String> = self.agent.backup.constraint_ids.iter().map(|&i| names[i].clone()).collect();
         let (dt, max_steps) = (self.env.spec().dt, self.env.spec().max_steps);
         let node_time = self.agent.config().node_time;
-        self.switch.reset();
+        self.switch.reset(Some(self.episode));
         let mut obs = self.env.reset(&mut self.rng)?;
         let (mut reward, mut violations, mut safety_cost, mut lyapunov_cost, mut reached) = (0.0, 0u64, 0.0, 0.0, 0u64);
         let mut means = Means::default();

@@ -130,7 +130,7 @@ impl CarFollowingSwitch {
 }
 
 impl BackupSwitch for CarFollowingSwitch {
-    fn reset(&mut self) {
+    fn reset(&mut self, _episode: Option<u64>) {
         self.acting = Acting::Primary;
         self.streak = 0;
         self.episode_backup_steps = 0;
