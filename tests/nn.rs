@@ -511,6 +511,41 @@ fn policy_action_affine_bounds() {
     assert!(pol.sample(&obs, &bad_eps).is_err());
 }
 
+/// A box with one interval per entry (the authors' Unicycle: v in [-3.5, 3.5],
+/// omega in [-12, 12]): each entry's action, deterministic action and tanh
+/// correction use its own scale; a uniform box computes exactly as `new`.
+#[test]
+fn policy_with_a_box_per_entry() {
+    let (low, high) = ([-3.5, -12.0], [3.5, 12.0]);
+    let pol = TanhGaussianPolicy::with_box(3, 2, 16, &low, &high, Init::XavierUniform { gain: 1.0 }, &mut seeded(21)).unwrap();
+    let obs = tensor(&[0.3, -0.7, 1.2, 0.1, 0.5, -0.2], &[2, 3]);
+    let eps_v = [0.4f32, -1.1, 0.9, 0.2];
+    let s = pol.sample(&obs, &tensor(&eps_v, &[2, 2])).unwrap();
+    let (mean, log_std) = pol.forward(&obs).unwrap();
+    let (mean, log_std, action, logp, det) = (flat(&mean), flat(&log_std), flat(&s.action), flat(&s.log_prob), flat(&pol.deterministic(&obs).unwrap()));
+    let ln2pi = (2.0 * std::f64::consts::PI).ln();
+    for r in 0..2 {
+        let mut lp = 0.0;
+        for j in 0..2 {
+            let k = r * 2 + j;
+            let scale = high[j];
+            let (mu, ls) = (mean[k] as f64, log_std[k] as f64);
+            let x = mu + ls.exp() * eps_v[k] as f64;
+            let y = x.tanh();
+            assert_close(action[k] as f64, scale * y, 1e-5, "action");
+            assert_close(det[k] as f64, scale * mu.tanh(), 1e-5, "deterministic");
+            lp += -0.5 * ((x - mu) / ls.exp()).powi(2) - ls - 0.5 * ln2pi - (scale * (1.0 - y * y) + 1e-6).ln();
+        }
+        assert_close(logp[r] as f64, lp, 1e-4, "log_prob");
+    }
+    let uniform = TanhGaussianPolicy::with_box(3, 2, 16, &[-3.0, -3.0], &[3.0, 3.0], Init::XavierUniform { gain: 1.0 }, &mut seeded(5)).unwrap();
+    let plain = TanhGaussianPolicy::new(3, 2, 16, -3.0, 3.0, Init::XavierUniform { gain: 1.0 }, &mut seeded(5)).unwrap();
+    let eps = tensor(&eps_v, &[2, 2]);
+    assert_eq!(flat(&uniform.sample(&obs, &eps).unwrap().log_prob), flat(&plain.sample(&obs, &eps).unwrap().log_prob));
+    let err = TanhGaussianPolicy::with_box(3, 2, 16, &[-1.0, 2.0], &[1.0, 2.0], Init::TorchDefault, &mut seeded(2)).unwrap_err().to_string();
+    assert!(err.contains("entry 1"), "{err}");
+}
+
 fn with_log_std_bias(pol: &TanhGaussianPolicy, bias: f32) {
     let mut src: BTreeMap<String, Tensor> = pol.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().copy().unwrap())).collect();
     let act = pol.act_dim();

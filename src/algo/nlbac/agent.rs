@@ -35,10 +35,10 @@ pub struct AgentSpec {
     pub obs_dim: usize,
     /// Action width.
     pub act_dim: usize,
-    /// Lower action bound (the policy's tanh range is `[low, high]`).
-    pub action_low: f64,
-    /// Upper action bound.
-    pub action_high: f64,
+    /// Lower action bound per entry (the policy's tanh range is `[low, high]`), length `act_dim`.
+    pub action_low: Vec<f64>,
+    /// Upper action bound per entry, length `act_dim`.
+    pub action_high: Vec<f64>,
     /// Control interval, seconds.
     pub dt: f64,
     /// Lyapunov-net input width.
@@ -182,8 +182,8 @@ impl NlbacAgent {
         let lyap_names = ["linear1", "linear2", "linear3"];
         let lyapunov = Mlp::new(&lyap_names, &[spec.lyapunov_dim, h, h, 1], init, rng)?;
         let lyapunov_target = lyapunov.duplicate()?;
-        let policy_p = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
-        let policy_b = TanhGaussianPolicy::new(o, a, h, spec.action_low, spec.action_high, init, rng)?;
+        let policy_p = TanhGaussianPolicy::with_box(o, a, h, &spec.action_low, &spec.action_high, init, rng)?;
+        let policy_b = TanhGaussianPolicy::with_box(o, a, h, &spec.action_low, &spec.action_high, init, rng)?;
         let node = NeuralOde::from_config(&cfg.node_config(), state_map.state_dim(), a, spec.dt, rng)?;
 
         let all: Vec<usize> = (0..constraints.len()).collect();

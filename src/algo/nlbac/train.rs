@@ -108,11 +108,17 @@ pub struct NlbacTrainer {
 /// The agent's view of an environment: dims, bounds and the control interval.
 pub fn agent_spec(env: &dyn Env) -> Result<AgentSpec> {
     let s = env.spec();
-    let (low, high) = match (s.action_low.first(), s.action_high.first()) {
-        (Some(l), Some(h)) if s.action_low.iter().all(|v| v == l) && s.action_high.iter().all(|v| v == h) => (*l, *h),
-        _ => return Err(NlbacError::InvalidArgument(format!("env `{}`: NLBAC needs one action box for all dims", s.name))),
-    };
-    Ok(AgentSpec { obs_dim: s.obs_dim, act_dim: s.act_dim, action_low: low, action_high: high, dt: s.dt, lyapunov_dim: s.lyapunov_dim })
+    if s.action_low.len() != s.act_dim || s.action_high.len() != s.act_dim {
+        return Err(NlbacError::shape(format!("env `{}` action bounds", s.name), s.act_dim, s.action_low.len().min(s.action_high.len())));
+    }
+    Ok(AgentSpec {
+        obs_dim: s.obs_dim,
+        act_dim: s.act_dim,
+        action_low: s.action_low.clone(),
+        action_high: s.action_high.clone(),
+        dt: s.dt,
+        lyapunov_dim: s.lyapunov_dim,
+    })
 }
 
 /// The environment of the registered task `env_name` and NLBAC's task side
@@ -214,7 +220,7 @@ impl NlbacTrainer {
     fn choose_action(&mut self, obs: &[f64], acting: Acting) -> Result<Vec<f32>> {
         let spec = self.agent.spec().clone();
         if self.total_steps < self.agent.config().start_steps {
-            return Ok((0..spec.act_dim).map(|_| self.rng.random_range(spec.action_low..spec.action_high) as f32).collect());
+            return Ok((0..spec.act_dim).map(|j| self.rng.random_range(spec.action_low[j]..spec.action_high[j]) as f32).collect());
         }
         let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
         let obs_t = Tensor::from_vec(obs32, (1, spec.obs_dim), &crate::device::current())?;
