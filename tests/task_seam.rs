@@ -81,8 +81,8 @@ fn the_fact_scan_finds_the_facts_where_they_live() {
 /// registration is refused.
 #[test]
 fn the_registry_names_its_tasks() {
-    let err = make_env("unicycle").err().unwrap().to_string();
-    assert!(err.contains("car-following") && err.contains("unicycle"), "{err}");
+    let err = make_env("no-such-task").err().unwrap().to_string();
+    assert!(err.contains("car-following") && err.contains("no-such-task"), "{err}");
     let err = nlbac::task::register(std::sync::Arc::new(nlbac::task::car_following::CarFollowingTask)).unwrap_err().to_string();
     assert!(err.contains("already registered"), "{err}");
     assert!(nlbac::task::names().contains(&"car-following".to_string()));

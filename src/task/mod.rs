@@ -26,6 +26,8 @@
 //! library. See `experiments/custom_task.rs` for a task written that way.
 
 pub mod car_following;
+pub mod gym_seeding;
+pub mod unicycle;
 
 use std::sync::{Arc, LazyLock, RwLock};
 
@@ -176,7 +178,10 @@ impl MaskConvention {
 }
 
 static REGISTRY: LazyLock<RwLock<Vec<Arc<dyn Task>>>> =
-    LazyLock::new(|| RwLock::new(vec![Arc::new(car_following::CarFollowingTask) as Arc<dyn Task>]));
+    LazyLock::new(|| RwLock::new(vec![
+        Arc::new(car_following::CarFollowingTask) as Arc<dyn Task>,
+        Arc::new(unicycle::UnicycleTask),
+    ]));
 
 /// Add `task` to the registry (process-wide). Errors when its name is taken.
 pub fn register(task: Arc<dyn Task>) -> Result<()> {
