@@ -12,7 +12,8 @@
 //! Module map:
 //! - [`task`]: the task seam (`Task`: environment, constraints, switching
 //!   rule, state map, per-task defaults) and its registry; the built-in
-//!   [`task::car_following`], the paper's Simulated Car Following, exact.
+//!   [`task::car_following`] (the paper's Simulated Car Following),
+//!   [`task::unicycle`] and [`task::pvtol`], each exact.
 //! - [`env`](mod@env): the `Env` trait, `make_env`, replay and closed-form signals.
 //! - [`ode`]: vector fields, Butcher-tableau and adaptive solvers with a
 //!   separate step-size controller, the `NeuralOde` over any `NeuralField`

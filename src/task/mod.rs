@@ -20,13 +20,17 @@
 //! task reads and validates its own section.
 //!
 //! The [registry](register) maps CLI names to tasks. It starts with the
-//! built-in tasks ([`car_following`]); user code adds its own with
+//! built-in tasks: [`car_following`] (the paper's Fig. 1 task, with NLBAC and
+//! every baseline), [`unicycle`] and [`pvtol`] (the authors' other two tasks,
+//! exact environments; [`gym_seeding`] reproduces their warm-up actions); user code adds its own with
 //! [`register`] and then uses every entry point (`train`, `eval`, `act`,
 //! `replay`, [`crate::cli::main`]) with the new name, without editing the
 //! library. See `experiments/custom_task.rs` for a task written that way.
 
 pub mod car_following;
+pub mod gym_seeding;
 pub mod pvtol;
+pub mod unicycle;
 
 use std::sync::{Arc, LazyLock, RwLock};
 
@@ -177,7 +181,11 @@ impl MaskConvention {
 }
 
 static REGISTRY: LazyLock<RwLock<Vec<Arc<dyn Task>>>> =
-    LazyLock::new(|| RwLock::new(vec![Arc::new(car_following::CarFollowingTask) as Arc<dyn Task>, Arc::new(pvtol::PvtolTask)]));
+    LazyLock::new(|| RwLock::new(vec![
+        Arc::new(car_following::CarFollowingTask) as Arc<dyn Task>,
+        Arc::new(unicycle::UnicycleTask),
+        Arc::new(pvtol::PvtolTask),
+    ]));
 
 /// Add `task` to the registry (process-wide). Errors when its name is taken.
 pub fn register(task: Arc<dyn Task>) -> Result<()> {
