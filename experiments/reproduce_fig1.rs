@@ -14,7 +14,7 @@
 //! `experiments/results/` and rewrite the generated table and claims of
 //! `paper/REPRODUCTION.md`, no training; `--plot-only` also draws runs still
 //! going),
-//! `--env NAME` (a registered task, default `car-following`; another task
+//! `--task NAME` (or `--env NAME`: a registered task, default `car-following`; another task
 //! writes to `experiments/results_<NAME>` and `paper/fig_<NAME>` unless
 //! `--results`/`--figure` say otherwise; `--report` and `--reference-check`
 //! are car following's),
@@ -64,7 +64,7 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         }
     };
     let known = [
-        "--full", "--plot-only", "--reference-check", "--report", "--env", "--seeds", "--episodes", "--methods", "--jobs", "--shard", "--results", "--figure",
+        "--full", "--plot-only", "--reference-check", "--report", "--task", "--env", "--seeds", "--episodes", "--methods", "--jobs", "--shard", "--results", "--figure",
     ];
     let mut i = 0;
     while i < argv.len() {
@@ -106,7 +106,7 @@ fn parse_args(argv: &[String]) -> Result<Args> {
         }
     };
     let full = has("--full") || report;
-    let env = value("--env")?.unwrap_or_else(|| "car-following".into());
+    let env = value("--task")?.or(value("--env")?).unwrap_or_else(|| "car-following".into());
     nlbac::task::lookup(&env)?;
     let paper_task = env == "car-following";
     if !paper_task && (report || reference_check) {

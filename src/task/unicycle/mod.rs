@@ -7,20 +7,23 @@
 //! - this module: the task's environment and its closed-form transition
 //!   signals (for model-based methods).
 //!
-//! NLBAC's task side is not defined yet ([`Task::nlbac_parts`] keeps the
-//! trait's default error): the seven hazard CBFs `h_i = 0.5 (||p(x) - o_i||^2
-//! - 0.525^2)`, the CLF on `V(p(x))`, the backup switching rule and the
-//! reference's mask convention ([`crate::task::MaskConvention::Reference`])
-//! come next, together with the per-algorithm defaults. The reference's
-//! warm-up actions come from [`crate::task::gym_seeding`].
+//! - [`nlbac`]: NLBAC's task side (the seven hazard CBFs and the CLF on the
+//!   look-ahead point, the stuck-detecting backup rule, the observation/state
+//!   map, the reference's masks) and its per-task defaults (the README
+//!   command). The other algorithms' per-task defaults come with the
+//!   three-task benchmark. The reference's warm-up actions come from
+//!   [`crate::task::gym_seeding`].
 
 pub mod env;
+pub mod nlbac;
 
 pub use env::{Unicycle, NAME};
 
-use crate::env::{Env, TransitionSignals};
-use crate::error::Result;
-use crate::task::Task;
+use serde_json::{json, Value};
+
+use crate::env::{Env, EnvSpec, TransitionSignals};
+use crate::error::{NlbacError, Result};
+use crate::task::{NlbacTaskParts, Task};
 
 /// The Unicycle task.
 #[derive(Clone, Copy, Debug, Default)]
@@ -37,5 +40,18 @@ impl Task for UnicycleTask {
 
     fn signals(&self) -> Result<Box<dyn TransitionSignals>> {
         Ok(Box::new(Unicycle::new()))
+    }
+
+    fn algo_defaults(&self, algo: &str) -> Value {
+        match algo {
+            crate::algo::nlbac::train::ALGO => nlbac::nlbac_defaults(),
+            _ => json!({}),
+        }
+    }
+
+    fn nlbac_parts(&self, params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
+        let p: nlbac::UnicycleParams = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (unicycle)", e))?;
+        p.validate()?;
+        Ok(p.parts())
     }
 }
