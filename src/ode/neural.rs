@@ -257,6 +257,12 @@ impl NeuralOde {
         self.predict_with(x, u, t_in, false)
     }
 
+    /// [`NeuralOde::predict`] with the model's parameters held constant:
+    /// gradients reach `x` and `u` only (the step [`NeuralOde::rollout`] takes).
+    pub fn predict_frozen(&self, x: &Tensor, u: &Tensor, t_in: &Tensor) -> Result<Tensor> {
+        self.predict_with(x, u, t_in, true)
+    }
+
     fn predict_with(&self, x: &Tensor, u: &Tensor, t_in: &Tensor, frozen: bool) -> Result<Tensor> {
         check_field_inputs(
             "NeuralOde::predict",

@@ -96,17 +96,38 @@ pub struct NlbacTaskParts {
 }
 
 /// The map between the observations the networks see and the state the
-/// NODE predicts and the constraints read, on f32 tensors `(B, obs_dim)` and
-/// `(B, state_dim)`. Both directions must be differentiable where the policy
+/// constraints read, on f32 tensors `(B, obs_dim)` and `(B, state_dim)`, and
+/// the split of that state into the part the NODE predicts and a known
+/// remainder. Both directions must be differentiable where the policy
 /// gradient passes (the constraints see `obs -> state`; the rollout feeds
 /// `state -> obs` to the policy).
+///
+/// By default the NODE predicts the whole state. A task with a known
+/// sub-model (PVTOL's pilot) overrides [`StateMap::node_dim`],
+/// [`StateMap::node_state`] and [`StateMap::complete`]: the NODE is trained
+/// on and predicts `node_state(x)` only, and each predicted step is
+/// completed to a full state by the known law.
 pub trait StateMap: Send + Sync {
-    /// Width of the NODE's state.
+    /// Width of the state the constraints read.
     fn state_dim(&self) -> usize;
     /// `(B, obs_dim) -> (B, state_dim)`.
     fn obs_to_state(&self, obs: &Tensor) -> Result<Tensor>;
     /// `(B, state_dim) -> (B, obs_dim)`.
     fn state_to_obs(&self, state: &Tensor) -> Result<Tensor>;
+    /// Width of the NODE's state (default: the whole state).
+    fn node_dim(&self) -> usize {
+        self.state_dim()
+    }
+    /// The NODE's part of states `(B, state_dim) -> (B, node_dim)` (default: all of it).
+    fn node_state(&self, state: &Tensor) -> Result<Tensor> {
+        Ok(state.clone())
+    }
+    /// The full next state from the current full `state` `(B, state_dim)`
+    /// and the NODE's prediction of its part `node_next` `(B, node_dim)`,
+    /// differentiable in both (default: `node_next`).
+    fn complete(&self, _state: &Tensor, node_next: &Tensor) -> Result<Tensor> {
+        Ok(node_next.clone())
+    }
 }
 
 /// `state = obs * scale` element-wise (f32 multiply) and `obs = state /

@@ -7,6 +7,19 @@
 //! part (each with its multiplier and penalty updates), the primary then the
 //! backup policy step, both temperature steps, Polyak updates.
 //!
+//! Schedules (all defaults: every update): the NODE step runs only while
+//! NODE training is on ([`NlbacAgent::set_episode`] with
+//! `node_train_episodes`); the backup's sample, constraint part, policy and
+//! temperature steps run only at updates `0, n, 2n, ...` with `n =
+//! backup_update_interval`, its multipliers at multiples of
+//! `backup_multiplier_update_interval`, and with `backup_own_penalty` it
+//! grows its own penalty (`backup_penalty`) instead of the shared one.
+//!
+//! The NODE predicts the task's NODE part of the state
+//! ([`StateMap::node_state`]); every predicted step of the constraint
+//! rollout is completed to a full state by the task's known remainder
+//! ([`StateMap::complete`]), so the constraints read full states.
+//!
 //! The update takes all of its randomness from the outside (an
 //! [`UpdateInputs`]: the batches and every standard-normal draw), so the same
 //! code serves seeded training and the replay of a recorded update
@@ -120,14 +133,19 @@ pub struct UpdateRecord {
     pub lyapunov_loss: f32,
     /// The primary controller.
     pub primary: ControllerRecord,
-    /// The backup controller.
+    /// The backup controller (losses NaN, no expectations or states when it
+    /// was not trained in this update).
     pub backup: ControllerRecord,
+    /// Whether the backup was trained in this update (`backup_update_interval`).
+    pub backup_updated: bool,
     /// Temperatures after the update.
     pub alpha: f32,
     /// See `alpha`.
     pub backup_alpha: f32,
     /// Penalty coefficient after the update.
     pub penalty: f64,
+    /// The backup's own penalty after the update (`backup_own_penalty`), else `None`.
+    pub backup_penalty: Option<f64>,
 }
 
 /// One constrained SAC controller: the shared SAC actor (policy, optimizer,
@@ -158,10 +176,14 @@ pub struct NlbacAgent {
     pub node: NeuralOde,
     pub(crate) node_opt: Adam,
     pub(crate) constraints: Vec<Box<dyn Constraint>>,
-    /// The shared penalty coefficient `c`.
+    /// The shared penalty coefficient `c` (the primary's alone with `backup_own_penalty`).
     pub penalty: Penalty,
+    /// The backup's own penalty coefficient, used only with `backup_own_penalty`.
+    pub backup_penalty: Penalty,
     /// The global update counter.
     pub updates: u64,
+    /// Whether NODE steps are on (see [`NlbacAgent::set_episode`]).
+    node_training: bool,
     state_map: Box<dyn StateMap>,
 }
 
@@ -184,7 +206,7 @@ impl NlbacAgent {
         let lyapunov_target = lyapunov.duplicate()?;
         let policy_p = TanhGaussianPolicy::with_box(o, a, h, &spec.action_low, &spec.action_high, init, rng)?;
         let policy_b = TanhGaussianPolicy::with_box(o, a, h, &spec.action_low, &spec.action_high, init, rng)?;
-        let node = NeuralOde::from_config(&cfg.node_config(), state_map.state_dim(), a, spec.dt, rng)?;
+        let node = NeuralOde::from_config(&cfg.node_config(), state_map.node_dim(), a, spec.dt, rng)?;
 
         let all: Vec<usize> = (0..constraints.len()).collect();
         let safety: Vec<usize> = all.iter().copied().filter(|&i| constraints[i].kind() == ConstraintKind::Safety).collect();
@@ -208,6 +230,8 @@ impl NlbacAgent {
             lyapunov_opt: Adam::new(named("lyapunov", &lyapunov), AdamConfig::with_lr(cfg.lyapunov_lr)),
             node_opt: Adam::new(named("node", &node), AdamConfig::with_lr(cfg.node_lr)),
             penalty: Penalty(cfg.lagrangian.penalty_init),
+            backup_penalty: Penalty(cfg.lagrangian.penalty_init),
+            node_training: true,
             state_map,
             cfg,
             spec,
@@ -237,9 +261,22 @@ impl NlbacAgent {
         &self.constraints
     }
 
-    /// Whether the next update includes a NODE step.
+    /// Tell the agent the (0-based) training episode that is starting: NODE
+    /// steps stay on while `episode <= node_train_episodes` (always without
+    /// the option), the reference's `i_episode <= 100`.
+    pub fn set_episode(&mut self, episode: u64) {
+        self.node_training = self.cfg.node_train_episodes.is_none_or(|n| episode <= n);
+    }
+
+    /// Whether the next update includes a NODE step: NODE training is on and
+    /// the update counter is a multiple of `node_update_interval`.
     pub fn node_step_due(&self) -> bool {
-        self.updates.is_multiple_of(self.cfg.node_update_interval)
+        self.node_training && self.updates.is_multiple_of(self.cfg.node_update_interval)
+    }
+
+    /// Whether the next update trains the backup (`backup_update_interval`).
+    pub fn backup_step_due(&self) -> bool {
+        self.updates.is_multiple_of(self.cfg.backup_update_interval)
     }
 
     /// The number of extra (detached) policy draws per controller in the
@@ -262,6 +299,37 @@ impl NlbacAgent {
         self.state_map.state_to_obs(state)
     }
 
+    /// The NODE's part of observations: `node_state(obs_to_state(obs))`.
+    fn obs_to_node(&self, obs: &Tensor) -> Result<Tensor> {
+        self.state_map.node_state(&self.state_map.obs_to_state(obs)?)
+    }
+
+    /// Roll the NODE out from the full state `x` `(B, state_dim)`: action
+    /// `first_action` at step 0, `policy(j, x_j)` at step `j >= 1`, one
+    /// frozen NODE step on the NODE part of each state, completed to the
+    /// next full state by the task's known law. `times[j]` is step `j`'s
+    /// time input. Returns `([x, x_1, ..., x_H], [a_0, ..., a_{H-1}])`.
+    pub fn rollout(
+        &self,
+        x: &Tensor,
+        first_action: &Tensor,
+        times: &[Tensor],
+        policy: &mut dyn FnMut(usize, &Tensor) -> Result<Tensor>,
+    ) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
+        let mut states = vec![x.clone()];
+        let mut actions = vec![first_action.clone()];
+        for (j, t) in times.iter().enumerate() {
+            if j > 0 {
+                let a = policy(j, &states[j])?;
+                actions.push(a);
+            }
+            let node_next = self.node.predict_frozen(&self.state_map.node_state(&states[j])?, &actions[j], t)?;
+            let next = self.state_map.complete(&states[j], &node_next)?;
+            states.push(next);
+        }
+        Ok((states, actions))
+    }
+
     /// The SAC target entropy: the configured one, or `-act_dim`.
     pub fn target_entropy(&self) -> f64 {
         self.cfg.target_entropy.unwrap_or(-(self.spec.act_dim as f64))
@@ -280,14 +348,14 @@ impl NlbacAgent {
     pub fn node_step_window(&mut self, nb: &[DynamicsBatch]) -> Result<f32> {
         let k = self.updates;
         let first = nb.first().ok_or_else(|| NlbacError::InvalidArgument(format!("update {k}: an empty NODE window")))?;
-        let x = self.obs_to_state(&first.obs)?;
+        let x = self.obs_to_node(&first.obs)?;
         let loss = if let ([one], NodeLoss::Mse) = (nb, self.cfg.node_loss) {
-            let x_next = self.obs_to_state(&one.next_obs)?;
+            let x_next = self.obs_to_node(&one.next_obs)?;
             self.node.train_step(&mut self.node_opt, &x, &one.action, &one.t, &x_next)
         } else {
             let actions: Vec<Tensor> = nb.iter().map(|b| b.action.clone()).collect();
             let times: Vec<Tensor> = nb.iter().map(|b| b.t.clone()).collect();
-            let targets = nb.iter().map(|b| self.obs_to_state(&b.next_obs)).collect::<Result<Vec<_>>>()?;
+            let targets = nb.iter().map(|b| self.obs_to_node(&b.next_obs)).collect::<Result<Vec<_>>>()?;
             self.node.train_step_multi(&mut self.node_opt, &x, &actions, &times, &targets, self.cfg.node_loss)
         };
         finite(loss.map_err(|e| context(k, "node", e))?, k, "node", "node_loss")
@@ -323,29 +391,59 @@ impl NlbacAgent {
         let lyapunov_loss = finite(scalar(&lf)?, k, "lyapunov", "lf")?;
         self.lyapunov_opt.step(&lf.backward()?).map_err(|e| context(k, "lyapunov", e))?;
 
-        // 4. Reparameterised samples and SAC parts with the updated critic.
+        // 4. Reparameterised samples and SAC parts with the updated critic
+        // (the backup's only when it trains in this update).
+        let backup_updated = self.backup_step_due();
         let pi = self.primary.actor.policy.sample(&b.obs, &noise.primary)?;
-        let pi_b = self.backup.actor.policy.sample(&b.obs, &noise.backup)?;
+        let backup_pi = if backup_updated { Some(self.backup.actor.policy.sample(&b.obs, &noise.backup)?) } else { None };
         let sac_p = self.critic.policy_loss(&b.obs, &pi.action, &pi.log_prob, self.primary.actor.alpha)?;
-        let sac_b = self.critic.policy_loss(&b.obs, &pi_b.action, &pi_b.log_prob, self.backup.actor.alpha)?;
+        let sac_b = match &backup_pi {
+            Some(pi_b) => Some(self.critic.policy_loss(&b.obs, &pi_b.action, &pi_b.log_prob, self.backup.actor.alpha)?),
+            None => None,
+        };
 
         // 5. Constraint parts: primary, then backup (the penalty grows in each).
         let x = self.obs_to_state(&b.obs)?;
         let (cons_p, rec_p) = self.constraint_part(true, b, &x, &pi.action, &noise.primary_rollout)?;
-        let (cons_b, rec_b) = self.constraint_part(false, b, &x, &pi_b.action, &noise.backup_rollout)?;
+        let backup_part = match &backup_pi {
+            Some(pi_b) => Some(self.constraint_part(false, b, &x, &pi_b.action, &noise.backup_rollout)?),
+            None => None,
+        };
 
         // 6. Policy steps.
         let sac_p_value = finite(scalar(&sac_p)?, k, "policy", "policy_loss_1")?;
-        let sac_b_value = finite(scalar(&sac_b)?, k, "backup_policy", "backup_policy_loss_1")?;
         let (loss_p, cons_p_value) = with_constraint(sac_p, cons_p, k, "policy")?;
-        let (loss_b, cons_b_value) = with_constraint(sac_b, cons_b, k, "backup_policy")?;
+        let backup_loss = match (sac_b, backup_part) {
+            (Some(sac_b), Some((cons_b, rec_b))) => {
+                let sac_b_value = finite(scalar(&sac_b)?, k, "backup_policy", "backup_policy_loss_1")?;
+                let (loss_b, cons_b_value) = with_constraint(sac_b, cons_b, k, "backup_policy")?;
+                Some((loss_b, sac_b_value, cons_b_value, rec_b))
+            }
+            _ => None,
+        };
         self.primary.actor.policy_step(&loss_p, k, "policy")?;
-        self.backup.actor.policy_step(&loss_b, k, "backup_policy")?;
+        if let Some((loss_b, ..)) = &backup_loss {
+            self.backup.actor.policy_step(loss_b, k, "backup_policy")?;
+        }
 
         // 7. Temperatures, primary then backup.
         let target_entropy = self.target_entropy();
         let alpha_loss_p = self.primary.actor.temperature_step(&pi.log_prob, target_entropy, k, "log_alpha")?;
-        let alpha_loss_b = self.backup.actor.temperature_step(&pi_b.log_prob, target_entropy, k, "backup_log_alpha")?;
+        let backup = match (backup_pi, backup_loss) {
+            (Some(pi_b), Some((_, sac_loss, constraint_loss, rec_b))) => {
+                let alpha_loss = self.backup.actor.temperature_step(&pi_b.log_prob, target_entropy, k, "backup_log_alpha")?;
+                ControllerRecord { sac_loss, constraint_loss, alpha_loss, ..rec_b }
+            }
+            _ => ControllerRecord {
+                sac_loss: f32::NAN,
+                constraint_loss: None,
+                expectations: Vec::new(),
+                clf_ratio: f64::NAN,
+                multipliers: self.backup.lagrangian.values(),
+                predicted_states: Vec::new(),
+                alpha_loss: f32::NAN,
+            },
+        };
 
         // 8. Targets.
         self.critic.update_target(self.cfg.tau)?;
@@ -364,15 +462,12 @@ impl NlbacAgent {
                 alpha_loss: alpha_loss_p,
                 ..rec_p
             },
-            backup: ControllerRecord {
-                sac_loss: sac_b_value,
-                constraint_loss: cons_b_value,
-                alpha_loss: alpha_loss_b,
-                ..rec_b
-            },
+            backup,
+            backup_updated,
             alpha: self.primary.actor.alpha,
             backup_alpha: self.backup.actor.alpha,
             penalty: self.penalty.0,
+            backup_penalty: self.cfg.backup_own_penalty.then_some(self.backup_penalty.0),
         })
     }
 
@@ -407,7 +502,7 @@ impl NlbacAgent {
             let obs = state_map.state_to_obs(&xj.detach())?;
             Ok(ctrl.actor.policy.sample(&obs, &rollout_noise[j - 1])?.action.detach())
         };
-        let (states, actions) = self.node.rollout(x, action, &times, &mut policy)?;
+        let (states, actions) = self.rollout(x, action, &times, &mut policy)?;
         let cbatch = ConstraintBatch {
             states,
             actions,
@@ -420,8 +515,17 @@ impl NlbacAgent {
             .map(|&i| self.constraints[i].expectation(&cbatch))
             .collect::<Result<Vec<_>>>()?;
         let predicted_states = cbatch.states.iter().map(|s| s.detach()).collect();
-        let ctrl = if primary { &mut self.primary } else { &mut self.backup };
-        let assembled = ctrl.lagrangian.assemble(&self.cfg.lagrangian, &mut self.penalty, k, &expectations)?;
+        let (ctrl, lagrangian_cfg, penalty) = if primary {
+            (&mut self.primary, self.cfg.lagrangian.clone(), &mut self.penalty)
+        } else {
+            let mut c = self.cfg.lagrangian.clone();
+            if let Some(n) = self.cfg.backup_multiplier_update_interval {
+                c.multiplier_update_interval = n;
+            }
+            let penalty = if self.cfg.backup_own_penalty { &mut self.backup_penalty } else { &mut self.penalty };
+            (&mut self.backup, c, penalty)
+        };
+        let assembled = ctrl.lagrangian.assemble(&lagrangian_cfg, penalty, k, &expectations)?;
         if let Some(bad) = assembled.expectations.iter().position(|f| !f.is_finite()) {
             let name = self.constraints[ctrl.constraint_ids[bad]].name().to_string();
             let net = if primary { "policy" } else { "backup_policy" };

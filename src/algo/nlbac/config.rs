@@ -49,6 +49,18 @@ pub struct NlbacConfig {
     pub node_update_interval: u64,
     /// Most NODE-memory transitions per NODE step (sampled without replacement).
     pub node_batch_cap: usize,
+    /// NODE steps only in training episodes (0-based) `<= n`; `null` (the
+    /// default): in every episode. PVTOL's reference stops after episode 100.
+    pub node_train_episodes: Option<u64>,
+    /// The backup policy trains only at updates `0, n, 2n, ...` of the global
+    /// counter (default 1: every update; PVTOL's reference: 20).
+    pub backup_update_interval: u64,
+    /// The backup grows its own penalty coefficient (from `penalty_init`,
+    /// once per backup update) instead of sharing the primary's (default false).
+    pub backup_own_penalty: bool,
+    /// The backup's dual steps at updates that are multiples of this; `null`
+    /// (the default): `lagrangian.multiplier_update_interval`. PVTOL's reference: 160.
+    pub backup_multiplier_update_interval: Option<u64>,
     /// NODE solver (Euler reproduces the paper; one step per control interval).
     pub node_solver: SolverKind,
     /// Time input stored in the NODE memory (see [`NodeTime`]; ours is a documented deviation).
@@ -110,6 +122,10 @@ impl Default for NlbacConfig {
             updates_per_step: 2,
             node_update_interval: 10,
             node_batch_cap: 32768,
+            node_train_episodes: None,
+            backup_update_interval: 1,
+            backup_own_penalty: false,
+            backup_multiplier_update_interval: None,
             node_solver: SolverKind::Euler,
             node_time: NodeTime::StepStart,
             node_field: None,
@@ -204,6 +220,12 @@ impl NlbacConfig {
         }
         if self.node_batch_cap == 0 {
             return bad("node_batch_cap", "must be positive");
+        }
+        if self.backup_update_interval == 0 {
+            return bad("backup_update_interval", "must be positive");
+        }
+        if self.backup_multiplier_update_interval == Some(0) {
+            return bad("backup_multiplier_update_interval", "must be positive (or null for lagrangian.multiplier_update_interval)");
         }
         for (f, v) in [
             ("critic_lr", self.critic_lr),

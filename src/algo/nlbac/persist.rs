@@ -94,9 +94,10 @@ impl NlbacAgent {
         Ok(out)
     }
 
-    /// The scalar state (exact JSON numbers).
+    /// The scalar state (exact JSON numbers); `backup_penalty` only with
+    /// `backup_own_penalty`.
     pub fn scalar_state(&self) -> Value {
-        json!({
+        let mut state = json!({
             "updates": self.updates,
             "penalty": self.penalty.0,
             "alpha": self.primary.actor.alpha,
@@ -104,7 +105,11 @@ impl NlbacAgent {
             "multipliers": self.primary.lagrangian.values(),
             "backup_multipliers": self.backup.lagrangian.values(),
             "constraints": self.constraints.iter().map(|c| c.name().to_string()).collect::<Vec<_>>(),
-        })
+        });
+        if self.cfg.backup_own_penalty {
+            state["backup_penalty"] = json!(self.backup_penalty.0);
+        }
+        state
     }
 
     /// Load only the networks (enough for acting and evaluation).
@@ -160,6 +165,9 @@ impl NlbacAgent {
         }
         self.updates = state.get("updates").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "agent state lacks `updates`"))?;
         self.penalty.0 = num("penalty")?;
+        if self.cfg.backup_own_penalty {
+            self.backup_penalty.0 = num("backup_penalty")?;
+        }
         self.primary.actor.alpha = num("alpha")? as f32;
         self.backup.actor.alpha = num("backup_alpha")? as f32;
         self.primary.lagrangian.set_values(&list("multipliers")?)?;

@@ -70,8 +70,10 @@ impl Means {
         self.add("loss_lyapunov", rec.lyapunov_loss as f64);
         self.add("loss_policy_sac", rec.primary.sac_loss as f64);
         self.add("loss_policy_constraint", rec.primary.constraint_loss.unwrap_or(0.0) as f64);
-        self.add("loss_backup_sac", rec.backup.sac_loss as f64);
-        self.add("loss_backup_constraint", rec.backup.constraint_loss.unwrap_or(0.0) as f64);
+        if rec.backup_updated {
+            self.add("loss_backup_sac", rec.backup.sac_loss as f64);
+            self.add("loss_backup_constraint", rec.backup.constraint_loss.unwrap_or(0.0) as f64);
+        }
         self.add("loss_alpha", rec.primary.alpha_loss as f64);
         if let Some(m) = rec.node_mse {
             self.add("loss_node", m as f64);
@@ -254,6 +256,7 @@ impl NlbacTrainer {
         let (dt, max_steps) = (self.env.spec().dt, self.env.spec().max_steps);
         let node_time = self.agent.config().node_time;
         self.switch.reset(Some(self.episode));
+        self.agent.set_episode(self.episode);
         let mut obs = self.env.reset(&mut self.rng)?;
         let (mut reward, mut violations, mut safety_cost, mut lyapunov_cost, mut reached) = (0.0, 0u64, 0.0, 0.0, 0u64);
         let mut means = Means::default();
@@ -314,6 +317,9 @@ impl NlbacTrainer {
             .push("alpha", self.agent.primary.actor.alpha)
             .push("backup_alpha", self.agent.backup.actor.alpha)
             .push("penalty", self.agent.penalty.0);
+        if self.agent.config().backup_own_penalty {
+            row.push("backup_penalty", self.agent.backup_penalty.0);
+        }
         for (n, v) in names.iter().zip(self.agent.primary.lagrangian.values()) {
             row.push(format!("lambda_{n}"), v);
         }
