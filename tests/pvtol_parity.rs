@@ -599,9 +599,10 @@ fn make_env_through_the_registry() {
     assert!(msg.contains("pvtol-3d") && msg.contains("pvtol") && msg.contains("car-following"), "{msg}");
     let e = nlbac::task::register(std::sync::Arc::new(nlbac::task::pvtol::PvtolTask)).unwrap_err().to_string();
     assert!(e.contains("already registered"), "{e}");
-    // NLBAC's task side is not defined yet: a one-line refusal, not a panic.
-    let e = task.nlbac_parts(&serde_json::json!({}), spec).err().unwrap().to_string();
-    assert!(e.contains("pvtol") && !e.contains('\n'), "{e}");
+    // NLBAC's task side: nine CBFs and the CLF; a bad parameter is a one-line refusal, not a panic.
+    assert_eq!(task.nlbac_parts(&serde_json::json!({}), spec).unwrap().constraints.len(), 10);
+    let e = task.nlbac_parts(&serde_json::json!({"gamma_b": -1.0}), spec).err().unwrap().to_string();
+    assert!(e.contains("gamma_b") && !e.contains('\n'), "{e}");
 }
 
 /// The safety terms the golden runs never reach, against the authors' env

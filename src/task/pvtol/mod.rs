@@ -7,22 +7,24 @@
 //! - this module: [`PvtolTask`], registered as `pvtol`, with the environment
 //!   and its closed-form signals ([`crate::env::TransitionSignals`]).
 //!
-//! NLBAC's task side (the nine discrete high-order CBFs, the CLF on the
-//! 11-d observation, the NODE state map `obs -> [x, y, atan2, vx, vy, F]`
-//! with the known pilot law, the two-flag backup switching rule, the
-//! reference mask convention) and the per-algorithm defaults come next:
-//! until then [`crate::task::Task::nlbac_parts`] and
-//! [`crate::task::Task::algo_defaults`] keep the trait defaults (NLBAC
-//! refuses the task with a one-line error; `nlbac replay --env pvtol`, which
-//! only needs the environment, works).
+//! - [`nlbac`]: NLBAC's task side (the nine discrete relative-degree-3 CBFs,
+//!   the discrete CLF on the 11-d observation, the state map `obs -> [x, y,
+//!   atan2, vx, vy, F, x_op]` whose first six entries the NODE predicts while
+//!   the pilot follows its known law, the two-flag backup switching rule,
+//!   the reference mask convention) and its per-task defaults (the README
+//!   command). The other algorithms' per-task defaults come with the
+//!   three-task benchmark.
 
 pub mod env;
+pub mod nlbac;
 
 pub use env::{Pvtol, NAME};
 
-use crate::env::{Env, TransitionSignals};
-use crate::error::Result;
-use crate::task::Task;
+use serde_json::{json, Value};
+
+use crate::env::{Env, EnvSpec, TransitionSignals};
+use crate::error::{NlbacError, Result};
+use crate::task::{NlbacTaskParts, Task};
 
 /// The PVTOL task.
 #[derive(Clone, Copy, Debug, Default)]
@@ -39,5 +41,18 @@ impl Task for PvtolTask {
 
     fn signals(&self) -> Result<Box<dyn TransitionSignals>> {
         Ok(Box::new(Pvtol::new()))
+    }
+
+    fn algo_defaults(&self, algo: &str) -> Value {
+        match algo {
+            crate::algo::nlbac::train::ALGO => nlbac::nlbac_defaults(),
+            _ => json!({}),
+        }
+    }
+
+    fn nlbac_parts(&self, params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
+        let p: nlbac::PvtolParams = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (pvtol)", e))?;
+        p.validate()?;
+        Ok(p.parts())
     }
 }
