@@ -231,13 +231,19 @@ fn the_two_flags_rise_and_drop() {
 }
 
 /// The agent's rollout predicts the six vehicle entries with the NODE and
-/// completes each step with the pilot law on the predicted x.
+/// completes each step with the pilot law on the predicted x; the NODE
+/// trains only up to episode index 100.
 #[test]
 fn the_rollout_completes_with_the_pilot_law() {
     let cfg = NlbacConfig::from_value(&resolve_config("nlbac", "pvtol", None).unwrap(), "pvtol").unwrap();
     let (env, parts) = task_setup("pvtol", &cfg).unwrap();
-    let (agent, switch, _) = build_agent(cfg, env.as_ref(), parts, &mut seeded(1)).unwrap();
+    let (mut agent, switch, _) = build_agent(cfg, env.as_ref(), parts, &mut seeded(1)).unwrap();
     assert_eq!(switch.describe()["rule"], "pvtol_two_flag");
+    // NODE training only in episodes 0..=100; the backup trains at update 0 (of every 20).
+    agent.set_episode(100);
+    assert!(agent.node_step_due() && agent.backup_step_due());
+    agent.set_episode(101);
+    assert!(!agent.node_step_due());
     assert_eq!((agent.node.state_dim(), agent.node.act_dim()), (6, 2));
     let x = tensor(&states());
     let a = Tensor::from_vec(vec![0.5f32, 2.0, -1.0, 10.0, 0.0, 0.0, 3.0, -7.0], (4, 2), &Device::Cpu).unwrap();
