@@ -1,7 +1,11 @@
 //! NLBAC on PVTOL: the resolved per-task defaults, the state map and the
 //! pilot law against the env's formulas, the nine discrete CBFs and the CLF
 //! against the spec's formulas, the two-flag switching rule, the completed
-//! NODE rollout, and a short training run through the common entry points.
+//! NODE rollout, a short training run through the common entry points, and
+//! exact resumption with the PVTOL schedules.
+
+mod common;
+use common::{checkpoint_bits, non_timing, TempDir};
 
 use candle_core::{Device, Tensor};
 use nlbac::algo::nlbac::switch::{Acting, BackupSwitch};
@@ -311,4 +315,42 @@ fn nlbac_trains_and_evaluates_on_pvtol() {
     let cfg = NlbacConfig::from_value(&ck.meta.config, "ck").unwrap();
     assert_eq!((cfg.task["gamma_b"].as_f64(), cfg.backup_update_interval), (Some(0.8), 20));
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Two episodes straight and one plus a resumed one are bit-identical with
+/// the PVTOL schedules: the NODE stops after episode index 0 (across the
+/// resume), the backup trains every 20th update with its own penalty,
+/// which the checkpoint restores.
+#[test]
+fn resume_is_bit_identical_with_the_pvtol_schedules() {
+    let dir = TempDir::new("pvtol_resume");
+    let cfg = dir.file(
+        "tiny.json",
+        r#"{"hidden": 16, "batch_size": 32, "start_steps": 100, "node_batch_cap": 256, "node_train_episodes": 0,
+            "node_field": {"kind": "control_affine", "f_hidden": [16], "g_hidden": [16]}}"#,
+    );
+    let opts = |out: &std::path::Path, episodes: u64, resume: bool| nlbac::cli::train::TrainOptions {
+        algo: "nlbac".into(),
+        env: "pvtol".into(),
+        seed: 5,
+        episodes,
+        out: out.to_path_buf(),
+        config: Some(cfg.clone()),
+        resume,
+        force: false,
+        checkpoint_every: 1,
+        progress: false,
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    assert_eq!(nlbac::cli::train::run_train(&opts(&a, 2, false)).unwrap(), 2);
+    assert_eq!(nlbac::cli::train::run_train(&opts(&b, 1, false)).unwrap(), 1);
+    assert_eq!(nlbac::cli::train::run_train(&opts(&b, 2, true)).unwrap(), 2);
+    let rows = non_timing(&a.join("progress.csv"));
+    assert_eq!(rows, non_timing(&b.join("progress.csv")), "resumed progress.csv differs");
+    assert!(rows[0]["loss_node"].parse::<f64>().unwrap().is_finite() && rows[1]["loss_node"] == "NaN", "NODE only in episode 0: {rows:?}");
+    let (ca, cb) = (a.join("checkpoint.safetensors"), b.join("checkpoint.safetensors"));
+    assert!(checkpoint_bits(&ca) == checkpoint_bits(&cb), "checkpoint tensors differ");
+    let (ka, kb) = (nlbac::checkpoint::load(&ca).unwrap(), nlbac::checkpoint::load(&cb).unwrap());
+    assert_eq!(ka.meta.state["agent"], kb.meta.state["agent"]);
+    assert!(ka.meta.state["agent"]["backup_penalty"].as_f64().unwrap() > 1.0);
 }
