@@ -22,7 +22,9 @@
 //! The [registry](register) maps CLI names to tasks. It starts with the
 //! built-in tasks: [`car_following`] (the paper's Fig. 1 task, with NLBAC and
 //! every baseline), [`unicycle`] and [`pvtol`] (the authors' other two tasks,
-//! exact environments; [`gym_seeding`] reproduces their warm-up actions); user code adds its own with
+//! exact environments with NLBAC's task side and README defaults; PVTOL's
+//! NODE predicts the vehicle and [`StateMap::complete`] adds the pilot's
+//! known law; [`gym_seeding`] reproduces their warm-up actions); user code adds its own with
 //! [`register`] and then uses every entry point (`train`, `eval`, `act`,
 //! `replay`, [`crate::cli::main`]) with the new name, without editing the
 //! library. See `experiments/custom_task.rs` for a task written that way.

@@ -1,7 +1,7 @@
 //! PVTOL (planar vertical take-off and landing), the paper's second
 //! benchmark, as one [`crate::task::Task`].
 //!
-//! - [`env`]: the environment, exact to the authors' `PvtolEnv`
+//! - [`env`](mod@env): the environment, exact to the authors' `PvtolEnv`
 //!   (`../shared/spec/pvtol.md`): the vehicle, the safety pilot that follows
 //!   it in x, five hazards, the altitude bounds and the goal terminal;
 //! - this module: [`PvtolTask`], registered as `pvtol`, with the environment
