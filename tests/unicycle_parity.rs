@@ -474,8 +474,9 @@ fn registry_builds_the_unicycle() {
     let names = nlbac::task::names();
     assert!(names.contains(&"unicycle".to_string()) && names.contains(&"car-following".to_string()));
     let task = nlbac::task::lookup("unicycle").unwrap();
-    let err = task.nlbac_parts(&serde_json::json!({}), spec).err().unwrap().to_string();
-    assert!(err.contains("unicycle") && err.contains("no NLBAC constraints"), "{err}");
+    assert_eq!(task.nlbac_parts(&serde_json::json!({}), spec).unwrap().constraints.len(), 8);
+    let err = task.nlbac_parts(&serde_json::json!({"gamma_b": -1.0}), spec).err().unwrap().to_string();
+    assert!(err.contains("gamma_b") && !err.contains('\n'), "{err}");
     assert!(make_signals("unicycle").is_ok());
 }
 
