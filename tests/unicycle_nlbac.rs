@@ -195,3 +195,28 @@ fn nlbac_trains_and_evaluates_on_unicycle() {
     assert_eq!(make_env("unicycle").unwrap().spec().act_dim, 2);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// With the per-task default `warmup_actions: "gym"`, the trainer's first
+/// 1000 actions are the authors' (gym 0.15.7 seeded with the run seed): the
+/// env passes through the golden warm-up episode's states bit for bit.
+#[test]
+fn the_warm_up_follows_the_authors_gym_seeding() {
+    let golden: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/golden_unicycle_seed0.json")).unwrap()).unwrap();
+    let ep = golden["episodes"].as_array().unwrap().iter().find(|e| e["sequence"] == "warmup_uniform").unwrap();
+    let want: Vec<Vec<f64>> = ep["steps"]["state"].as_array().unwrap().iter().map(|s| s.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()).collect();
+    assert!(want.len() >= 1000, "{} golden warm-up steps", want.len());
+    let dir = std::env::temp_dir().join(format!("nlbac-unicycle-warmup-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("cfg.json");
+    // No update in the first episode (the memory never exceeds the batch).
+    std::fs::write(&file, r#"{"hidden": 16, "batch_size": 5000, "replay_capacity": 10000, "node_field": {"kind": "control_affine", "f_hidden": [8], "g_hidden": [8]}}"#).unwrap();
+    let cfg = NlbacConfig::from_value(&resolve_config("nlbac", "unicycle", Some(&file)).unwrap(), "cfg").unwrap();
+    assert_eq!(cfg.warmup_actions, nlbac::algo::nlbac::WarmupActions::Gym);
+    let mut run = nlbac::algo::nlbac::NlbacTrainer::with_defaults(cfg, "unicycle", 0).unwrap();
+    let mut states = Vec::new();
+    run.run_episode_observed(&mut |_, _| {}, &mut |step| states.push(step.state.clone())).unwrap();
+    for k in 0..1000 {
+        assert_eq!(states[k], want[k], "state after warm-up step {k}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -29,6 +29,19 @@ pub enum NodeTime {
     Reference,
 }
 
+/// Where the warm-up actions (the first `start_steps`) come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WarmupActions {
+    /// Uniform in the action box, drawn from the run's generator (in its
+    /// program order, as every other draw).
+    #[default]
+    Uniform,
+    /// gym 0.15.7's `action_space.sample()` seeded with the run seed
+    /// ([`crate::task::gym_seeding`]): the authors' warm-up actions, bit for bit.
+    Gym,
+}
+
 /// All NLBAC hyperparameters; `deny_unknown_fields` turns a typo into an error.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,6 +96,8 @@ pub struct NlbacConfig {
     pub node_loss: NodeLoss,
     /// Uniformly random actions for the first `start_steps` environment steps.
     pub start_steps: u64,
+    /// Where those warm-up actions come from.
+    pub warmup_actions: WarmupActions,
     /// Critic learning rate (the reference hard-codes 4e-4).
     pub critic_lr: f64,
     /// Lyapunov-net learning rate (the reference hard-codes 4e-4).
@@ -134,6 +149,7 @@ impl Default for NlbacConfig {
             node_horizon: 1,
             node_loss: NodeLoss::Mse,
             start_steps: 200,
+            warmup_actions: WarmupActions::Uniform,
             critic_lr: 4e-4,
             lyapunov_lr: 4e-4,
             policy_lr: 3e-4,

@@ -17,6 +17,6 @@ pub mod train;
 
 pub use agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
 pub use controller::NlbacController;
-pub use config::{NlbacConfig, NodeTime};
+pub use config::{NlbacConfig, NodeTime, WarmupActions};
 pub use switch::{Acting, BackupSwitch, NeverSwitch};
 pub use train::NlbacTrainer;

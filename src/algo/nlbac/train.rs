@@ -4,7 +4,8 @@
 //! At each environment step, *before* choosing the action, the agent does
 //! `updates_per_step` updates once the primary memory holds more than
 //! `batch_size` transitions. The first `start_steps` actions are uniform in
-//! the action box (also while the backup acts); afterwards the acting
+//! the action box (also while the backup acts; from the run's generator, or
+//! gym's seeded sampler with `warmup_actions: "gym"`); afterwards the acting
 //! controller samples stochastically. The primary memory stores a transition
 //! only while the primary acts; the NODE memory stores every transition.
 //! Bootstrap masks follow the task's [`MaskConvention`] (by default 0 at a
@@ -29,7 +30,7 @@ use rand::Rng;
 use serde_json::{json, Value};
 
 use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
-use super::config::{NlbacConfig, NodeTime};
+use super::config::{NlbacConfig, NodeTime, WarmupActions};
 use super::switch::{Acting, BackupSwitch};
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
 use crate::checkpoint::{self, CheckpointMeta};
@@ -95,6 +96,8 @@ pub struct NlbacTrainer {
     env_name: String,
     switch: Box<dyn BackupSwitch>,
     masks: MaskConvention,
+    /// gym's seeded sampler when `warmup_actions` is `gym`.
+    gym_warmup: Option<crate::task::gym_seeding::GymActionSampler>,
     memory: ReplayMemory,
     node_memory: ReplayMemory,
     rng: SeedRng,
@@ -145,6 +148,10 @@ impl NlbacTrainer {
     pub fn new(cfg: NlbacConfig, env: Box<dyn Env>, parts: NlbacTaskParts, seed: u64) -> Result<Self> {
         let mut rng = seeded(seed);
         let capacity = cfg.replay_capacity;
+        let gym_warmup = match cfg.warmup_actions {
+            WarmupActions::Uniform => None,
+            WarmupActions::Gym => Some(crate::task::gym_seeding::GymActionSampler::for_spec(seed, env.spec())?),
+        };
         let (agent, switch, masks) = build_agent(cfg, env.as_ref(), parts, &mut rng)?;
         let spec = agent.spec();
         let dims = TransitionDims { obs: spec.obs_dim, act: spec.act_dim, lyapunov: spec.lyapunov_dim };
@@ -154,6 +161,7 @@ impl NlbacTrainer {
             env,
             switch,
             masks,
+            gym_warmup,
             memory: ReplayMemory::new(dims, capacity),
             node_memory: ReplayMemory::new(dims, capacity),
             rng,
@@ -222,6 +230,9 @@ impl NlbacTrainer {
     fn choose_action(&mut self, obs: &[f64], acting: Acting) -> Result<Vec<f32>> {
         let spec = self.agent.spec().clone();
         if self.total_steps < self.agent.config().start_steps {
+            if let Some(gym) = self.gym_warmup.as_mut() {
+                return Ok(gym.sample());
+            }
             return Ok((0..spec.act_dim).map(|j| self.rng.random_range(spec.action_low[j]..spec.action_high[j]) as f32).collect());
         }
         let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
@@ -389,6 +400,12 @@ impl NlbacTrainer {
         run.rng = crate::rng::restore_state(state.get("rng").unwrap_or(&Value::Null), &path.display().to_string())?;
         run.total_steps = state.get("total_steps").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `total_steps`"))?;
         run.episode = state.get("episode").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `episode`"))?;
+        if let Some(gym) = run.gym_warmup.as_mut() {
+            // The sampler is a function of the seed alone: replay the draws taken.
+            for _ in 0..run.total_steps.min(run.agent.config().start_steps) {
+                gym.sample();
+            }
+        }
         run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
         let dims = TransitionDims { obs: run.agent.spec().obs_dim, act: run.agent.spec().act_dim, lyapunov: run.agent.spec().lyapunov_dim };
         let capacity = run.agent.config().replay_capacity;

@@ -138,6 +138,7 @@ pub fn nlbac_defaults() -> Value {
         "batch_size": 256,
         "updates_per_step": 1,
         "start_steps": 1000,
+        "warmup_actions": "gym",
         "node_field": { "kind": "control_affine", "f_hidden": [100, 100, 100, 100], "g_hidden": [100, 100, 100] },
         "node_train_episodes": 100,
         "backup_update_interval": 20,

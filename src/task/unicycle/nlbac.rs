@@ -98,6 +98,7 @@ pub fn nlbac_defaults() -> Value {
         "batch_size": 128,
         "updates_per_step": 2,
         "start_steps": 1000,
+        "warmup_actions": "gym",
         "node_field": { "kind": "control_affine", "f_hidden": [100, 100, 100, 100], "g_hidden": [100, 100, 100] },
         "lagrangian": { "lambda_max": 400.0 },
         "task": UnicycleParams::default(),
