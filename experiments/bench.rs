@@ -6,7 +6,9 @@
 //! fields), one epoch of MBPPO-Lag's dynamics-ensemble fit and one
 //! ensemble sample, an update of LAC and of SAC-RCBF (both modes) at their
 //! default sizes, a SAC-RCBF GP refit on 2000 labels and one filtered
-//! action, and one environment step.
+//! action, one environment step, and NLBAC updates on Unicycle (batch 128)
+//! and PVTOL (batch 256, three-step rollout) at their per-task defaults
+//! (`--only tasks`).
 //!
 //! `RAYON_NUM_THREADS=1 cargo run --release --example bench -- [--reps N] [--only NAME]`
 //! prints the median and the interquartile range of each, in milliseconds.
@@ -49,18 +51,45 @@ fn time<F: FnMut() -> nlbac::Result<()>>(name: &str, reps: usize, mut f: F) -> n
     Ok(())
 }
 
-/// A memory filled with `n` transitions of a random-action rollout.
+/// A memory filled with `n` transitions of a rollout with uniformly random
+/// actions in the env's action box (f32 draws, entry by entry).
 fn filled_memory(env: &mut dyn Env, n: usize, rng: &mut SeedRng) -> nlbac::Result<ReplayMemory> {
     let s = env.spec().clone();
     let mut mem = ReplayMemory::new(TransitionDims { obs: s.obs_dim, act: s.act_dim, lyapunov: s.lyapunov_dim }, n);
     let mut obs = env.reset(rng)?;
-    for k in 0..n {
-        let u = rng.random_range(-3.0..3.0f32);
-        let step = env.step(&[u as f64])?;
-        mem.push(&Transition::from_step(&obs, &[u], &step, (k % 300) as f64, s.dt, 1.0))?;
-        obs = if step.done { env.reset(rng)? } else { step.obs };
+    for _ in 0..n {
+        let u: Vec<f32> = (0..s.act_dim).map(|j| rng.random_range(s.action_low[j] as f32..s.action_high[j] as f32)).collect();
+        let k = env.steps() as f64;
+        let step = env.step(&u.iter().map(|&v| v as f64).collect::<Vec<_>>())?;
+        mem.push(&Transition::from_step(&obs, &u, &step, k, s.dt, 1.0))?;
+        obs = if step.done || step.terminated { env.reset(rng)? } else { step.obs };
     }
     Ok(mem)
+}
+
+/// One NLBAC update on Unicycle and on PVTOL with each task's per-task
+/// defaults (its batch size; PVTOL's three-step rollout through the policy
+/// with the pilot's law, and its backup trained every 20th update), NODE
+/// steps left out as in the car-following line.
+fn other_task_updates(reps: usize) -> nlbac::Result<()> {
+    for task in ["unicycle", "pvtol"] {
+        let cfg = NlbacConfig::from_value(&nlbac::algo::registry::resolve_config("nlbac", task, None)?, task)?;
+        let (batch_size, act_dim) = (cfg.batch_size, nlbac::env::make_env(task)?.spec().act_dim);
+        let (mut env, parts) = task_setup(task, &cfg)?;
+        let mut rng = seeded(0);
+        let (mut agent, _, _) = build_agent(cfg, env.as_ref(), parts, &mut rng)?;
+        let memory = filled_memory(env.as_mut(), 4096, &mut rng)?;
+        let batch = memory.gather(&memory.sample_indices(&mut rng, batch_size)?)?;
+        let label = format!("nlbac update, {task} (batch {batch_size}, no NODE step)");
+        time(&label, reps, || {
+            if agent.node_step_due() {
+                agent.updates += 1;
+            }
+            let noise = UpdateNoise::draw(&mut rng, batch_size, act_dim, agent.rollout_draws())?;
+            agent.update(&UpdateInputs { batch: &batch, node_batch: None, noise: &noise }).map(|_| ())
+        })?;
+    }
+    Ok(())
 }
 
 fn main() -> nlbac::Result<()> {
@@ -88,6 +117,9 @@ fn main() -> nlbac::Result<()> {
             let noise = UpdateNoise::draw(&mut rng, 256, 1, agent.rollout_draws())?;
             agent.update(&UpdateInputs { batch: &batch, node_batch: None, noise: &noise }).map(|_| ())
         })?;
+    }
+    if run("tasks") {
+        other_task_updates(reps)?;
     }
     if run("node") {
         time("NODE training step (32768 samples)", reps.min(20), || agent.node_step(&node_batch).map(|_| ()))?;
