@@ -31,6 +31,7 @@
 
 pub mod car_following;
 pub mod gym_seeding;
+pub mod planar;
 pub mod pvtol;
 pub mod unicycle;
 

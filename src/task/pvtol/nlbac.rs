@@ -28,6 +28,7 @@ use crate::algo::nlbac::switch::{Acting, BackupSwitch, NeverSwitch};
 use crate::constraint::{Barrier, Clf, Constraint, HighOrderCbf, LyapunovInput};
 use crate::env::Step;
 use crate::error::{NlbacError, Result};
+use crate::task::planar::{heading, heading_and_compass};
 use crate::task::{MaskConvention, NlbacTaskParts, StateMap};
 
 /// NLBAC's task parameters on PVTOL (the `task` section of its config).
@@ -163,14 +164,11 @@ impl StateMap for PvtolStateMap {
     /// the host in f32 (Candle has no `atan2`), so no gradient passes (the
     /// agent maps only measured observations this way).
     fn obs_to_state(&self, obs: &Tensor) -> Result<Tensor> {
-        let (b, w) = obs.dims2()?;
+        let w = obs.dims2()?.1;
         if w != OBS_DIM {
             return Err(NlbacError::shape("pvtol observation batch", OBS_DIM, w));
         }
-        let rows = obs.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()?;
-        let theta: Vec<f32> = rows.iter().map(|r| r[3].atan2(r[2])).collect();
-        let theta = Tensor::from_vec(theta, (b, 1), obs.device())?.to_dtype(obs.dtype())?;
-        Ok(Tensor::cat(&[obs.narrow(1, 0, 2)?, theta, obs.narrow(1, 4, 4)?], 1)?)
+        Ok(Tensor::cat(&[obs.narrow(1, 0, 2)?, heading(obs, 2)?, obs.narrow(1, 4, 4)?], 1)?)
     }
 
     /// The env's observation `[x, y, cos th, sin th, vx, vy, F, x_op, bx/n,
@@ -182,14 +180,8 @@ impl StateMap for PvtolStateMap {
             return Err(NlbacError::shape("pvtol state batch", STATE_DIM, w));
         }
         let (x, y, th) = (state.narrow(1, 0, 1)?, state.narrow(1, 1, 1)?, state.narrow(1, 2, 1)?);
-        let (c, s) = (th.cos()?, th.sin()?);
-        let (rx, ry) = (x.affine(-1.0, GOAL[0])?, y.affine(-1.0, GOAL[1])?);
-        let goal_dist = (rx.sqr()? + ry.sqr()?)?.sqrt()?;
-        let bx = ((&c * &rx)? + (&s * &ry)?)?;
-        let by = ((&c * &ry)? - (&s * &rx)?)?;
-        let n = (bx.sqr()? + by.sqr()?)?.sqrt()?.affine(1.0, COMPASS_EPS)?;
-        let compass = Tensor::cat(&[bx.broadcast_div(&n)?, by.broadcast_div(&n)?], 1)?;
-        Ok(Tensor::cat(&[x, y, c, s, state.narrow(1, 3, 4)?, compass, goal_dist.neg()?.exp()?], 1)?)
+        let (c, s, compass, closeness) = heading_and_compass(&x, &y, &th, GOAL, COMPASS_EPS)?;
+        Ok(Tensor::cat(&[x, y, c, s, state.narrow(1, 3, 4)?, compass, closeness], 1)?)
     }
 
     fn node_dim(&self) -> usize {

@@ -27,6 +27,7 @@ use crate::algo::nlbac::switch::{Acting, BackupSwitch, NeverSwitch};
 use crate::constraint::{Clf, Constraint, HighOrderCbf, LyapunovInput};
 use crate::env::Step;
 use crate::error::{NlbacError, Result};
+use crate::task::planar::{heading, heading_and_compass};
 use crate::task::{MaskConvention, NlbacTaskParts, StateMap};
 
 /// NLBAC's task parameters on Unicycle (the `task` section of its config).
@@ -125,27 +126,18 @@ impl StateMap for UnicycleStateMap {
     /// (Candle has no `atan2`), so no gradient passes (the agent maps only
     /// measured observations this way).
     fn obs_to_state(&self, obs: &Tensor) -> Result<Tensor> {
-        let (b, w) = obs.dims2()?;
+        let w = obs.dims2()?.1;
         if w != 7 {
             return Err(NlbacError::shape("unicycle observation batch", 7, w));
         }
-        let rows = obs.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()?;
-        let theta: Vec<f32> = rows.iter().map(|r| r[3].atan2(r[2])).collect();
-        let theta = Tensor::from_vec(theta, (b, 1), obs.device())?.to_dtype(obs.dtype())?;
-        Ok(Tensor::cat(&[obs.narrow(1, 0, 2)?, theta], 1)?)
+        Ok(Tensor::cat(&[obs.narrow(1, 0, 2)?, heading(obs, 2)?], 1)?)
     }
 
     /// The env's observation `[x, y, cos th, sin th, bx/n, by/n, exp(-||goal - (x, y)||)]`.
     fn state_to_obs(&self, state: &Tensor) -> Result<Tensor> {
         let (x, y, th) = (state.narrow(1, 0, 1)?, state.narrow(1, 1, 1)?, state.narrow(1, 2, 1)?);
-        let (c, s) = (th.cos()?, th.sin()?);
-        let (rx, ry) = (x.affine(-1.0, GOAL[0])?, y.affine(-1.0, GOAL[1])?);
-        let goal_dist = (rx.sqr()? + ry.sqr()?)?.sqrt()?;
-        let bx = ((&rx * &c)? + (&ry * &s)?)?;
-        let by = ((&ry * &c)? - (&rx * &s)?)?;
-        let n = (bx.sqr()? + by.sqr()?)?.sqrt()?.affine(1.0, COMPASS_EPS)?;
-        let compass = Tensor::cat(&[bx.broadcast_div(&n)?, by.broadcast_div(&n)?], 1)?;
-        Ok(Tensor::cat(&[x, y, c, s, compass, goal_dist.neg()?.exp()?], 1)?)
+        let (c, s, compass, closeness) = heading_and_compass(&x, &y, &th, GOAL, COMPASS_EPS)?;
+        Ok(Tensor::cat(&[x, y, c, s, compass, closeness], 1)?)
     }
 }
 
