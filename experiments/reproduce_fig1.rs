@@ -147,14 +147,6 @@ fn parse_args(argv: &[String]) -> Result<Args> {
     })
 }
 
-/// `git rev-parse HEAD`, with `-dirty` when the work tree has changes.
-fn commit() -> String {
-    let out = |args: &[&str]| Command::new("git").args(args).output().ok().filter(|o| o.status.success());
-    let head = out(&["rev-parse", "--short", "HEAD"]).map_or("unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string());
-    let dirty = out(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|o| !o.stdout.is_empty());
-    if dirty { format!("{head}-dirty") } else { head }
-}
-
 fn run_dir(results: &Path, method: &str, seed: u64) -> PathBuf {
     results.join(method).join(format!("s{seed}"))
 }
@@ -188,11 +180,12 @@ fn worker(argv: &[String]) -> Result<()> {
     let info = json!({
         "command": format!("nlbac train --algo {} --env {env} --seed {seed} --episodes {episodes} --out {} --resume", opts.algo, out.display()),
         "launched_by": "cargo run --release --example reproduce_fig1",
-        "commit": std::env::var("NLBAC_COMMIT").unwrap_or_else(|_| commit()),
+        "commit": std::env::var("NLBAC_COMMIT").unwrap_or_else(|_| nlbac::provenance::commit()),
         "episodes": episodes,
         "wall_seconds_total": wall,
         "wall_seconds_this_session": started.elapsed().as_secs_f64(),
         "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
+        "machine": nlbac::provenance::machine(),
     });
     let text = serde_json::to_string_pretty(&info).map_err(|e| NlbacError::json("run.json", e))?;
     nlbac::util::write_atomic(&out.join("run.json"), text.as_bytes())
@@ -211,7 +204,7 @@ impl WorkerExe {
         let exe = std::env::current_exe().map_err(|e| NlbacError::io("current_exe", e))?;
         let path = std::env::temp_dir().join(format!("nlbac-reproduce-fig1-{}", std::process::id()));
         std::fs::copy(&exe, &path).map_err(|e| NlbacError::io(&path, e))?;
-        Ok(Self { path, commit: commit() })
+        Ok(Self { path, commit: nlbac::provenance::commit() })
     }
 }
 
@@ -356,7 +349,7 @@ fn orchestrate(argv: &[String]) -> Result<()> {
     let args = parse_args(argv)?;
     // Taken before anything is written: the figure and report files are
     // tracked, so asking git afterwards would always say `-dirty`.
-    let code_commit = commit();
+    let code_commit = nlbac::provenance::commit();
     if !args.plot_only {
         train_all(&args)?;
     }

@@ -65,6 +65,7 @@ pub mod model;
 pub mod nn;
 pub mod ode;
 pub mod optim;
+pub mod provenance;
 pub mod rcbf;
 pub mod record;
 pub mod report;

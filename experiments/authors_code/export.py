@@ -1,0 +1,51 @@
+"""Turns the wandb.log() calls captured from a run of the authors' code into a per-episode CSV.
+
+Usage: python export.py TASK RUN_DIR OUT_CSV
+  RUN_DIR holds wandb_log.jsonl and run_info.txt (written by run_authors.sh).
+Columns: episode, steps, reward, violations, safety_cost, reached, wall_seconds
+  - reward, violations, safety_cost: the logged 'Episode Reward', 'Episode Number of Safety
+    Violations', 'Episode Safety Cost' (for PVTOL these sum the hazard, pilot and altitude terms,
+    as the authors' main.py does);
+  - reached: car following logs 'Episode Number of reaching destination'; Unicycle and PVTOL log no
+    goal flag, and their episodes end early only at the goal (at 1200 / 2000 steps otherwise), so
+    reached = 1 if 'Episode Length' is below that limit (a goal met on exactly the last step counts
+    as not reached);
+  - wall_seconds: time between this log call and the previous one (the first: since the start
+    time in run_info.txt), i.e. the episode's wall time including its updates.
+Safe to run while training is still going: a partially written last line is skipped.
+"""
+import datetime, json, re, sys
+
+MAX_STEPS = {"unicycle": 1200, "pvtol": 2000}
+
+
+def main(task, run_dir, out_csv):
+    with open(f"{run_dir}/run_info.txt") as f:
+        started = re.search(r"start=(\S+)", f.readline()).group(1)
+    start = datetime.datetime.strptime(started, "%Y-%m-%dT%H:%M:%SZ").replace(
+        tzinfo=datetime.timezone.utc).timestamp()
+    rows, last = [], start
+    with open(f"{run_dir}/wandb_log.jsonl") as f:
+        for line in f:
+            if not line.endswith("\n"):
+                break
+            d = json.loads(line)
+            if task in MAX_STEPS:
+                reached = int(d["Episode Length"] < MAX_STEPS[task])
+            else:
+                reached = int(d["Episode Number of reaching destination"])
+            rows.append([len(rows), d.get("Episode Length", ""), repr(float(d["Episode Reward"])),
+                         d["Episode Number of Safety Violations"], repr(float(d["Episode Safety Cost"])),
+                         reached, "%.3f" % (d["_time"] - last)])
+            last = d["_time"]
+    with open(out_csv, "w") as f:
+        f.write("episode,steps,reward,violations,safety_cost,reached,wall_seconds\n")
+        for r in rows:
+            f.write(",".join(str(v) for v in r) + "\n")
+    print(f"{run_dir}: {len(rows)} episodes -> {out_csv}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 4:
+        sys.exit("usage: export.py TASK RUN_DIR OUT_CSV")
+    main(*sys.argv[1:])
