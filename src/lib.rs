@@ -71,6 +71,7 @@ pub mod record;
 pub mod report;
 pub mod reproduction;
 pub mod rng;
+pub mod run_dir;
 pub mod task;
 pub mod util;
 

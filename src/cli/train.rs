@@ -8,6 +8,10 @@
 //! (start over) is given. `--resume` on a directory without a checkpoint
 //! starts over and keeps the old `progress.csv` as
 //! `progress.before-restart.csv`.
+//!
+//! The directory has one writer at a time and every save is committed as
+//! one unit ([`crate::run_dir`]): after a kill at any instant, `--resume`
+//! continues from the last committed save.
 
 use std::path::PathBuf;
 
@@ -18,6 +22,7 @@ use crate::algo::registry::{migrate_saved_config, resolve_config, resume_run, st
 use crate::env::make_env;
 use crate::error::{NlbacError, Result};
 use crate::record::CsvLog;
+use crate::run_dir::RunDir;
 use crate::util::write_atomic;
 
 pub use crate::algo::registry::ALGOS;
@@ -65,6 +70,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
     }
     let out = &opts.out;
     let cfg = resolve_config(&opts.algo, &opts.env, opts.config.as_deref())?;
+    let run_dir = RunDir::lock(out)?;
     let has_run = RUN_FILES.iter().any(|f| out.join(f).exists());
     let csv_path = out.join("progress.csv");
     let config_path = out.join("config.json");
@@ -94,7 +100,6 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
             )));
         }
         let t = start_run(&opts.algo, &opts.env, &cfg, opts.seed)?;
-        std::fs::create_dir_all(out).map_err(|e| NlbacError::io(out, e))?;
         if has_run && opts.resume && csv_path.exists() {
             // --resume without a checkpoint cannot continue; it starts over,
             // keeping the old log beside the new one rather than deleting it.
@@ -148,7 +153,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
         last = format!("| last: reward {:.1}, violations {}, {ups} upd/s", rec.reward, rec.violations);
         let done = trainer.episodes_done();
         if done % opts.checkpoint_every == 0 || done == opts.episodes {
-            trainer.save(out)?;
+            run_dir.save(|staging| trainer.save(staging))?;
         }
     }
     bar.finish_and_clear();

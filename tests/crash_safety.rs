@@ -1,0 +1,141 @@
+//! Runs that survive a crash (issue 19): a training killed with SIGKILL at
+//! random instants, inside saves included, always resumes and ends equal to
+//! an uninterrupted run; one writer per run directory.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{checkpoint_bits, non_timing, TempDir};
+use rand::{Rng, SeedableRng};
+
+const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "start_steps": 60, "node_batch_cap": 256, "updates_per_step": 1}"#;
+const EPISODES: u64 = 8;
+const RUN_FILES: [&str; 3] = ["checkpoint.safetensors", "memory.safetensors", "node_memory.safetensors"];
+
+fn train(out: &Path, config: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_nlbac"))
+        .args(["train", "--algo", "nlbac", "--env", "car-following", "--seed", "5", "--episodes", &EPISODES.to_string(), "--checkpoint-every", "1", "--resume"])
+        .arg("--out")
+        .arg(out)
+        .arg("--config")
+        .arg(config)
+        .env("RAYON_NUM_THREADS", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn nlbac train")
+}
+
+/// Wait for `child`; panic with its stderr unless it succeeded.
+fn expect_success(child: Child, what: &str) {
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{what} failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// Whether a save is under way in `dir`: its staging folder, its commit
+/// record or the temporary of an atomic file write exists.
+fn saving(dir: &Path) -> bool {
+    dir.join(".staging").exists()
+        || dir.join(".commit").exists()
+        || std::fs::read_dir(dir).is_ok_and(|d| d.flatten().any(|e| e.file_name().to_string_lossy().contains(".tmp-")))
+}
+
+#[test]
+fn kills_at_random_instants_always_resume_to_the_uninterrupted_run() {
+    let tmp = TempDir::new("kills");
+    let config = tmp.file("tiny.json", TINY);
+    let (reference, killed) = (tmp.path().join("reference"), tmp.path().join("killed"));
+    let started = Instant::now();
+    expect_success(train(&reference, &config), "the uninterrupted run");
+    let run_time = started.elapsed();
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
+    let (mut kills, mut kills_in_saves, mut attempts) = (0, 0, 0);
+    loop {
+        attempts += 1;
+        assert!(attempts < 400, "the killed run made no progress in {attempts} attempts");
+        let mut child = train(&killed, &config);
+        // Alternate: a kill at a uniform instant of the whole run, and a kill
+        // up to 15 ms after a save has started (a save of this run takes a
+        // few milliseconds, most of it in fsync).
+        let in_save = kills % 2 == 1;
+        let deadline = if in_save { Instant::now() + run_time * 2 } else { Instant::now() + run_time.mul_f64(rng.random_range(0.0..0.6)) };
+        let mut finished = false;
+        // A save left by the previous kill is recovered first: wait for the
+        // directory to be idle before looking for a new save.
+        let mut idle_seen = false;
+        while Instant::now() < deadline {
+            if child.try_wait().unwrap().is_some() {
+                finished = true;
+                break;
+            }
+            let now_saving = saving(&killed);
+            idle_seen |= !now_saving;
+            if in_save && idle_seen && now_saving {
+                std::thread::sleep(Duration::from_micros(rng.random_range(0..15_000)));
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        if finished || child.try_wait().unwrap().is_some() {
+            expect_success(child, "a resumed run");
+            if kills >= 20 {
+                break;
+            }
+            // Done before enough kills: start the killed run over.
+            std::fs::remove_dir_all(&killed).unwrap();
+            continue;
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        kills += 1;
+        kills_in_saves += saving(&killed) as usize;
+        if kills >= 20 {
+            // Let the last resume run to the end.
+            expect_success(train(&killed, &config), "the final resume");
+            break;
+        }
+    }
+    assert!(kills >= 20, "{kills} kills");
+    assert!(kills_in_saves >= 3, "only {kills_in_saves} of {kills} kills interrupted a save");
+    assert_eq!(non_timing(&killed.join("progress.csv")), non_timing(&reference.join("progress.csv")), "progress.csv after {kills} kills");
+    for f in RUN_FILES {
+        assert_eq!(checkpoint_bits(&killed.join(f)), checkpoint_bits(&reference.join(f)), "{f} after {kills} kills");
+    }
+    let leftovers: Vec<String> = std::fs::read_dir(&killed)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.contains(".tmp-") || n == ".staging" || n == ".commit")
+        .collect();
+    assert!(leftovers.is_empty(), "temporaries left after the run: {leftovers:?}");
+    eprintln!("{kills} kills ({kills_in_saves} inside a save), {attempts} starts");
+}
+
+#[test]
+fn a_second_writer_is_refused_at_once_and_a_killed_writer_does_not_block() {
+    let tmp = TempDir::new("lock");
+    let config = tmp.file("tiny.json", TINY);
+    let out = tmp.path().join("run");
+    let mut first = train(&out, &config);
+    let wait_start = Instant::now();
+    while !out.join("config.json").exists() {
+        assert!(wait_start.elapsed() < Duration::from_secs(60), "the first run did not start");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let second_start = Instant::now();
+    let second = train(&out, &config).wait_with_output().unwrap();
+    let message = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "a second writer into {} succeeded", out.display());
+    assert!(message.contains("in use by another nlbac process") && message.lines().count() == 1, "{message}");
+    assert!(second_start.elapsed() < Duration::from_secs(5), "the second writer waited {:?}", second_start.elapsed());
+    assert!(first.try_wait().unwrap().is_none(), "the first run ended before the check; lengthen it");
+    first.kill().unwrap();
+    first.wait().unwrap();
+    expect_success(train(&out, &config), "a resume after the writer was killed");
+    let rows = non_timing(&out.join("progress.csv"));
+    assert_eq!(rows.len() as u64, EPISODES);
+    assert_eq!(rows.iter().map(|r| r["episode"].clone()).collect::<Vec<_>>(), (0..EPISODES).map(|e| e.to_string()).collect::<Vec<_>>());
+}
