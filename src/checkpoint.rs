@@ -391,7 +391,9 @@ fn le_bytes<T: Copy, const N: usize>(values: &[T], f: fn(T) -> [u8; N]) -> Vec<u
     out
 }
 
-fn check_finite(path: &Path, name: &str, values: impl Iterator<Item = f64>) -> Result<()> {
+/// Refuse NaN and infinity in tensor `name`; `doing` says what is refused
+/// ("write" or "load") in the message.
+fn check_finite_while(doing: &str, path: &Path, name: &str, values: impl Iterator<Item = f64>) -> Result<()> {
     let mut first = None;
     let mut count = 0usize;
     for (i, x) in values.enumerate() {
@@ -404,10 +406,14 @@ fn check_finite(path: &Path, name: &str, values: impl Iterator<Item = f64>) -> R
         None => Ok(()),
         Some((i, x)) => Err(NlbacError::NonFinite(format!(
             "tensor `{name}` has {count} non-finite value(s) (first at flat index {i}: {x}); \
-             refusing to write checkpoint {}",
+             refusing to {doing} checkpoint {}",
             path.display()
         ))),
     }
+}
+
+fn check_finite(path: &Path, name: &str, values: impl Iterator<Item = f64>) -> Result<()> {
+    check_finite_while("write", path, name, values)
 }
 
 // ---------------------------------------------------------------------------
@@ -431,7 +437,9 @@ pub fn load(path: &Path) -> Result<Checkpoint> {
 ///   checkpoint (no metadata, another `format`), has another
 ///   `format_version` ("format version 7, this build reads 1"), lacks a
 ///   metadata key, has corrupt `config`/`state` JSON, or holds a tensor of an
-///   unsupported dtype.
+///   unsupported dtype;
+/// - [`NlbacError::NonFinite`] if a float tensor holds NaN or infinity (a
+///   checkpoint this library writes never does: [`save`] refuses them).
 pub fn load_on(path: &Path, device: &Device) -> Result<Checkpoint> {
     let bytes = fs::read(path).map_err(|e| NlbacError::io(path, e))?;
     let header_len = read_prefix(path, &bytes, bytes.len())?;
@@ -459,6 +467,11 @@ pub fn load_on(path: &Path, device: &Device) -> Result<Checkpoint> {
                 ))
             }
         };
+        match dtype {
+            DType::F32 => check_finite_while("load", path, name, view.data().chunks_exact(4).map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))))?,
+            DType::F64 => check_finite_while("load", path, name, view.data().chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))))?,
+            _ => {}
+        }
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), device).map_err(|e| {
             NlbacError::checkpoint(path, format!("cannot load tensor `{name}`: {e}"))
         })?;

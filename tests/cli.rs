@@ -266,3 +266,77 @@ fn act_prints_the_action_and_rejects_bad_inputs() {
     fails(&["eval", "--checkpoint", s(&truncated), "--episodes", "1"], &["truncated.safetensors"]);
     fails(&["check-update", "--record", s(&missing)], &["missing.safetensors"]);
 }
+
+// ---------------------------------------------------------------------------
+// argument errors (clap) and the checks of issue 19
+// ---------------------------------------------------------------------------
+
+/// Run `args`; expect a usage error: exit status 2 and one `error: ...` line
+/// naming every word of `words`.
+fn usage_error(args: &[&str], words: &[&str]) {
+    let out = run(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(2), "{args:?}: exit status {:?}, stderr: {stderr}", out.status);
+    let lines: Vec<&str> = stderr.trim_end().lines().collect();
+    assert_eq!(lines.len(), 1, "{args:?}: expected one stderr line, got: {stderr}");
+    assert!(lines[0].starts_with("error: "), "{args:?}: {}", lines[0]);
+    for w in words {
+        assert!(lines[0].contains(w), "{args:?}: error should mention `{w}`: {}", lines[0]);
+    }
+}
+
+#[test]
+fn argument_errors_are_one_line_and_tolerances_must_be_finite_and_non_negative() {
+    let rec = "tests/data/golden_update/does-not-matter.safetensors";
+    for bad in ["-1", "NaN", "inf"] {
+        usage_error(&["check-update", "--record", rec, &format!("--value-tol={bad}")], &["--value-tol", "finite"]);
+        usage_error(&["check-update", "--record", rec, &format!("--weight-tol={bad}")], &["--weight-tol", "finite"]);
+    }
+    usage_error(&["train", "--episodes", "1"], &["--out"]);
+    usage_error(&["train", "--out", "x", "--resume", "--force"], &["--resume", "--force"]);
+    usage_error(&["eval", "--checkpoint", "x", "--episodes", "many"], &["--episodes", "many"]);
+}
+
+#[test]
+fn resume_names_the_saved_algorithm_and_says_when_nothing_is_left_to_train() {
+    let dir = TempDir::new("resume_algo");
+    let ck = train_tiny(&dir);
+    let out = ck.parent().unwrap();
+    fails(&["train", "--algo", "lac", "--episodes", "2", "--out", s(out), "--resume", "--quiet"], &["holds a nlbac run", "--algo nlbac"]);
+    let cfg = dir.path().join("tiny.json");
+    let o = run(&["train", "--config", s(&cfg), "--episodes", "0", "--seed", "2", "--out", s(out), "--resume", "--quiet"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("already holds 1 episodes, more than --episodes 0"), "{stderr}");
+}
+
+/// A copy of the checkpoint `ck` with the first value of its first float
+/// tensor replaced by `value`.
+fn with_first_float(ck: &Path, value: f32) -> Vec<u8> {
+    let bytes = std::fs::read(ck).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> =
+        st.tensors().into_iter().map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec())).collect();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    let first = tensors.iter_mut().find(|t| t.1 == safetensors::Dtype::F32).expect("a float tensor");
+    first.3[..4].copy_from_slice(&value.to_le_bytes());
+    let views: Vec<(String, safetensors::tensor::TensorView)> =
+        tensors.iter().map(|(n, d, sh, data)| (n.clone(), safetensors::tensor::TensorView::new(*d, sh.clone(), data).unwrap())).collect();
+    safetensors::serialize(views, meta.metadata().clone()).unwrap()
+}
+
+#[test]
+fn non_finite_weights_in_a_checkpoint_are_refused_at_load() {
+    let dir = TempDir::new("nan_weights");
+    let ck = train_tiny(&dir);
+    for (name, value) in [("nan", f32::NAN), ("inf", f32::INFINITY)] {
+        let bad = dir.file(&format!("{name}.safetensors"), with_first_float(&ck, value));
+        fails(&["eval", "--checkpoint", s(&bad), "--episodes", "1"], &["non-finite", "refusing to load"]);
+        fails(&["act", "--checkpoint", s(&bad), "--obs", OBS], &["non-finite"]);
+    }
+    // A finite replacement loads: the check, not the rewriting, fails above.
+    let same = dir.file("same.safetensors", with_first_float(&ck, 0.25));
+    let o = run(&["act", "--checkpoint", s(&same), "--obs", OBS]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -260,6 +260,11 @@ fn compare(rec: &Record, k: usize, r: &UpdateRecord) -> Result<Value> {
 /// Replay every update of the record; print one JSON line per update to
 /// `out`; return whether all were within tolerance.
 pub fn run_check_update(record: &Path, value_tol: f64, weight_tol: f64, out: &mut dyn std::io::Write) -> Result<bool> {
+    for (name, tol) in [("value_tol", value_tol), ("weight_tol", weight_tol)] {
+        if !(tol.is_finite() && tol >= 0.0) {
+            return Err(NlbacError::InvalidArgument(format!("{name} = {tol}: must be a finite number >= 0")));
+        }
+    }
     let rec = Record::load(record)?;
     let n = rec.json_at("/updates")?.as_array().map_or(0, Vec::len);
     if n == 0 {

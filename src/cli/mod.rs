@@ -68,7 +68,7 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
         /// Continue the run in --out from its last checkpoint.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "force")]
         resume: bool,
         /// Overwrite an existing run in --out.
         #[arg(long)]
@@ -109,13 +109,36 @@ enum Command {
         /// The record's .safetensors (its .json must sit beside it).
         #[arg(long)]
         record: PathBuf,
-        /// Relative tolerance of losses and constraint internals.
-        #[arg(long, default_value_t = check_update::DEFAULT_VALUE_TOL)]
+        /// Relative tolerance of losses and constraint internals (finite, >= 0).
+        #[arg(long, default_value_t = check_update::DEFAULT_VALUE_TOL, value_parser = tolerance)]
         value_tol: f64,
-        /// Tolerance of the 99.9th-percentile weight deviation, in learning rates.
-        #[arg(long, default_value_t = check_update::DEFAULT_WEIGHT_TOL)]
+        /// Tolerance of the 99.9th-percentile weight deviation, in learning rates (finite, >= 0).
+        #[arg(long, default_value_t = check_update::DEFAULT_WEIGHT_TOL, value_parser = tolerance)]
         weight_tol: f64,
     },
+}
+
+/// A clap usage error on one line: its message lines (before the usage and
+/// the "For more information" hint) joined by spaces, e.g. `error: the
+/// following required arguments were not provided: --out <OUT>`.
+fn one_line(rendered: &str) -> String {
+    rendered
+        .lines()
+        .map(str::trim)
+        .take_while(|l| !l.starts_with("Usage:") && !l.starts_with("For more information"))
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// A tolerance: a finite number `>= 0` (an infinite or NaN tolerance would
+/// make the check pass or fail whatever the replay gives).
+fn tolerance(text: &str) -> std::result::Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        Ok(v) => Err(format!("{v} is not a finite number >= 0")),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 fn parse_obs(text: &str) -> Result<Vec<f64>> {
@@ -188,9 +211,14 @@ where
     crate::allocator::keep_freed_memory();
     let cli = match Cli::try_parse_from(args) {
         Ok(cli) => cli,
+        Err(e) if e.use_stderr() => {
+            eprintln!("{}", one_line(&e.render().to_string()));
+            return ExitCode::from(2);
+        }
         Err(e) => {
+            // --help and --version: printed as clap lays them out.
             let _ = e.print();
-            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+            return ExitCode::SUCCESS;
         }
     };
     // Candle sizes its thread pool from this variable on first use; an

@@ -76,6 +76,17 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
     let config_path = out.join("config.json");
 
     let mut trainer = if has_run && opts.resume && out.join(CHECKPOINT_FILE).exists() {
+        let meta = crate::checkpoint::read_metadata_only(&out.join(CHECKPOINT_FILE))?;
+        if (meta.algo.as_str(), meta.env.as_str()) != (opts.algo.as_str(), opts.env.as_str()) {
+            return Err(NlbacError::InvalidArgument(format!(
+                "{} holds a {} run on {}; resume it with --algo {} --env {}",
+                out.display(),
+                meta.algo,
+                meta.env,
+                meta.algo,
+                meta.env
+            )));
+        }
         let saved = std::fs::read_to_string(&config_path).map_err(|e| NlbacError::io(&config_path, e))?;
         let saved_cfg: serde_json::Value =
             serde_json::from_str(&saved).map_err(|e| NlbacError::json(config_path.display().to_string(), e))?;
@@ -123,6 +134,14 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
     };
 
     if trainer.episodes_done() >= opts.episodes {
+        if trainer.episodes_done() > opts.episodes {
+            eprintln!(
+                "note: {} already holds {} episodes, more than --episodes {}; nothing to train (the run is left as it is)",
+                out.display(),
+                trainer.episodes_done(),
+                opts.episodes
+            );
+        }
         return Ok(trainer.episodes_done());
     }
     let mut csv = CsvLog::open(&csv_path)?;
