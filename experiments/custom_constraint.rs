@@ -91,7 +91,7 @@ fn run(label: &str, v_max: Option<f64>, limit: f64, seed: u64, episodes: u64, ev
         c.eval_steps += 1;
         c.eval_over += (step.state[7] > limit) as u64;
         c.max_v4 = c.max_v4.max(step.state[7]);
-    })?;
+    }, &mut |_| Ok(()))?;
     Ok(c)
 }
 

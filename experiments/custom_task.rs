@@ -257,7 +257,7 @@ fn evaluate(checkpoint: &Path, episodes: u64) -> Result<(f64, f64, f64)> {
         if step.done {
             final_distance += (step.state[0] - TARGET).abs();
         }
-    })?;
+    }, &mut |_| Ok(()))?;
     let n = totals.len().max(1) as f64;
     let reward = totals.iter().map(|t| t.reward).sum::<f64>() / n;
     let violations = totals.iter().map(|t| t.violations as f64).sum::<f64>() / n;

@@ -340,3 +340,30 @@ fn non_finite_weights_in_a_checkpoint_are_refused_at_load() {
     let o = run(&["act", "--checkpoint", s(&same), "--obs", OBS]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// A writer that records how many lines it held at each flush.
+#[derive(Default)]
+struct FlushLog {
+    text: Vec<u8>,
+    lines_at_flush: Vec<usize>,
+}
+
+impl std::io::Write for FlushLog {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.text.extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.lines_at_flush.push(self.text.iter().filter(|&&b| b == b'\n').count());
+        Ok(())
+    }
+}
+
+#[test]
+fn eval_writes_each_episode_as_it_ends() {
+    let mut log = FlushLog::default();
+    let ck = Path::new("checkpoints/nlbac__car-following__s0.safetensors");
+    let summary = nlbac::cli::eval::evaluate(ck, 3, 0, false, &mut log).unwrap();
+    assert_eq!(summary["summary"]["episodes"], 3);
+    assert_eq!(log.lines_at_flush, vec![1, 2, 3], "one line flushed per finished episode");
+}

@@ -47,7 +47,8 @@ pub fn act(path: &Path, obs: &[f64]) -> Result<Vec<f64>> {
 }
 
 /// Run `episodes` episodes of `controller` from env resets seeded by `seed`;
-/// `on_step` sees every step (for custom metrics).
+/// `on_step` sees every step (for custom metrics), `on_episode` each
+/// episode's totals as soon as it ends (to stream a long evaluation).
 pub fn run_episodes(
     controller: &mut dyn Controller,
     env: &mut dyn Env,
@@ -55,6 +56,7 @@ pub fn run_episodes(
     seed: u64,
     stochastic: bool,
     on_step: &mut dyn FnMut(&Step),
+    on_episode: &mut dyn FnMut(&EpisodeTotals) -> Result<()>,
 ) -> Result<Vec<EpisodeTotals>> {
     let mut rng = seeded(seed);
     let mut out = Vec::new();
@@ -77,20 +79,21 @@ pub fn run_episodes(
             }
         }
         tot.backup_steps = controller.backup_steps();
+        on_episode(&tot)?;
         out.push(tot);
     }
     Ok(out)
 }
 
-/// Evaluate a checkpoint: one JSON line per episode to `out`, and the
-/// summary object returned.
+/// Evaluate a checkpoint: one JSON line per episode to `out`, written and
+/// flushed as each episode ends, and the summary object returned.
 pub fn evaluate(path: &Path, episodes: u64, seed: u64, stochastic: bool, out: &mut dyn std::io::Write) -> Result<serde_json::Value> {
     let (mut controller, mut env) = load_controller(path)?;
-    let totals = run_episodes(controller.as_mut(), env.as_mut(), episodes, seed, stochastic, &mut |_| {})?;
-    for t in &totals {
+    let mut write_line = |t: &EpisodeTotals| -> Result<()> {
         let line = serde_json::to_string(t).map_err(|e| NlbacError::json("episode", e))?;
-        writeln!(out, "{line}").map_err(|e| NlbacError::io("<stdout>", e))?;
-    }
+        writeln!(out, "{line}").and_then(|()| out.flush()).map_err(|e| NlbacError::io("<stdout>", e))
+    };
+    let totals = run_episodes(controller.as_mut(), env.as_mut(), episodes, seed, stochastic, &mut |_| {}, &mut write_line)?;
     let stats = |v: Vec<f64>| {
         let n = v.len().max(1) as f64;
         let m = v.iter().sum::<f64>() / n;
