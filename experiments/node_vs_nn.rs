@@ -289,6 +289,9 @@ fn run(args: &Args) -> Result<()> {
         return Err(NlbacError::InvalidArgument(format!("--train-episodes {} > 500 would overlap the held-out seeds", args.train_episodes)));
     }
     std::fs::create_dir_all(&args.out).map_err(|e| NlbacError::io(&args.out, e))?;
+    // The commit of the code that runs: read before the (long) run, so that
+    // commits made meanwhile are not recorded as its source.
+    let commit = nlbac::provenance::commit();
     let mut curve = String::from("task,model,step,train_mse,test_mse\n").into_bytes();
     let mut results = Vec::new();
     for task in &args.tasks {
@@ -317,7 +320,7 @@ fn run(args: &Args) -> Result<()> {
     let info = serde_json::json!({
         "command": format!("cargo run --release --example node_vs_nn -- {}", std::env::args().skip(1).collect::<Vec<_>>().join(" ")),
         "args": format!("{args:?}"),
-        "commit": nlbac::provenance::commit(),
+        "commit": commit,
         "machine": nlbac::provenance::machine(),
         "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
     });
