@@ -36,11 +36,34 @@ fn expect_success(child: Child, what: &str) {
 }
 
 /// Whether a save is under way in `dir`: its staging folder, its commit
-/// record or the temporary of an atomic file write exists.
+/// record or the temporary of a safetensors file being written exists (the
+/// last also shows the saves of a writer that writes files in place).
 fn saving(dir: &Path) -> bool {
     dir.join(".staging").exists()
         || dir.join(".commit").exists()
-        || std::fs::read_dir(dir).is_ok_and(|d| d.flatten().any(|e| e.file_name().to_string_lossy().contains(".tmp-")))
+        || std::fs::read_dir(dir).is_ok_and(|d| d.flatten().any(|e| e.file_name().to_string_lossy().contains(".safetensors.tmp-")))
+}
+
+/// Wait for `child` (which must succeed) while watching `dir`; returns the
+/// run's wall time and the durations of the saves seen (sorted).
+fn watch(mut child: Child, dir: &Path) -> (Duration, Vec<Duration>) {
+    let started = Instant::now();
+    let (mut saves, mut save_started) = (Vec::new(), None);
+    while child.try_wait().unwrap().is_none() {
+        match (saving(dir), save_started) {
+            (true, None) => save_started = Some(Instant::now()),
+            (false, Some(t)) => {
+                saves.push(t.elapsed());
+                save_started = None;
+            }
+            _ => {}
+        }
+        std::thread::sleep(Duration::from_micros(50));
+    }
+    let run_time = started.elapsed();
+    expect_success(child, "the uninterrupted run");
+    saves.sort();
+    (run_time, saves)
 }
 
 #[test]
@@ -48,9 +71,11 @@ fn kills_at_random_instants_always_resume_to_the_uninterrupted_run() {
     let tmp = TempDir::new("kills");
     let config = tmp.file("tiny.json", TINY);
     let (reference, killed) = (tmp.path().join("reference"), tmp.path().join("killed"));
-    let started = Instant::now();
-    expect_success(train(&reference, &config), "the uninterrupted run");
-    let run_time = started.elapsed();
+    let (run_time, save_times) = watch(train(&reference, &config), &reference);
+    assert!(!save_times.is_empty(), "no save of the uninterrupted run was seen");
+    // Kills inside a save wait a random part of a typical save after seeing
+    // it start, so that they land in it on a fast machine as on a slow one.
+    let save_time = save_times[save_times.len() / 2].max(Duration::from_micros(100));
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
     let (mut kills, mut kills_in_saves, mut attempts) = (0, 0, 0);
@@ -59,8 +84,7 @@ fn kills_at_random_instants_always_resume_to_the_uninterrupted_run() {
         assert!(attempts < 400, "the killed run made no progress in {attempts} attempts");
         let mut child = train(&killed, &config);
         // Alternate: a kill at a uniform instant of the whole run, and a kill
-        // up to 15 ms after a save has started (a save of this run takes a
-        // few milliseconds, most of it in fsync).
+        // at a uniform instant of the typical save after a save has started.
         let in_save = kills % 2 == 1;
         let deadline = if in_save { Instant::now() + run_time * 2 } else { Instant::now() + run_time.mul_f64(rng.random_range(0.0..0.6)) };
         let mut finished = false;
@@ -75,7 +99,7 @@ fn kills_at_random_instants_always_resume_to_the_uninterrupted_run() {
             let now_saving = saving(&killed);
             idle_seen |= !now_saving;
             if in_save && idle_seen && now_saving {
-                std::thread::sleep(Duration::from_micros(rng.random_range(0..15_000)));
+                std::thread::sleep(save_time.mul_f64(rng.random_range(0.0..1.0)));
                 break;
             }
             std::thread::sleep(Duration::from_micros(200));
@@ -111,7 +135,7 @@ fn kills_at_random_instants_always_resume_to_the_uninterrupted_run() {
         .filter(|n| n.contains(".tmp-") || n == ".staging" || n == ".commit")
         .collect();
     assert!(leftovers.is_empty(), "temporaries left after the run: {leftovers:?}");
-    eprintln!("{kills} kills ({kills_in_saves} inside a save), {attempts} starts");
+    eprintln!("{kills} kills ({kills_in_saves} inside a save, typical save {save_time:?}), {attempts} starts");
 }
 
 #[test]
