@@ -341,12 +341,12 @@ fn tensor_to_view(path: &Path, name: &str, tensor: &Tensor) -> Result<OwnedView>
     let (dtype, data) = match tensor.dtype() {
         DType::F32 => {
             let v = flat.to_vec1::<f32>().map_err(read_err)?;
-            check_finite(path, name, v.iter().map(|&x| f64::from(x)))?;
+            check_finite_while("write", path, name, v.iter().map(|&x| f64::from(x)))?;
             (StDtype::F32, le_bytes(&v, f32::to_le_bytes))
         }
         DType::F64 => {
             let v = flat.to_vec1::<f64>().map_err(read_err)?;
-            check_finite(path, name, v.iter().copied())?;
+            check_finite_while("write", path, name, v.iter().copied())?;
             (StDtype::F64, le_bytes(&v, f64::to_le_bytes))
         }
         DType::I64 => {
@@ -410,10 +410,6 @@ fn check_finite_while(doing: &str, path: &Path, name: &str, values: impl Iterato
             path.display()
         ))),
     }
-}
-
-fn check_finite(path: &Path, name: &str, values: impl Iterator<Item = f64>) -> Result<()> {
-    check_finite_while("write", path, name, values)
 }
 
 // ---------------------------------------------------------------------------

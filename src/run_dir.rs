@@ -71,11 +71,6 @@ impl RunDir {
         Ok(dir)
     }
 
-    /// The directory.
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
     /// Save as one unit: `write(staging)` writes every file of the save into
     /// the staging folder, then the save is committed (see the module doc).
     /// On an error before the commit point the directory keeps the previous

@@ -257,14 +257,21 @@ fn compare(rec: &Record, k: usize, r: &UpdateRecord) -> Result<Value> {
     Ok(Value::Object(values))
 }
 
+/// A tolerance must be a finite number `>= 0`: an infinite or NaN one would
+/// make the check pass or fail whatever the replay gives.
+pub fn check_tolerance(name: &str, tol: f64) -> Result<()> {
+    if tol.is_finite() && tol >= 0.0 {
+        Ok(())
+    } else {
+        Err(NlbacError::InvalidArgument(format!("{name} = {tol}: must be a finite number >= 0")))
+    }
+}
+
 /// Replay every update of the record; print one JSON line per update to
 /// `out`; return whether all were within tolerance.
 pub fn run_check_update(record: &Path, value_tol: f64, weight_tol: f64, out: &mut dyn std::io::Write) -> Result<bool> {
-    for (name, tol) in [("value_tol", value_tol), ("weight_tol", weight_tol)] {
-        if !(tol.is_finite() && tol >= 0.0) {
-            return Err(NlbacError::InvalidArgument(format!("{name} = {tol}: must be a finite number >= 0")));
-        }
-    }
+    check_tolerance("value_tol", value_tol)?;
+    check_tolerance("weight_tol", weight_tol)?;
     let rec = Record::load(record)?;
     let n = rec.json_at("/updates")?.as_array().map_or(0, Vec::len);
     if n == 0 {

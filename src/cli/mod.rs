@@ -131,14 +131,11 @@ fn one_line(rendered: &str) -> String {
         .join(" ")
 }
 
-/// A tolerance: a finite number `>= 0` (an infinite or NaN tolerance would
-/// make the check pass or fail whatever the replay gives).
+/// A `check-update` tolerance, by [`check_update::check_tolerance`]'s rule.
 fn tolerance(text: &str) -> std::result::Result<f64, String> {
-    match text.parse::<f64>() {
-        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
-        Ok(v) => Err(format!("{v} is not a finite number >= 0")),
-        Err(e) => Err(e.to_string()),
-    }
+    let tol = text.parse::<f64>().map_err(|e| e.to_string())?;
+    check_update::check_tolerance("the tolerance", tol).map_err(|e| e.to_string())?;
+    Ok(tol)
 }
 
 fn parse_obs(text: &str) -> Result<Vec<f64>> {
