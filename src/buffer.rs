@@ -39,6 +39,10 @@ pub struct Transition {
     pub reward: f32,
     /// Lyapunov stage cost of the step (the env's `Step::lyapunov_cost`).
     pub lyapunov_cost: f32,
+    /// The task's barrier signal of the step (the env's
+    /// `Step::barrier_signal`: 0, or negative when a hazard was hit), what a
+    /// learned barrier ([`crate::constraint::LearnedBarrier`]) trains on.
+    pub barrier_signal: f32,
     /// Lyapunov-net input before the step `(lyapunov)`.
     pub lyapunov_input: Vec<f32>,
     /// Lyapunov-net input after the step `(lyapunov)`.
@@ -66,6 +70,7 @@ impl Transition {
             action: action.to_vec(),
             reward: step.reward as f32,
             lyapunov_cost: step.lyapunov_cost as f32,
+            barrier_signal: step.barrier_signal as f32,
             lyapunov_input: f32v(&step.lyapunov_input_before),
             next_lyapunov_input: f32v(&step.lyapunov_input_after),
             next_obs: f32v(&step.obs),
@@ -87,6 +92,8 @@ pub struct Batch {
     pub reward: Tensor,
     /// `(B, 1)`
     pub lyapunov_cost: Tensor,
+    /// `(B, 1)`, see [`Transition::barrier_signal`]
+    pub barrier_signal: Tensor,
     /// `(B, lyapunov)`
     pub lyapunov_input: Tensor,
     /// `(B, lyapunov)`
@@ -143,8 +150,15 @@ const NEXT_OBS: usize = 6;
 const MASK: usize = 7;
 const T: usize = 8;
 const NEXT_T: usize = 9;
+const BARRIER_SIGNAL: usize = 10;
 
-const FIELDS: [&str; 10] = ["obs", "action", "reward", "lyapunov_cost", "lyapunov_input", "next_lyapunov_input", "next_obs", "mask", "t", "next_t"];
+const FIELDS: [&str; 11] =
+    ["obs", "action", "reward", "lyapunov_cost", "lyapunov_input", "next_lyapunov_input", "next_obs", "mask", "t", "next_t", "barrier_signal"];
+
+/// Fields a side file may lack: it was written before the field existed
+/// (`barrier_signal`: by hand-written-constraint runs, which never read it),
+/// and loads with the field all zero.
+const ADDED_FIELDS: [usize; 1] = [BARRIER_SIGNAL];
 
 /// A fixed-capacity ring of transitions.
 pub struct ReplayMemory {
@@ -161,9 +175,9 @@ impl ReplayMemory {
         Self { dims, capacity, columns: vec![Vec::new(); FIELDS.len()], len: 0, position: 0 }
     }
 
-    fn widths(&self) -> [usize; 10] {
+    fn widths(&self) -> [usize; 11] {
         let d = self.dims;
-        [d.obs, d.act, 1, 1, d.lyapunov, d.lyapunov, d.obs, 1, 1, 1]
+        [d.obs, d.act, 1, 1, d.lyapunov, d.lyapunov, d.obs, 1, 1, 1, 1]
     }
 
     /// Number of stored transitions.
@@ -181,7 +195,7 @@ impl ReplayMemory {
         if self.capacity == 0 {
             return Err(NlbacError::InvalidArgument("replay memory has capacity 0".into()));
         }
-        let rows: [&[f32]; 10] = [
+        let rows: [&[f32]; 11] = [
             &tr.obs,
             &tr.action,
             std::slice::from_ref(&tr.reward),
@@ -192,6 +206,7 @@ impl ReplayMemory {
             std::slice::from_ref(&tr.mask),
             std::slice::from_ref(&tr.t),
             std::slice::from_ref(&tr.next_t),
+            std::slice::from_ref(&tr.barrier_signal),
         ];
         for ((name, row), w) in FIELDS.iter().zip(rows.iter()).zip(self.widths()) {
             if row.len() != w {
@@ -233,6 +248,7 @@ impl ReplayMemory {
             action: column(ACTION)?,
             reward: column(REWARD)?,
             lyapunov_cost: column(LYAPUNOV_COST)?,
+            barrier_signal: column(BARRIER_SIGNAL)?,
             lyapunov_input: column(LYAPUNOV_INPUT)?,
             next_lyapunov_input: column(NEXT_LYAPUNOV_INPUT)?,
             next_obs: column(NEXT_OBS)?,
@@ -359,7 +375,13 @@ impl ReplayMemory {
         let mut mem = Self::new(dims, capacity);
         let groups: BTreeMap<String, Tensor> = ck.group("memory");
         for (k, (name, w)) in FIELDS.iter().zip(mem.widths()).enumerate() {
-            let t = groups.get(*name).ok_or_else(|| NlbacError::checkpoint(path, format!("memory side file lacks `memory.{name}`")))?;
+            let Some(t) = groups.get(*name) else {
+                if ADDED_FIELDS.contains(&k) {
+                    mem.columns[k] = vec![0.0; len * w];
+                    continue;
+                }
+                return Err(NlbacError::checkpoint(path, format!("memory side file lacks `memory.{name}`")));
+            };
             if t.dims() != [len, w] {
                 return Err(NlbacError::checkpoint(path, format!("memory.{name} has shape {:?}, expected ({len}, {w})", t.dims())));
             }

@@ -21,6 +21,7 @@ fn tr(i: usize) -> Transition {
         action: vec![-f, -f - 0.5],
         reward: 10.0 * f,
         lyapunov_cost: 0.5 * f,
+        barrier_signal: -0.25 * f,
         lyapunov_input: vec![f + 1.0, f + 2.0, f + 3.0, f + 4.0],
         next_lyapunov_input: vec![f + 5.0, f + 6.0, f + 7.0, f + 8.0],
         next_obs: vec![f + 0.01, f + 0.02, f + 0.03],
@@ -42,6 +43,7 @@ fn row(b: &Batch, r: usize) -> Transition {
         action: get(&b.action),
         reward: get(&b.reward)[0],
         lyapunov_cost: get(&b.lyapunov_cost)[0],
+        barrier_signal: get(&b.barrier_signal)[0],
         lyapunov_input: get(&b.lyapunov_input),
         next_lyapunov_input: get(&b.next_lyapunov_input),
         next_obs: get(&b.next_obs),
@@ -56,6 +58,7 @@ fn assert_shapes(b: &Batch, n: usize) {
     assert_eq!(b.action.dims(), &[n, 2]);
     assert_eq!(b.reward.dims(), &[n, 1]);
     assert_eq!(b.lyapunov_cost.dims(), &[n, 1]);
+    assert_eq!(b.barrier_signal.dims(), &[n, 1]);
     assert_eq!(b.lyapunov_input.dims(), &[n, 4]);
     assert_eq!(b.next_lyapunov_input.dims(), &[n, 4]);
     assert_eq!(b.next_obs.dims(), &[n, 3]);
@@ -123,6 +126,7 @@ fn dynamics_gather_holds_the_full_gathers_four_fields_at_every_width() {
                 action: v(dims.act, -3.0),
                 reward: i as f32,
                 lyapunov_cost: 0.0,
+                barrier_signal: -(i as f32),
                 lyapunov_input: v(2, 1.0),
                 next_lyapunov_input: v(2, 2.0),
                 next_obs: v(obs, 7.0),
@@ -291,6 +295,7 @@ fn save_load_round_trips_exactly() {
         (&a.action, &b.action),
         (&a.reward, &b.reward),
         (&a.lyapunov_cost, &b.lyapunov_cost),
+        (&a.barrier_signal, &b.barrier_signal),
         (&a.lyapunov_input, &b.lyapunov_input),
         (&a.next_lyapunov_input, &b.next_lyapunov_input),
         (&a.next_obs, &b.next_obs),
@@ -328,6 +333,33 @@ fn save_load_round_trips_exactly() {
     e.save(&path3, &meta).unwrap();
     let le = ReplayMemory::load(&path3, DIMS, 10).unwrap();
     assert!(le.is_empty());
+}
+
+/// A side file written before the `barrier_signal` column existed (every
+/// run directory of hand-written-constraint runs made before it) loads, with
+/// that column zero and every other column unchanged; a file lacking any
+/// other column is refused.
+#[test]
+fn side_files_without_the_barrier_signal_load_with_zeros() {
+    let dir = TempDir::new("old_layout");
+    let (new, old) = (dir.0.join("new.safetensors"), dir.0.join("old.safetensors"));
+    let mut m = ReplayMemory::new(DIMS, 4);
+    for i in 0..3 {
+        m.push(&tr(i + 1)).unwrap();
+    }
+    m.save(&new, &CheckpointMeta::new("nlbac", "car_following", 0)).unwrap();
+    let ck = nlbac::checkpoint::load(&new).unwrap();
+    let without =
+        |dropped: &str| -> Vec<(String, Tensor)> { ck.names().filter(|n| *n != dropped).map(|n| (n.to_string(), ck.get(n).unwrap().clone())).collect() };
+    nlbac::checkpoint::save(&old, &ck.meta, &without("memory.barrier_signal")).unwrap();
+    let l = ReplayMemory::load(&old, DIMS, 4).unwrap();
+    for r in 0..3 {
+        let got = row(&l.gather(&[r]).unwrap(), 0);
+        assert_eq!(got, Transition { barrier_signal: 0.0, ..tr(r + 1) }, "row {r}");
+    }
+    nlbac::checkpoint::save(&old, &ck.meta, &without("memory.mask")).unwrap();
+    let msg = ReplayMemory::load(&old, DIMS, 4).err().expect("a file without masks loaded").to_string();
+    assert!(msg.contains("memory.mask"), "{msg}");
 }
 
 #[test]
@@ -394,6 +426,7 @@ fn chain_step(e: usize, k: usize) -> Transition {
         action: vec![k as f32, 0.0],
         reward: 0.0,
         lyapunov_cost: 0.0,
+        barrier_signal: 0.0,
         lyapunov_input: vec![0.0; 4],
         next_lyapunov_input: vec![0.0; 4],
         next_obs: vec![e as f32, (k + 1) as f32, 0.0],

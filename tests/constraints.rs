@@ -26,7 +26,7 @@ fn scalar(t: &Tensor) -> f64 {
 }
 
 fn batch(states: Vec<Tensor>) -> ConstraintBatch<'static> {
-    ConstraintBatch { states, actions: vec![], lyapunov_input: None, lyapunov: None }
+    ConstraintBatch { states, actions: vec![], lyapunov_input: None, lyapunov: None, obs: None, state_map: None }
 }
 
 fn close(got: &[f32], want: &[f64], tol: f64, what: &str) {
@@ -304,7 +304,14 @@ fn clf_with_stored_lyapunov_input() {
     let x0 = t2(&[&[9.0, 9.0, 9.0], &[9.0, 9.0, 9.0]]); // must NOT be used
     let x1 = Var::from_tensor(&t2(&[&[7.0, 1.0, 2.0], &[7.0, -3.0, 0.5]])).unwrap();
     let z = Var::from_tensor(&t2(&[&[2.0, 1.0], &[-1.0, 4.0]])).unwrap();
-    let b = ConstraintBatch { states: vec![x0, x1.as_tensor().clone()], actions: vec![], lyapunov_input: Some(z.as_tensor().clone()), lyapunov: Some(&lyap) };
+    let b = ConstraintBatch {
+        states: vec![x0, x1.as_tensor().clone()],
+        actions: vec![],
+        lyapunov_input: Some(z.as_tensor().clone()),
+        lyapunov: Some(&lyap),
+        obs: None,
+        state_map: None,
+    };
     let wd = [0.5, -1.0];
     let zs = [[2.0, 1.0], [-1.0, 4.0]];
     let z1s = [[1.0, 2.0], [-3.0, 0.5]];
@@ -346,7 +353,8 @@ fn clf_selects_from_measured_state_when_no_input_stored() {
     let x1r = [[0.5, 1.0, 1.5, 2.0], [0.0, 0.0, 1.0, -1.0]];
     for idx in [vec![1usize, 2, 3], vec![3, 0, 2]] {
         let clf = Clf::new("clf", idx.clone(), beta);
-        let b = ConstraintBatch { states: vec![x0.clone(), x1.clone()], actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap) };
+        let b =
+            ConstraintBatch { states: vec![x0.clone(), x1.clone()], actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap), obs: None, state_map: None };
         let want: Vec<f64> = (0..2)
             .map(|r| {
                 let z: Vec<f64> = idx.iter().map(|&i| x0r[r][i]).collect();
@@ -368,7 +376,8 @@ fn clf_gradient_through_index_select() {
     let clf = Clf::new("clf", vec![2, 0], 0.5);
     let x0 = t2(&[&[1.0, 1.0, 1.0]]);
     let x1 = Var::from_tensor(&t2(&[&[3.0, 4.0, 5.0]])).unwrap();
-    let b = ConstraintBatch { states: vec![x0, x1.as_tensor().clone()], actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap) };
+    let b =
+        ConstraintBatch { states: vec![x0, x1.as_tensor().clone()], actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap), obs: None, state_map: None };
     // z1 = [x1[2], x1[0]] -> L = 2*5 + 3 = 13; z = [1,1] -> L = 3; g = 13 - 3 + 1.5 = 11.5
     let g = clf.violation(&b).unwrap();
     close(&col(&g), &[11.5], 1e-6, "g");
@@ -384,12 +393,19 @@ fn clf_errors() {
     assert!(msg.contains("my_clf") && msg.to_lowercase().contains("lyapunov"), "{msg}");
     // Lyapunov net present but no predicted step.
     let lyap = linear_lyapunov(&[1.0, 1.0], 0.0);
-    let b = ConstraintBatch { states: vec![t2(&[&[1.0, 2.0]])], actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap) };
+    let b = ConstraintBatch { states: vec![t2(&[&[1.0, 2.0]])], actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap), obs: None, state_map: None };
     let msg = clf.violation(&b).unwrap_err().to_string();
     assert!(msg.contains("step 1"), "{msg}");
     // No indices.
     let empty = Clf::new("e", vec![], 0.1);
-    let b = ConstraintBatch { states: vec![t2(&[&[1.0, 2.0]]), t2(&[&[1.0, 2.0]])], actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap) };
+    let b = ConstraintBatch {
+        states: vec![t2(&[&[1.0, 2.0]]), t2(&[&[1.0, 2.0]])],
+        actions: vec![],
+        lyapunov_input: None,
+        lyapunov: Some(&lyap),
+        obs: None,
+        state_map: None,
+    };
     assert!(empty.violation(&b).is_err());
 }
 
@@ -421,7 +437,7 @@ fn car_following_constraint_set() {
     };
     let xs = [mk(30.0, 20.0, 5.0), mk(29.0, 19.5, 6.0), mk(28.0, 19.25, 8.0)];
     let lyap = linear_lyapunov(&[1.0, 0.5, -1.0, 0.25], 0.5);
-    let b = ConstraintBatch { states: xs.to_vec(), actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap) };
+    let b = ConstraintBatch { states: xs.to_vec(), actions: vec![], lyapunov_input: None, lyapunov: Some(&lyap), obs: None, state_map: None };
     let pr = [(30.0, 20.0, 5.0), (29.0, 19.5, 6.0), (28.0, 19.25, 8.0)];
     let cbf = |i: usize| -> f64 {
         let hv: Vec<f64> = pr.iter().map(|&(p3, p4, p5)| if i == 0 { p3 - p4 - delta } else { p4 - p5 - delta }).collect();
@@ -468,7 +484,7 @@ fn per_second_clf_with_an_input_map() {
         Ok(Tensor::cat(&[(&a + &c)?, (&a * &c)?], 1)?)
     });
     let clf = Clf::with_input("clf_map", map, beta).per_second(dt);
-    let cb = ConstraintBatch { states: vec![to_t(&X0), to_t(&X1)], actions: vec![], lyapunov_input: None, lyapunov: Some(&net) };
+    let cb = ConstraintBatch { states: vec![to_t(&X0), to_t(&X1)], actions: vec![], lyapunov_input: None, lyapunov: Some(&net), obs: None, state_map: None };
     let g = col(&clf.violation(&cb).unwrap());
     let s = |r: &[f64; 2]| [r[0] + r[1], r[0] * r[1]];
     let want: Vec<f64> = X0

@@ -31,6 +31,7 @@ fn config_defaults_are_the_reference_run() {
     assert_eq!(c.penalty_growth, 1.0005);
     assert_eq!(c.penalty_max, 200.0);
     assert_eq!(c.clf_ratio_floor, 0.002);
+    assert!(c.clf_balancing);
 }
 
 #[test]
@@ -257,4 +258,28 @@ fn gradient_ascent_rule() {
     }
     assert_eq!(boxed[0].value(), 0.5);
     assert_eq!(boxed[1].value(), 1.0);
+}
+
+/// Without `clf_balancing` a stability term is a plain `lambda f + c/2 f^2`
+/// like a safety term (ratio 1), also when `f_clf` is zero; with it, the
+/// same expectations give the `rho`-weighted term.
+#[test]
+fn plain_clf_terms_without_balancing() {
+    let (fb, fl) = (0.25f64, 2.0f64);
+    let assemble = |balancing: bool| {
+        let cfg = AugmentedLagrangianConfig { clf_balancing: balancing, ..AugmentedLagrangianConfig::default() };
+        let mut al = AugmentedLagrangian::new(vec![Safety, Stability], &cfg);
+        let mut penalty = Penalty(1.0);
+        let out = al.assemble(&cfg, &mut penalty, 0, &[s32(fb), s32(fl)]).unwrap();
+        (val(out.loss.as_ref().unwrap()), out.clf_ratio, al.values(), penalty.0)
+    };
+    let (plain, ratio, lam, c) = assemble(false);
+    assert_eq!(ratio, 1.0);
+    rel_close(plain, lam[0] * fb + c / 2.0 * fb * fb + lam[1] * fl + c / 2.0 * fl * fl, 1e-6, "plain loss");
+    let (balanced, rho, lam, c) = assemble(true);
+    rel_close(rho, fb / fl, 1e-12, "rho");
+    rel_close(balanced, lam[0] * fb + c / 2.0 * fb * fb + lam[1] * rho * fl + rho * rho * c / 2.0 * fl * fl, 1e-6, "balanced loss");
+    let cfg = AugmentedLagrangianConfig { clf_balancing: false, ..AugmentedLagrangianConfig::default() };
+    let out = AugmentedLagrangian::new(vec![Safety, Stability], &cfg).assemble(&cfg, &mut Penalty(1.0), 0, &[s32(fb), s32(0.0)]).unwrap();
+    assert!(!out.stability_terms_dropped && out.clf_ratio == 1.0);
 }

@@ -111,7 +111,8 @@ fn constraints_follow_the_spec() {
             states().iter().map(|s| [s[0] + 0.05 * k, s[1] - 0.04 * k * k, s[2], s[3], s[4], s[5], s[6] + 0.03 * k]).collect()
         })
         .collect();
-    let batch = ConstraintBatch { states: traj.iter().map(|t| tensor(t)).collect(), actions: vec![], lyapunov_input: None, lyapunov: None };
+    let batch =
+        ConstraintBatch { states: traj.iter().map(|t| tensor(t)).collect(), actions: vec![], lyapunov_input: None, lyapunov: None, obs: None, state_map: None };
     let r_c = 1.2 * 0.25;
     let h = |i: usize, s: &[f64; 7]| match i {
         0..=4 => 0.5 * ((s[0] - HAZARDS[i][0]).powi(2) + (s[1] - HAZARDS[i][1]).powi(2) - r_c * r_c),

@@ -70,7 +70,7 @@ fn constraints_follow_the_spec() {
     assert!(cs[..7].iter().all(|c| c.kind() == ConstraintKind::Safety && c.horizon() == 1));
     assert_eq!(cs[7].kind(), ConstraintKind::Stability);
     let (x0, x1) = (states(), states().iter().map(|s| [s[0] + 0.01, s[1] - 0.02, s[2] + 0.05]).collect::<Vec<_>>());
-    let batch = ConstraintBatch { states: vec![tensor(&x0), tensor(&x1)], actions: vec![], lyapunov_input: None, lyapunov: None };
+    let batch = ConstraintBatch { states: vec![tensor(&x0), tensor(&x1)], actions: vec![], lyapunov_input: None, lyapunov: None, obs: None, state_map: None };
     let r_c = 1.05 * 0.5;
     let h = |s: &[f64; 3], o: [f64; 2]| {
         let p = look_ahead(s);

@@ -50,12 +50,19 @@ pub fn resolve_config(algo: &str, env: &str, file: Option<&Path>) -> Result<Valu
             for (layer, _) in &mut layers {
                 NlbacConfig::migrate_legacy(layer);
             }
+            // The chosen constraint set's settings go right above the task's defaults.
+            let set = layers.iter().rev().find_map(|(layer, _)| layer.get("constraints").cloned());
+            if let Some(set) = set {
+                let set = set.as_str().ok_or_else(|| NlbacError::Config(format!("constraints: must be a string naming a constraint set, got {set}")))?;
+                let defaults = task.nlbac_constraint_set_defaults(set)?;
+                layers.insert(1, (defaults, format!("the `{set}` defaults of `{env}`")));
+            }
             let mut cfg: NlbacConfig = super::config_over_layers(&layers)?;
             if cfg.target_entropy.is_none() {
                 cfg.target_entropy = Some(-(task.make_env()?.spec().act_dim as f64));
             }
             cfg.validate()?;
-            task.nlbac_parts(&cfg.task, task.make_env()?.spec())?;
+            task.nlbac_constraint_set(&cfg.constraints, &cfg.task, task.make_env()?.spec())?;
             serde_json::to_value(cfg).map_err(|e| NlbacError::json("nlbac config", e))
         }
         PPO_LAG => on_policy::resolve_config::<PpoLag>(&layers),
@@ -73,10 +80,16 @@ pub fn resolve_config(algo: &str, env: &str, file: Option<&Path>) -> Result<Valu
 }
 
 /// A saved config of `algo` (a run's `config.json`) in today's layout, so
-/// that it compares equal to a freshly resolved one.
+/// that it compares equal to a freshly resolved one: NLBAC's is migrated
+/// ([`NlbacConfig::migrate_legacy`]) and completed with the defaults of
+/// fields added since it was written (a config that does not parse is
+/// returned as it is, and then differs).
 pub fn migrate_saved_config(algo: &str, mut config: Value) -> Value {
     if algo == NLBAC {
         NlbacConfig::migrate_legacy(&mut config);
+        if let Ok(completed) = serde_json::from_value::<NlbacConfig>(config.clone()).and_then(serde_json::to_value) {
+            return completed;
+        }
     }
     config
 }

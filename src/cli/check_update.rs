@@ -91,10 +91,13 @@ impl Record {
 
     fn batch(&self, prefix: &str) -> Result<Batch> {
         let c = |f: &str| self.column(&format!("{prefix}.{f}"));
+        let reward = c("reward")?;
         Ok(Batch {
             obs: c("state")?,
             action: c("action")?,
-            reward: c("reward")?,
+            // Car following's record: no learned barrier, so no barrier signal.
+            barrier_signal: reward.zeros_like()?,
+            reward,
             lyapunov_cost: c("constraint")?,
             lyapunov_input: c("previous_positions")?,
             next_lyapunov_input: c("next_positions")?,

@@ -124,6 +124,10 @@ pub struct AugmentedLagrangianConfig {
     pub penalty_max: f64,
     /// Lower bound of the CLF balancing ratio `rho = |mean f_cbf| / |f_clf|`.
     pub clf_ratio_floor: f64,
+    /// Whether stability terms are balanced by `rho` (the reference's
+    /// hand-written-CBF runs); `false` weighs them as plain terms, `rho = 1`
+    /// (its Unicycle learned-barrier variant).
+    pub clf_balancing: bool,
 }
 
 impl Default for AugmentedLagrangianConfig {
@@ -137,6 +141,7 @@ impl Default for AugmentedLagrangianConfig {
             penalty_growth: 1.0005,
             penalty_max: 200.0,
             clf_ratio_floor: 0.002,
+            clf_balancing: true,
         }
     }
 }
@@ -221,7 +226,9 @@ impl AugmentedLagrangian {
     /// `sum_safety [lambda f + c/2 f^2] + sum_stability [lambda rho f + rho^2 c/2 f^2]`
     /// with the new values. `expectations[i]` is constraint `i`'s hinged mean.
     ///
-    /// `rho = max(floor, |mean_safety f| / |f_clf|)` is a detached scalar. When
+    /// `rho = max(floor, |mean_safety f| / |f_clf|)` is a detached scalar
+    /// (`rho = 1` without `clf_balancing`, and the stability terms are then
+    /// plain `lambda f + c/2 f^2` like the safety terms). When
     /// `f_clf = 0` the ratio is infinite and the reference's loss is NaN in the
     /// forward pass (its CLF gradient is exactly zero); the stability terms are
     /// then left out, which gives the same parameter update with a finite loss.
@@ -247,6 +254,10 @@ impl AugmentedLagrangian {
         for ((kind, m), (t, fi)) in self.kinds.iter().zip(&self.multipliers).zip(expectations.iter().zip(&f)) {
             let term = match kind {
                 ConstraintKind::Safety => m.loss_term(t, c)?,
+                ConstraintKind::Stability if !cfg.clf_balancing => {
+                    clf_ratio = 1.0;
+                    m.loss_term(t, c)?
+                }
                 ConstraintKind::Stability => {
                     if *fi == 0.0 {
                         clf_ratio = f64::INFINITY;

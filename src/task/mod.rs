@@ -42,6 +42,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::algo::nlbac::switch::BackupSwitch;
+use crate::algo::nlbac::HAND_WRITTEN;
 use crate::constraint::Constraint;
 use crate::env::{Env, EnvSpec, Step, TransitionSignals};
 use crate::error::{NlbacError, Result};
@@ -71,10 +72,35 @@ pub trait Task: Send + Sync {
     }
 
     /// NLBAC's task side, built from the resolved `task` section of its
-    /// config (`params`), for the task's environment `spec`. Errors name a
-    /// bad or unknown parameter. The default says the task has none.
+    /// config (`params`), for the task's environment `spec`: its default
+    /// constraint set, `"hand_written"`. Errors name a bad or unknown
+    /// parameter. The default says the task has none.
     fn nlbac_parts(&self, _params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
         Err(NlbacError::InvalidArgument(format!("task `{}` defines no NLBAC constraints", self.name())))
+    }
+
+    /// NLBAC's task side with the constraint set named `set` (the config's
+    /// `constraints`). The default knows only `"hand_written"`, which is
+    /// [`Task::nlbac_parts`]; a task with other sets (Unicycle's and PVTOL's
+    /// `"learned_barrier"`) overrides this and
+    /// [`Task::nlbac_constraint_set_defaults`].
+    fn nlbac_constraint_set(&self, set: &str, params: &Value, spec: &EnvSpec) -> Result<NlbacTaskParts> {
+        match set {
+            HAND_WRITTEN => self.nlbac_parts(params, spec),
+            other => Err(unknown_constraint_set(self.name(), other, &[HAND_WRITTEN])),
+        }
+    }
+
+    /// The settings that come with constraint set `set`: a JSON object laid
+    /// over [`Task::algo_defaults`] of NLBAC and under the user's config (the
+    /// learned-barrier variant turns the backup off and sets its own
+    /// `gamma_b`). The default: nothing for `"hand_written"`, an error for
+    /// any other set.
+    fn nlbac_constraint_set_defaults(&self, set: &str) -> Result<Value> {
+        match set {
+            HAND_WRITTEN => Ok(json!({})),
+            other => Err(unknown_constraint_set(self.name(), other, &[HAND_WRITTEN])),
+        }
     }
 
     /// SAC-RCBF's nominal model and robust barriers, from the `qp` section of
@@ -82,6 +108,16 @@ pub trait Task: Send + Sync {
     fn robust_cbf(&self, _params: &Value) -> Result<Arc<dyn RobustCbfModel>> {
         Err(NlbacError::InvalidArgument(format!("task `{}` defines no robust CBFs (SAC-RCBF's nominal model and barriers)", self.name())))
     }
+}
+
+/// The name of the learned-barrier constraint set of Unicycle and PVTOL
+/// (the authors' `neural_barrier_certificate` variant).
+pub const LEARNED_BARRIER: &str = "learned_barrier";
+
+/// The error for a constraint set `set` that task `task` does not offer;
+/// `known` lists those it does.
+pub fn unknown_constraint_set(task: &str, set: &str, known: &[&str]) -> NlbacError {
+    NlbacError::Config(format!("constraints: task `{task}` has no constraint set {set:?}; it has {}", known.join(", ")))
 }
 
 /// Per-task defaults of the Lagrangian baselines (the on-policy three and

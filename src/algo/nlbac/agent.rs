@@ -7,6 +7,11 @@
 //! part (each with its multiplier and penalty updates), the primary then the
 //! backup policy step, both temperature steps, Polyak updates.
 //!
+//! Learned constraints ([`crate::constraint::LearnedConstraint`]) take one
+//! step on their own loss right after the Lyapunov step (with the critic
+//! target's sample `pi_p(s')`) and move their targets with the others; their
+//! parameters are drawn after every network of the agent.
+//!
 //! Schedules (all defaults: every update): the NODE step runs only while
 //! NODE training is on ([`NlbacAgent::set_episode`] with
 //! `node_train_episodes`); the backup's sample, constraint part, policy and
@@ -14,6 +19,7 @@
 //! backup_update_interval`, its multipliers at multiples of
 //! `backup_multiplier_update_interval`, and with `backup_own_penalty` it
 //! grows its own penalty (`backup_penalty`) instead of the shared one.
+//! Without a backup (`backup_controller: false`) none of its parts ever runs.
 //!
 //! The NODE predicts the task's NODE part of the state
 //! ([`StateMap::node_state`]); every predicted step of the constraint
@@ -31,7 +37,7 @@ use super::config::NlbacConfig;
 use crate::algo::sac::critic::mse;
 use crate::algo::sac::{context, finite, named, scalar, SacActor, SacActorConfig, SacCritic};
 use crate::buffer::{Batch, DynamicsBatch};
-use crate::constraint::{Constraint, ConstraintBatch, ConstraintKind};
+use crate::constraint::{Constraint, ConstraintBatch, ConstraintKind, LearnedDims, TransitionBatch};
 use crate::error::{NlbacError, Result};
 use crate::lagrange::{AugmentedLagrangian, Penalty};
 use crate::nn::{soft_update, Init, Mlp, TanhGaussianPolicy};
@@ -131,12 +137,15 @@ pub struct UpdateRecord {
     pub qf2_loss: f32,
     /// Lyapunov loss `MSE(L(z), y_L)`.
     pub lyapunov_loss: f32,
+    /// The loss of each learned constraint before its step, in constraint
+    /// order ([`NlbacAgent::learned_constraint_names`]).
+    pub learned_losses: Vec<f32>,
     /// The primary controller.
     pub primary: ControllerRecord,
     /// The backup controller (losses NaN, no expectations or states when it
     /// was not trained in this update).
     pub backup: ControllerRecord,
-    /// Whether the backup was trained in this update (`backup_update_interval`).
+    /// Whether the backup was trained in this update (`backup_update_interval`; never without a backup).
     pub backup_updated: bool,
     /// Temperatures after the update.
     pub alpha: f32,
@@ -192,11 +201,20 @@ impl NlbacAgent {
     /// (critic, Lyapunov net, primary policy, backup policy, NODE; targets are
     /// copies). `constraints` is the full list (the primary keeps all, the
     /// backup only those of kind `Safety`); `state_map` maps observations to
-    /// the NODE's state and back.
-    pub fn new(cfg: NlbacConfig, spec: AgentSpec, constraints: Vec<Box<dyn Constraint>>, state_map: Box<dyn StateMap>, rng: &mut SeedRng) -> Result<Self> {
+    /// the NODE's state and back. Learned constraints are initialised last,
+    /// in constraint order.
+    pub fn new(cfg: NlbacConfig, spec: AgentSpec, mut constraints: Vec<Box<dyn Constraint>>, state_map: Box<dyn StateMap>, rng: &mut SeedRng) -> Result<Self> {
         cfg.validate()?;
         if constraints.is_empty() {
             return Err(NlbacError::Config("NLBAC needs at least one constraint".into()));
+        }
+        if let Some(c) = constraints.iter().find(|c| c.action_horizon() > c.horizon() + 1) {
+            return Err(NlbacError::InvalidArgument(format!(
+                "constraint `{}` reads {} actions over {} predicted steps; at most one action past the last predicted state exists",
+                c.name(),
+                c.action_horizon(),
+                c.horizon()
+            )));
         }
         let init = Init::XavierUniform { gain: cfg.init_gain };
         let (o, a, h) = (spec.obs_dim, spec.act_dim, cfg.hidden);
@@ -207,9 +225,15 @@ impl NlbacAgent {
         let policy_p = TanhGaussianPolicy::with_box(o, a, h, &spec.action_low, &spec.action_high, init, rng)?;
         let policy_b = TanhGaussianPolicy::with_box(o, a, h, &spec.action_low, &spec.action_high, init, rng)?;
         let node = NeuralOde::from_config(&cfg.node_config(), state_map.node_dim(), a, spec.dt, rng)?;
+        for c in constraints.iter_mut() {
+            if let Some(learned) = c.learned_mut() {
+                learned.initialize(LearnedDims { obs: o, act: a }, init, rng)?;
+            }
+        }
 
         let all: Vec<usize> = (0..constraints.len()).collect();
-        let safety: Vec<usize> = all.iter().copied().filter(|&i| constraints[i].kind() == ConstraintKind::Safety).collect();
+        let safety: Vec<usize> =
+            if cfg.backup_controller { all.iter().copied().filter(|&i| constraints[i].kind() == ConstraintKind::Safety).collect() } else { Vec::new() };
         let actor_cfg = SacActorConfig { policy_lr: cfg.policy_lr, alpha_lr: cfg.alpha_lr, log_alpha_init: 0.0, initial_alpha: cfg.initial_alpha };
         let controller = |policy: TanhGaussianPolicy, ids: Vec<usize>, tag: &str| -> Result<Controller> {
             let kinds = ids.iter().map(|&i| constraints[i].kind()).collect();
@@ -265,19 +289,30 @@ impl NlbacAgent {
         self.node_training && self.updates.is_multiple_of(self.cfg.node_update_interval)
     }
 
-    /// Whether the next update trains the backup (`backup_update_interval`).
+    /// Whether the next update trains the backup: there is one and the
+    /// update counter is a multiple of `backup_update_interval`.
     pub fn backup_step_due(&self) -> bool {
-        self.updates.is_multiple_of(self.cfg.backup_update_interval)
+        self.cfg.backup_controller && self.updates.is_multiple_of(self.cfg.backup_update_interval)
     }
 
     /// The number of extra (detached) policy draws per controller in the
-    /// constraint part: the longest constraint horizon minus one.
+    /// constraint part: the most actions a constraint reads, minus one.
     pub fn rollout_draws(&self) -> usize {
-        self.horizon().saturating_sub(1)
+        self.horizon().max(self.action_horizon()).saturating_sub(1)
     }
 
     fn horizon(&self) -> usize {
         self.constraints.iter().map(|c| c.horizon()).max().unwrap_or(1)
+    }
+
+    fn action_horizon(&self) -> usize {
+        self.constraints.iter().map(|c| c.action_horizon()).max().unwrap_or(1)
+    }
+
+    /// The names of the learned constraints, in constraint order (the order
+    /// of [`UpdateRecord::learned_losses`]).
+    pub fn learned_constraint_names(&self) -> Vec<String> {
+        self.constraints.iter().filter(|c| c.learned().is_some()).map(|c| c.name().to_string()).collect()
     }
 
     /// The task's observation -> NODE-state map, `(B, obs_dim) -> (B, n)`.
@@ -379,6 +414,8 @@ impl NlbacAgent {
         let lf = mse(&self.lyapunov.forward(&b.lyapunov_input)?, &y_l)?;
         let lyapunov_loss = finite(scalar(&lf)?, k, "lyapunov", "lf")?;
         self.lyapunov_opt.step(&lf.backward()?).map_err(|e| context(k, "lyapunov", e))?;
+        let transitions = TransitionBatch { batch: b, next_action: &next.action, gamma, update: k };
+        let learned_losses = self.constraints.iter_mut().filter_map(|c| c.learned_mut()).map(|l| l.train_step(&transitions)).collect::<Result<Vec<f32>>>()?;
 
         // 4. Reparameterised samples and SAC parts with the updated critic
         // (the backup's only when it trains in this update).
@@ -437,6 +474,9 @@ impl NlbacAgent {
         // 8. Targets.
         self.critic.update_target(self.cfg.tau)?;
         soft_update(&self.lyapunov_target, &self.lyapunov, self.cfg.tau)?;
+        for learned in self.constraints.iter().filter_map(|c| c.learned()) {
+            learned.update_targets(self.cfg.tau)?;
+        }
         self.updates += 1;
 
         Ok(UpdateRecord {
@@ -445,6 +485,7 @@ impl NlbacAgent {
             qf1_loss,
             qf2_loss,
             lyapunov_loss,
+            learned_losses,
             primary: ControllerRecord { sac_loss: sac_p_value, constraint_loss: cons_p_value, alpha_loss: alpha_loss_p, ..rec_p },
             backup,
             backup_updated,
@@ -468,8 +509,12 @@ impl NlbacAgent {
     ) -> Result<(Option<Tensor>, ControllerRecord)> {
         let k = self.updates;
         let horizon = self.horizon();
-        if rollout_noise.len() + 1 < horizon {
-            return Err(NlbacError::InvalidArgument(format!("update {k}: {} rollout noise draws for a horizon of {horizon}", rollout_noise.len())));
+        if rollout_noise.len() < self.rollout_draws() {
+            return Err(NlbacError::InvalidArgument(format!(
+                "update {k}: {} rollout noise draws, the constraints need {}",
+                rollout_noise.len(),
+                self.rollout_draws()
+            )));
         }
         let mut times = vec![b.t.clone(), b.next_t.clone()];
         while times.len() < horizon {
@@ -483,8 +528,19 @@ impl NlbacAgent {
             let obs = state_map.state_to_obs(&xj.detach())?;
             Ok(ctrl.actor.policy.sample(&obs, &rollout_noise[j - 1])?.action.detach())
         };
-        let (states, actions) = self.rollout(x, action, &times, &mut policy)?;
-        let cbatch = ConstraintBatch { states, actions, lyapunov_input: Some(b.lyapunov_input.clone()), lyapunov: Some(&self.lyapunov) };
+        let (states, mut actions) = self.rollout(x, action, &times, &mut policy)?;
+        while actions.len() < self.action_horizon() {
+            let j = actions.len();
+            actions.push(policy(j, &states[j])?);
+        }
+        let cbatch = ConstraintBatch {
+            states,
+            actions,
+            obs: Some(b.obs.clone()),
+            state_map: Some(self.state_map.as_ref()),
+            lyapunov_input: Some(b.lyapunov_input.clone()),
+            lyapunov: Some(&self.lyapunov),
+        };
         let expectations = ctrl.constraint_ids.iter().map(|&i| self.constraints[i].expectation(&cbatch)).collect::<Result<Vec<_>>>()?;
         let predicted_states = cbatch.states.iter().map(|s| s.detach()).collect();
         let (ctrl, lagrangian_cfg, penalty) = if primary {

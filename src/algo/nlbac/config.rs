@@ -42,6 +42,9 @@ pub enum WarmupActions {
     Gym,
 }
 
+/// The name of every task's default constraint set ([`NlbacConfig::constraints`]).
+pub const HAND_WRITTEN: &str = "hand_written";
+
 /// All NLBAC hyperparameters; `deny_unknown_fields` turns a typo into an error.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -120,6 +123,21 @@ pub struct NlbacConfig {
     pub init_gain: f64,
     /// Augmented-Lagrangian schedule shared by both controllers.
     pub lagrangian: AugmentedLagrangianConfig,
+    /// Whether the agent has a backup controller (default true). `false`:
+    /// the backup policy is never trained (no sample, constraint part,
+    /// multiplier or penalty step for it) and never acts, so the task's
+    /// switching rule must be one that never hands over (`"rule":
+    /// "never"`); the learned-barrier variant's setting. Its network is
+    /// still drawn at the start (the run's random stream is the same either
+    /// way) and saved, untrained.
+    pub backup_controller: bool,
+    /// Which of the task's constraint sets the agent trains with:
+    /// `"hand_written"` (the default, the task's CBFs and CLF) or another
+    /// set the task offers (Unicycle and PVTOL: `"learned_barrier"`). A set
+    /// other than the default brings the task's settings for it
+    /// ([`crate::task::Task::nlbac_constraint_set_defaults`]), laid over the
+    /// task's defaults and under the user's config.
+    pub constraints: String,
     /// The task's parameters (constraint constants, switching rule): a JSON
     /// object the task reads and validates ([`crate::task::Task::nlbac_parts`]);
     /// `{}` takes the task's defaults, which a resolved config writes out.
@@ -160,6 +178,8 @@ impl Default for NlbacConfig {
             replay_capacity: 10_000_000,
             init_gain: 1.0,
             lagrangian: AugmentedLagrangianConfig::default(),
+            backup_controller: true,
+            constraints: HAND_WRITTEN.to_string(),
             task: json!({}),
         }
     }
@@ -275,6 +295,9 @@ impl NlbacConfig {
         }
         if !self.task.is_object() {
             return bad("task", "must be a JSON object");
+        }
+        if self.constraints.is_empty() {
+            return bad("constraints", "must name a constraint set (\"hand_written\" by default)");
         }
         self.lagrangian.validate()
     }

@@ -16,7 +16,7 @@ pub mod switch;
 pub mod train;
 
 pub use agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
-pub use config::{NlbacConfig, NodeTime, WarmupActions};
+pub use config::{NlbacConfig, NodeTime, WarmupActions, HAND_WRITTEN};
 pub use controller::NlbacController;
 pub use switch::{Acting, BackupSwitch, NeverSwitch};
 pub use train::NlbacTrainer;

@@ -6,7 +6,9 @@
 //! `log_std_linear`), `critic.*`, `critic_target.*` (`linear1..6`, Q1 then
 //! Q2), `lyapunov.*`, `lyapunov_target.*` (`linear1..3`), `node.*`
 //! (`net.0`, `net.2`, `net.4`, `net.6`), `log_alpha`, `backup_log_alpha`
-//! (`[1]`), and every Adam state under `optim.<param>.exp_avg|exp_avg_sq|step`.
+//! (`[1]`), every Adam state under `optim.<param>.exp_avg|exp_avg_sq|step`,
+//! and each learned constraint's training state under `constraint.<name>.`
+//! ([`crate::constraint::LearnedConstraint::export_state`]).
 //! Scalars that must survive exactly (counters, multipliers, penalty,
 //! temperatures) go in the metadata `state` as JSON numbers.
 
@@ -91,6 +93,11 @@ impl NlbacAgent {
         ] {
             out.extend(opt.export("optim")?);
         }
+        for c in &self.constraints {
+            if let Some(learned) = c.learned() {
+                out.extend(learned.export_state()?.into_iter().map(|(n, t)| (format!("constraint.{}.{n}", c.name()), t)));
+            }
+        }
         Ok(out)
     }
 
@@ -164,6 +171,12 @@ impl NlbacAgent {
         self.backup.actor.alpha = num("backup_alpha")? as f32;
         self.primary.lagrangian.set_values(&list("multipliers")?)?;
         self.backup.lagrangian.set_values(&list("backup_multipliers")?)?;
+        for c in self.constraints.iter_mut() {
+            let prefix = format!("constraint.{}", c.name());
+            if let Some(learned) = c.learned_mut() {
+                learned.import_state(&prefix, ck)?;
+            }
+        }
         Ok(())
     }
 }

@@ -36,6 +36,11 @@ pub trait BackupSwitch: Send {
     fn backup_steps(&self) -> usize;
     /// The rule's name and parameters, as JSON (`{"rule": ..., ...}`).
     fn describe(&self) -> Value;
+    /// Whether the rule may ever hand over to the backup (an agent without
+    /// a backup, `backup_controller: false`, accepts only rules that never do).
+    fn can_hand_over(&self) -> bool {
+        true
+    }
 }
 
 /// The rule of a task without a backup: the primary always acts.
@@ -57,5 +62,9 @@ impl BackupSwitch for NeverSwitch {
 
     fn describe(&self) -> Value {
         json!({ "rule": "never" })
+    }
+
+    fn can_hand_over(&self) -> bool {
+        false
     }
 }

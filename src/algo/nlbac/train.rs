@@ -98,11 +98,14 @@ impl Means {
         self.0.get(name).map_or(f64::NAN, |(s, n)| s / *n as f64)
     }
 
-    fn record(&mut self, rec: &UpdateRecord, names: &[String], backup_names: &[String]) {
+    fn record(&mut self, rec: &UpdateRecord, names: &[String], backup_names: &[String], learned_names: &[String]) {
         for (name, value) in LOSS_COLUMNS.iter().zip(update_losses(rec)) {
             if let Some(v) = value {
                 self.add(name, v);
             }
+        }
+        for (n, loss) in learned_names.iter().zip(&rec.learned_losses) {
+            self.add(&format!("loss_{n}"), *loss as f64);
         }
         for (n, f) in names.iter().zip(&rec.primary.expectations) {
             self.add(&format!("f_{n}"), *f);
@@ -156,7 +159,7 @@ pub fn agent_spec(env: &dyn Env) -> Result<AgentSpec> {
 pub fn task_setup(env_name: &str, cfg: &NlbacConfig) -> Result<(Box<dyn Env>, NlbacTaskParts)> {
     let task = crate::task::lookup(env_name)?;
     let env = task.make_env()?;
-    let parts = task.nlbac_parts(&cfg.task, env.spec())?;
+    let parts = task.nlbac_constraint_set(&cfg.constraints, &cfg.task, env.spec())?;
     Ok((env, parts))
 }
 
@@ -164,6 +167,12 @@ pub fn task_setup(env_name: &str, cfg: &NlbacConfig) -> Result<(Box<dyn Env>, Nl
 /// state map), drawn from `rng`.
 pub fn build_agent(cfg: NlbacConfig, env: &dyn Env, parts: NlbacTaskParts, rng: &mut SeedRng) -> Result<(NlbacAgent, Box<dyn BackupSwitch>, MaskConvention)> {
     let NlbacTaskParts { constraints, switch, state_map, masks } = parts;
+    if !cfg.backup_controller && switch.can_hand_over() {
+        return Err(NlbacError::Config(format!(
+            "backup_controller: false, but the task's switching rule {} can hand over to a backup; turn the rule off (e.g. task.backup.enabled false)",
+            switch.describe()
+        )));
+    }
     let agent = NlbacAgent::new(cfg, agent_spec(env)?, constraints, state_map, rng)?;
     Ok((agent, switch, masks))
 }
@@ -285,6 +294,7 @@ impl NlbacTrainer {
     pub fn run_episode_observed(&mut self, on_step: &mut dyn FnMut(usize, u64), observe: &mut dyn FnMut(&crate::env::Step)) -> Result<EpisodeRecord> {
         let names: Vec<String> = self.agent.constraints().iter().map(|c| c.name().to_string()).collect();
         let backup_names: Vec<String> = self.agent.backup.constraint_ids.iter().map(|&i| names[i].clone()).collect();
+        let learned_names = self.agent.learned_constraint_names();
         let (dt, max_steps) = (self.env.spec().dt, self.env.spec().max_steps);
         let node_time = self.agent.config().node_time;
         self.switch.reset(Some(self.episode));
@@ -299,7 +309,7 @@ impl NlbacTrainer {
             if self.memory.len() > self.agent.config().batch_size {
                 for _ in 0..self.agent.config().updates_per_step {
                     let rec = self.do_update()?;
-                    means.record(&rec, &names, &backup_names);
+                    means.record(&rec, &names, &backup_names, &learned_names);
                 }
             }
             let acting = self.switch.acting();
@@ -360,6 +370,9 @@ impl NlbacTrainer {
         }
         for col in LOSS_COLUMNS {
             row.push(col, means.get(col));
+        }
+        for n in &learned_names {
+            row.push(format!("loss_{n}"), means.get(&format!("loss_{n}")));
         }
         for n in &names {
             row.push(format!("f_{n}"), means.get(&format!("f_{n}")));

@@ -12,8 +12,10 @@
 //!   atan2, vx, vy, F, x_op]` whose first six entries the NODE predicts while
 //!   the pilot follows its known law, the two-flag backup switching rule,
 //!   the reference mask convention) and its per-task defaults (the README
-//!   command). The other algorithms' per-task defaults come with the
-//!   three-task benchmark.
+//!   command); the Lagrangian baselines' defaults come from
+//!   [`crate::task::lagrangian_baseline_defaults`]. Constraint sets:
+//!   `hand_written` (the default) and `learned_barrier` (the authors'
+//!   learned barrier variant).
 
 pub mod env;
 pub mod nlbac;
@@ -22,9 +24,10 @@ pub use env::{Pvtol, NAME};
 
 use serde_json::Value;
 
+use crate::algo::nlbac::HAND_WRITTEN;
 use crate::env::{Env, EnvSpec, TransitionSignals};
-use crate::error::{NlbacError, Result};
-use crate::task::{NlbacTaskParts, Task};
+use crate::error::Result;
+use crate::task::{unknown_constraint_set, NlbacTaskParts, Task, LEARNED_BARRIER};
 
 /// The PVTOL task.
 #[derive(Clone, Copy, Debug, Default)]
@@ -58,8 +61,22 @@ impl Task for PvtolTask {
     }
 
     fn nlbac_parts(&self, params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
-        let p: nlbac::PvtolParams = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (pvtol)", e))?;
-        p.validate()?;
-        Ok(p.parts())
+        Ok(nlbac::PvtolParams::parse(params)?.parts())
+    }
+
+    fn nlbac_constraint_set(&self, set: &str, params: &Value, spec: &EnvSpec) -> Result<NlbacTaskParts> {
+        match set {
+            LEARNED_BARRIER => Ok(nlbac::PvtolParams::parse(params)?.learned_barrier_parts()),
+            HAND_WRITTEN => self.nlbac_parts(params, spec),
+            other => Err(unknown_constraint_set(NAME, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
+        }
+    }
+
+    fn nlbac_constraint_set_defaults(&self, set: &str) -> Result<Value> {
+        match set {
+            LEARNED_BARRIER => Ok(nlbac::learned_barrier_defaults()),
+            HAND_WRITTEN => Ok(serde_json::json!({})),
+            other => Err(unknown_constraint_set(NAME, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
+        }
     }
 }

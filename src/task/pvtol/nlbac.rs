@@ -18,6 +18,12 @@
 //!   (index 3) on, two flags (trapped; running away from the pilot), either
 //!   of which hands over to the backup.
 //! - **Masks**: the reference's `1 if step == max_steps else not done`.
+//!
+//! The `learned_barrier` constraint set ([`PvtolParams::learned_barrier_parts`],
+//! spec "Learned barrier certificate variant") replaces the nine CBFs by one
+//! discrete first-order [`LearnedBarrier`] (gain `gamma_b`, 1 in the README)
+//! and keeps the CLF with its balancing ratio; it comes without a backup
+//! ([`learned_barrier_defaults`]).
 
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
@@ -25,7 +31,7 @@ use serde_json::{json, Value};
 
 use super::env::{COMPASS_EPS, GOAL, HAZARDS, HAZARD_RADIUS, OBS_DIM, OPERATOR_DIST, OPERATOR_FOLLOW, OPERATOR_INDEX, STATE_DIM, VEHICLE_DIM, Y_MAX, Y_MIN};
 use crate::algo::nlbac::switch::{Acting, BackupSwitch, NeverSwitch};
-use crate::constraint::{Barrier, Clf, Constraint, HighOrderCbf, LyapunovInput};
+use crate::constraint::{Barrier, Clf, Constraint, HighOrderCbf, LearnedBarrier, LearnedBarrierConfig, LyapunovInput};
 use crate::env::Step;
 use crate::error::{NlbacError, Result};
 use crate::task::planar::{heading, heading_and_compass};
@@ -49,6 +55,10 @@ pub struct PvtolParams {
     pub y_margin: f64,
     /// The backup switching rule.
     pub backup: PvtolSwitchConfig,
+    /// The learned barrier's sizes (constraint set `learned_barrier`; absent
+    /// from the hand-written set's config).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub learned_barrier: Option<LearnedBarrierConfig>,
 }
 
 impl Default for PvtolParams {
@@ -61,11 +71,19 @@ impl Default for PvtolParams {
             operator_dist_factor: 0.9,
             y_margin: 10.0,
             backup: PvtolSwitchConfig::default(),
+            learned_barrier: None,
         }
     }
 }
 
 impl PvtolParams {
+    /// The parameters of a resolved `task` section, validated.
+    pub fn parse(params: &Value) -> Result<Self> {
+        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (pvtol)", e))?;
+        p.validate()?;
+        Ok(p)
+    }
+
     /// Reject values that cannot work, naming the field.
     pub fn validate(&self) -> Result<()> {
         let bad = |field: &str, why: &str| Err(NlbacError::Config(format!("task.{field}: {why}")));
@@ -84,6 +102,9 @@ impl PvtolParams {
         }
         if self.relative_degree == 0 {
             return bad("relative_degree", "must be at least 1");
+        }
+        if let Some(lb) = &self.learned_barrier {
+            lb.validate("task.learned_barrier")?;
         }
         self.backup.validate()
     }
@@ -114,16 +135,44 @@ impl PvtolParams {
         barriers.push(("cbf_y_min".into(), std::sync::Arc::new(move |x: &Tensor| Ok(x.narrow(1, 1, 1)?.affine(1.0, -y_lo)?))));
         let mut out: Vec<Box<dyn Constraint>> =
             barriers.into_iter().map(|(name, h)| Box::new(HighOrderCbf::new(&name, self.relative_degree, self.gamma_b, h)) as Box<dyn Constraint>).collect();
-        let input: LyapunovInput = std::sync::Arc::new(|x: &Tensor| PvtolStateMap.state_to_obs(x));
-        out.push(Box::new(Clf::with_input("clf", input, self.clf_beta)));
+        out.push(self.clf());
         out
+    }
+
+    /// The discrete CLF on the observation.
+    fn clf(&self) -> Box<dyn Constraint> {
+        let input: LyapunovInput = std::sync::Arc::new(|x: &Tensor| PvtolStateMap.state_to_obs(x));
+        Box::new(Clf::with_input("clf", input, self.clf_beta))
+    }
+
+    /// The `learned_barrier` set's parts: the learned barrier
+    /// (`learned_barrier`, gain `gamma_b`) and the CLF, with the same rule,
+    /// state map and masks.
+    pub fn learned_barrier_parts(&self) -> NlbacTaskParts {
+        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
+        self.parts_with(vec![Box::new(barrier), self.clf()])
     }
 
     /// NLBAC's parts: the constraints, the rule, the state map, the masks.
     pub fn parts(&self) -> NlbacTaskParts {
-        let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(PvtolSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
-        NlbacTaskParts { constraints: self.constraints(), switch, state_map: Box::new(PvtolStateMap), masks: MaskConvention::Reference }
+        self.parts_with(self.constraints())
     }
+
+    fn parts_with(&self, constraints: Vec<Box<dyn Constraint>>) -> NlbacTaskParts {
+        let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(PvtolSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
+        NlbacTaskParts { constraints, switch, state_map: Box::new(PvtolStateMap), masks: MaskConvention::Reference }
+    }
+}
+
+/// The settings of the `learned_barrier` set on PVTOL (its README command
+/// `--gamma_b 1`; no backup policy; `B` 13-256-256-1 with Adam 4e-4), laid
+/// over [`nlbac_defaults`]. The README's `--max_episodes 210` is the run
+/// length, not a config setting.
+pub fn learned_barrier_defaults() -> Value {
+    json!({
+        "backup_controller": false,
+        "task": { "gamma_b": 1.0, "backup": { "enabled": false }, "learned_barrier": LearnedBarrierConfig::default() },
+    })
 }
 
 /// The per-task defaults of NLBAC on PVTOL: the README command

@@ -12,7 +12,8 @@
 //!   map, the reference's masks) and its per-task defaults (the README
 //!   command); the Lagrangian baselines' defaults come from
 //!   [`crate::task::lagrangian_baseline_defaults`]. The reference's warm-up actions come from
-//!   [`crate::task::gym_seeding`].
+//!   [`crate::task::gym_seeding`]. Constraint sets: `hand_written` (the
+//!   default) and `learned_barrier` (the authors' learned barrier variant).
 
 pub mod env;
 pub mod nlbac;
@@ -21,9 +22,10 @@ pub use env::{Unicycle, NAME};
 
 use serde_json::Value;
 
+use crate::algo::nlbac::HAND_WRITTEN;
 use crate::env::{Env, EnvSpec, TransitionSignals};
-use crate::error::{NlbacError, Result};
-use crate::task::{NlbacTaskParts, Task};
+use crate::error::Result;
+use crate::task::{unknown_constraint_set, NlbacTaskParts, Task, LEARNED_BARRIER};
 
 /// The Unicycle task.
 #[derive(Clone, Copy, Debug, Default)]
@@ -58,8 +60,22 @@ impl Task for UnicycleTask {
     }
 
     fn nlbac_parts(&self, params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
-        let p: nlbac::UnicycleParams = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (unicycle)", e))?;
-        p.validate()?;
-        Ok(p.parts())
+        Ok(nlbac::UnicycleParams::parse(params)?.parts())
+    }
+
+    fn nlbac_constraint_set(&self, set: &str, params: &Value, spec: &EnvSpec) -> Result<NlbacTaskParts> {
+        match set {
+            LEARNED_BARRIER => Ok(nlbac::UnicycleParams::parse(params)?.learned_barrier_parts()),
+            HAND_WRITTEN => self.nlbac_parts(params, spec),
+            other => Err(unknown_constraint_set(NAME, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
+        }
+    }
+
+    fn nlbac_constraint_set_defaults(&self, set: &str) -> Result<Value> {
+        match set {
+            LEARNED_BARRIER => Ok(nlbac::learned_barrier_defaults()),
+            HAND_WRITTEN => Ok(serde_json::json!({})),
+            other => Err(unknown_constraint_set(NAME, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
+        }
     }
 }

@@ -15,6 +15,12 @@
 //!   over 40 steps on 8 consecutive steps (after step 50), and hands back
 //!   after 30 steps or once it is 0.6^(1/2) m from where it took over.
 //! - **Masks**: the reference's `1 if step == max_steps else not done`.
+//!
+//! The `learned_barrier` constraint set ([`UnicycleParams::learned_barrier_parts`],
+//! spec "Learned barrier certificate variant") replaces the seven CBFs by
+//! one [`LearnedBarrier`] (discrete, no `/dt`, gain `gamma_b` 5 in the
+//! README) and keeps the CLF with `/dt`; it comes without a backup and with
+//! plain (unbalanced) CLF terms ([`learned_barrier_defaults`]).
 
 use std::sync::Arc;
 
@@ -24,7 +30,7 @@ use serde_json::{json, Value};
 
 use super::env::{COMPASS_EPS, DT, GOAL, HAZARDS, HAZARD_RADIUS, LOOK_AHEAD};
 use crate::algo::nlbac::switch::{Acting, BackupSwitch, NeverSwitch};
-use crate::constraint::{Clf, Constraint, HighOrderCbf, LyapunovInput};
+use crate::constraint::{Clf, Constraint, HighOrderCbf, LearnedBarrier, LearnedBarrierConfig, LyapunovInput};
 use crate::env::Step;
 use crate::error::{NlbacError, Result};
 use crate::task::planar::{heading, heading_and_compass};
@@ -42,15 +48,26 @@ pub struct UnicycleParams {
     pub cbf_radius_factor: f64,
     /// The backup switching rule.
     pub backup: StuckSwitchConfig,
+    /// The learned barrier's sizes (constraint set `learned_barrier`; absent
+    /// from the hand-written set's config).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub learned_barrier: Option<LearnedBarrierConfig>,
 }
 
 impl Default for UnicycleParams {
     fn default() -> Self {
-        Self { gamma_b: 50.0, clf_beta: 1.0, cbf_radius_factor: 1.05, backup: StuckSwitchConfig::default() }
+        Self { gamma_b: 50.0, clf_beta: 1.0, cbf_radius_factor: 1.05, backup: StuckSwitchConfig::default(), learned_barrier: None }
     }
 }
 
 impl UnicycleParams {
+    /// The parameters of a resolved `task` section, validated.
+    pub fn parse(params: &Value) -> Result<Self> {
+        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (unicycle)", e))?;
+        p.validate()?;
+        Ok(p)
+    }
+
     /// Reject values that cannot work, naming the field.
     pub fn validate(&self) -> Result<()> {
         let bad = |field: &str, why: &str| Err(NlbacError::Config(format!("task.{field}: {why}")));
@@ -58,6 +75,9 @@ impl UnicycleParams {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(field, "must be positive and finite");
             }
+        }
+        if let Some(lb) = &self.learned_barrier {
+            lb.validate("task.learned_barrier")?;
         }
         self.backup.validate()
     }
@@ -78,16 +98,45 @@ impl UnicycleParams {
                 Box::new(HighOrderCbf::new(&format!("cbf_hazard_{i}"), 1, self.gamma_b, barrier).per_second(DT)) as Box<dyn Constraint>
             })
             .collect();
-        let input: LyapunovInput = Arc::new(look_ahead);
-        out.push(Box::new(Clf::with_input("clf", input, self.clf_beta).per_second(DT)));
+        out.push(self.clf());
         out
+    }
+
+    /// The CLF on `V(p(x))`, per second.
+    fn clf(&self) -> Box<dyn Constraint> {
+        let input: LyapunovInput = Arc::new(look_ahead);
+        Box::new(Clf::with_input("clf", input, self.clf_beta).per_second(DT))
     }
 
     /// NLBAC's parts: the constraints, the rule, the state map, the masks.
     pub fn parts(&self) -> NlbacTaskParts {
-        let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(StuckSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
-        NlbacTaskParts { constraints: self.constraints(), switch, state_map: Box::new(UnicycleStateMap), masks: MaskConvention::Reference }
+        self.parts_with(self.constraints())
     }
+
+    /// The `learned_barrier` set's parts: the learned barrier
+    /// (`learned_barrier`, gain `gamma_b`) and the CLF, with the same rule,
+    /// state map and masks.
+    pub fn learned_barrier_parts(&self) -> NlbacTaskParts {
+        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
+        self.parts_with(vec![Box::new(barrier), self.clf()])
+    }
+
+    fn parts_with(&self, constraints: Vec<Box<dyn Constraint>>) -> NlbacTaskParts {
+        let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(StuckSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
+        NlbacTaskParts { constraints, switch, state_map: Box::new(UnicycleStateMap), masks: MaskConvention::Reference }
+    }
+}
+
+/// The settings of the `learned_barrier` set on Unicycle (its README
+/// command `--gamma_b 5`; no backup policy; the two terms of the loss plain,
+/// no CLF balancing; `B` 9-256-256-1 with Adam 4e-4), laid over
+/// [`nlbac_defaults`].
+pub fn learned_barrier_defaults() -> Value {
+    json!({
+        "backup_controller": false,
+        "lagrangian": { "clf_balancing": false },
+        "task": { "gamma_b": 5.0, "backup": { "enabled": false }, "learned_barrier": LearnedBarrierConfig::default() },
+    })
 }
 
 /// The per-task defaults of NLBAC on Unicycle: the README command
