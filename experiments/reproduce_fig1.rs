@@ -9,7 +9,10 @@
 //! cargo run --release --example reproduce_fig1 -- --plot-only  # redraw from experiments/results/ alone
 //! ```
 //! Other flags: `--seeds N`, `--episodes N`, `--methods nlbac,...` (default:
-//! every registered method),
+//! every registered method; `nlbac+SET` is NLBAC with the task's constraint
+//! set `SET`, e.g. `nlbac+learned_barrier`, trained with the config
+//! `{"constraints": SET}` that its worker writes into the run directory as
+//! `constraint_set.json`),
 //! `--report` (redraw `paper/fig1.*` from the complete 200-episode runs in
 //! `experiments/results/` and rewrite the generated table and claims of
 //! `paper/REPRODUCTION.md`, no training; `--plot-only` also draws runs still
@@ -195,25 +198,25 @@ struct WorkerCli {
     out: PathBuf,
 }
 
-/// The child process: one (method, seed) run, resumable.
+/// The child process: one (method, seed) run, resumable. A method
+/// `ALGO+SET` trains `ALGO` with the constraint set `SET`.
 fn worker(WorkerCli { env, method, seed, episodes, out, .. }: WorkerCli) -> Result<()> {
     let started = Instant::now();
-    let opts = TrainOptions {
-        algo: method,
-        env: env.clone(),
-        seed,
-        episodes,
-        out: out.clone(),
-        config: None,
-        resume: true,
-        force: false,
-        checkpoint_every: 10,
-        progress: false,
+    let (algo, config) = match method.split_once('+') {
+        None => (method, None),
+        Some((algo, set)) => {
+            let file = out.join("constraint_set.json");
+            nlbac::util::write_atomic(&file, json!({ "constraints": set }).to_string().as_bytes())?;
+            (algo.to_string(), Some(file))
+        }
     };
+    let config_flag = config.as_ref().map(|f| format!(" --config {}", f.display())).unwrap_or_default();
+    let opts =
+        TrainOptions { algo, env: env.clone(), seed, episodes, out: out.clone(), config, resume: true, force: false, checkpoint_every: 10, progress: false };
     run_train(&opts)?;
     let wall = read_csv_columns(&out.join("progress.csv"))?.get("wall_seconds").and_then(|v| v.last().copied()).unwrap_or(f64::NAN);
     let info = json!({
-        "command": format!("nlbac train --algo {} --env {env} --seed {seed} --episodes {episodes} --out {} --resume", opts.algo, out.display()),
+        "command": format!("nlbac train --algo {} --env {env} --seed {seed} --episodes {episodes} --out {}{config_flag} --resume", opts.algo, out.display()),
         "launched_by": "cargo run --release --example reproduce_fig1",
         "commit": std::env::var("NLBAC_COMMIT").unwrap_or_else(|_| nlbac::provenance::commit()),
         "episodes": episodes,
