@@ -12,6 +12,7 @@
 //! `reproduce_fig1` treat all methods alike and write the same
 //! `progress.csv` columns.
 
+pub mod episode;
 pub mod lac;
 pub mod mbppo_lag;
 pub mod nlbac;

@@ -32,12 +32,12 @@ use serde_json::{json, Value};
 use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
 use super::config::{NlbacConfig, NodeTime, WarmupActions};
 use super::switch::{Acting, BackupSwitch};
+use crate::algo::episode::{run_env_episode, EpisodeSteps};
 use crate::algo::{EpisodeRecord, TrainingRun};
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::Env;
 use crate::error::{NlbacError, Result};
-use crate::record::Row;
 use crate::rng::{seeded, standard_normal_f32, SeedRng};
 use crate::task::{MaskConvention, NlbacTaskParts};
 
@@ -276,11 +276,7 @@ impl NlbacTrainer {
             Acting::Primary => &self.agent.primary.actor.policy,
             Acting::Backup => &self.agent.backup.actor.policy,
         };
-        let a = policy.sample(&obs_t, &eps)?.action.flatten_all()?.to_vec1::<f32>()?;
-        if let Some(bad) = a.iter().find(|v| !v.is_finite()) {
-            return Err(NlbacError::NonFinite(format!("episode {}: the policy produced action {bad}", self.episode)));
-        }
-        Ok(a)
+        Ok(policy.sample(&obs_t, &eps)?.action.flatten_all()?.to_vec1::<f32>()?)
     }
 
     /// Run one training episode; `on_step(step_in_episode, updates_so_far)` is
@@ -295,70 +291,29 @@ impl NlbacTrainer {
         let names: Vec<String> = self.agent.constraints().iter().map(|c| c.name().to_string()).collect();
         let backup_names: Vec<String> = self.agent.backup.constraint_ids.iter().map(|&i| names[i].clone()).collect();
         let learned_names = self.agent.learned_constraint_names();
-        let (dt, max_steps) = (self.env.spec().dt, self.env.spec().max_steps);
-        let node_time = self.agent.config().node_time;
         self.switch.reset(Some(self.episode));
         self.agent.set_episode(self.episode);
-        let mut obs = self.env.reset(&mut self.rng)?;
-        let (mut reward, mut violations, mut safety_cost, mut lyapunov_cost, mut reached) = (0.0, 0u64, 0.0, 0.0, 0u64);
-        let mut means = Means::default();
-        let mut steps = 0usize;
+        let obs = self.env.reset(&mut self.rng)?;
         let updates_before = self.agent.updates;
         let episode_start = Instant::now();
-        loop {
-            if self.memory.len() > self.agent.config().batch_size {
-                for _ in 0..self.agent.config().updates_per_step {
-                    let rec = self.do_update()?;
-                    means.record(&rec, &names, &backup_names, &learned_names);
-                }
-            }
-            let acting = self.switch.acting();
-            let action = self.choose_action(&obs, acting)?;
-            let action64: Vec<f64> = action.iter().map(|&v| v as f64).collect();
-            let step = self.env.step(&action64)?;
-            reward += step.reward;
-            violations += step.violations as u64;
-            safety_cost += step.safety_cost;
-            lyapunov_cost += step.lyapunov_cost;
-            reached += step.reached as u64;
-            let k = steps as f64;
-            let mask = self.masks.mask(&step, steps + 1, max_steps);
-            let transition = |k: f64| Transition::from_step(&obs, &action, &step, k, dt, mask);
-            if acting == Acting::Primary {
-                self.memory.push(&transition(k))?;
-            }
-            let node_k = match node_time {
-                NodeTime::StepStart => k,
-                NodeTime::Reference => k + 1.0,
-            };
-            self.node_memory.push(&transition(node_k))?;
-            self.switch.observe(&step);
-            observe(&step);
-            self.total_steps += 1;
-            steps += 1;
-            on_step(steps, self.agent.updates);
-            obs = step.obs;
-            if step.done || step.terminated {
-                break;
-            }
-        }
+        let episode = self.episode;
+        let mut steps = NlbacEpisode {
+            run: self,
+            names: &names,
+            backup_names: &backup_names,
+            learned_names: &learned_names,
+            means: Means::default(),
+            acting: Acting::Primary,
+            action: Vec::new(),
+            observe,
+        };
+        let (totals, _) = run_env_episode(&mut steps, obs, episode, on_step)?;
+        let means = steps.means;
         let episode = self.episode;
         self.episode += 1;
         let updates = self.agent.updates - updates_before;
-        let mut row = Row::default();
-        row.push("episode", episode)
-            .push("steps", steps)
-            .push("total_steps", self.total_steps)
-            .push("updates", self.agent.updates)
-            .push("reward", reward)
-            .push("violations", violations)
-            .push("safety_cost", safety_cost)
-            .push("lyapunov_cost", lyapunov_cost)
-            .push("reached", reached)
-            .push("backup_steps", self.switch.backup_steps())
-            .push("alpha", self.agent.primary.actor.alpha)
-            .push("backup_alpha", self.agent.backup.actor.alpha)
-            .push("penalty", self.agent.penalty.0);
+        let mut row = totals.leading_row(episode, self.total_steps, self.agent.updates, self.switch.backup_steps());
+        row.push("alpha", self.agent.primary.actor.alpha).push("backup_alpha", self.agent.backup.actor.alpha).push("penalty", self.agent.penalty.0);
         if self.agent.config().backup_own_penalty {
             row.push("backup_penalty", self.agent.backup_penalty.0);
         }
@@ -383,7 +338,7 @@ impl NlbacTrainer {
         let secs = episode_start.elapsed().as_secs_f64();
         row.push("updates_per_second", format!("{:.1}", updates as f64 / secs.max(1e-9)));
         row.push("wall_seconds", format!("{:.3}", self.wall_seconds()));
-        Ok(EpisodeRecord { row, reward, violations })
+        Ok(EpisodeRecord { row, reward: totals.reward, violations: totals.violations })
     }
 
     fn meta(&self) -> Result<CheckpointMeta> {
@@ -451,6 +406,67 @@ pub fn check_switch(ck: &checkpoint::Checkpoint, switch: &dyn BackupSwitch) -> R
             format!("was trained with the switching rule {saved}, not {}; build the controller with that rule", switch.describe()),
         )),
         _ => Ok(()),
+    }
+}
+
+/// One NLBAC training episode's side of the shared loop
+/// ([`run_env_episode`]): `updates_per_step` updates once the primary memory
+/// holds more than a batch, the acting controller's action, both memories
+/// and the switching rule.
+struct NlbacEpisode<'a> {
+    run: &'a mut NlbacTrainer,
+    names: &'a [String],
+    backup_names: &'a [String],
+    learned_names: &'a [String],
+    means: Means,
+    /// Who chose the current step's action, and that action (f32, as stored).
+    acting: Acting,
+    action: Vec<f32>,
+    observe: &'a mut dyn FnMut(&crate::env::Step),
+}
+
+impl EpisodeSteps for NlbacEpisode<'_> {
+    fn env(&mut self) -> &mut dyn Env {
+        self.run.env.as_mut()
+    }
+
+    fn before_action(&mut self, _k: usize) -> Result<()> {
+        if self.run.memory.len() > self.run.agent.config().batch_size {
+            for _ in 0..self.run.agent.config().updates_per_step {
+                let rec = self.run.do_update()?;
+                self.means.record(&rec, self.names, self.backup_names, self.learned_names);
+            }
+        }
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &[f64]) -> Result<Vec<f64>> {
+        self.acting = self.run.switch.acting();
+        self.action = self.run.choose_action(obs, self.acting)?;
+        Ok(self.action.iter().map(|&v| v as f64).collect())
+    }
+
+    fn after_step(&mut self, k: usize, obs: &[f64], step: &crate::env::Step) -> Result<()> {
+        let run = &mut *self.run;
+        let (dt, max_steps) = (run.env.spec().dt, run.env.spec().max_steps);
+        let mask = run.masks.mask(step, k + 1, max_steps);
+        let transition = |k: f64| Transition::from_step(obs, &self.action, step, k, dt, mask);
+        if self.acting == Acting::Primary {
+            run.memory.push(&transition(k as f64))?;
+        }
+        let node_k = match run.agent.config().node_time {
+            NodeTime::StepStart => k as f64,
+            NodeTime::Reference => k as f64 + 1.0,
+        };
+        run.node_memory.push(&transition(node_k))?;
+        run.switch.observe(step);
+        (self.observe)(step);
+        run.total_steps += 1;
+        Ok(())
+    }
+
+    fn updates(&self) -> u64 {
+        self.run.agent.updates
     }
 }
 

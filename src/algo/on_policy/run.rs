@@ -44,6 +44,7 @@ use super::actor::ActorUpdate;
 use super::buffer::RolloutBuffer;
 use super::config::CostSignal;
 use super::nets::{OnPolicyNets, ValueFit};
+use crate::algo::episode::{run_env_episode, EpisodeSteps};
 use crate::algo::{EpisodeRecord, EpisodeTotals, TrainingRun};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::{Env, Step};
@@ -281,31 +282,90 @@ pub fn collect_episode(
     on_step: &mut dyn FnMut(usize),
     on_transition: &mut dyn FnMut(&RealTransition) -> Result<()>,
 ) -> Result<CostedTotals> {
-    let act_dim = low.len();
-    let obs_dim = buffer.obs_dim();
-    let mut obs32 = obs_norm.observe(&env.reset(rng)?)?;
-    let mut t = CostedTotals::default();
-    loop {
-        let obs_t = Tensor::from_vec(obs32.clone(), (1, obs_dim), &crate::device::current())?;
-        let eps = Tensor::from_vec(standard_normal_f32(rng, act_dim), (1, act_dim), &crate::device::current())?;
-        let raw = policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
-        if let Some(bad) = raw.iter().find(|v| !v.is_finite()) {
-            return Err(NlbacError::NonFinite(format!("episode {episode}: the policy produced action {bad}")));
+    let obs = env.reset(rng)?;
+    let obs32 = obs_norm.observe(&obs)?;
+    let mut steps = RolloutEpisode {
+        policy,
+        obs_norm,
+        env,
+        rng,
+        buffer,
+        cost_signal,
+        low,
+        high,
+        episode,
+        on_transition,
+        obs32,
+        raw: Vec::new(),
+        action: Vec::new(),
+        state_before: Vec::new(),
+        time_before: 0.0,
+        cost: 0.0,
+    };
+    let (totals, last) = run_env_episode(&mut steps, obs, episode, &mut |k, _| on_step(k))?;
+    steps.buffer.finish_path(&steps.obs32, !last.terminated)?;
+    Ok(CostedTotals { totals, cost: steps.cost })
+}
+
+/// One real on-policy episode's side of the shared loop
+/// ([`run_env_episode`]): the policy's sample at the normalised observation,
+/// clipped to the box; each step into the rollout buffer with its cost
+/// signal.
+struct RolloutEpisode<'a> {
+    policy: &'a DiagGaussianPolicy,
+    obs_norm: &'a mut ObsNormalizer,
+    env: &'a mut dyn Env,
+    rng: &'a mut SeedRng,
+    buffer: &'a mut RolloutBuffer,
+    cost_signal: CostSignal,
+    low: &'a [f64],
+    high: &'a [f64],
+    episode: u64,
+    on_transition: &'a mut dyn FnMut(&RealTransition) -> Result<()>,
+    /// The normalised observation of the current step and the raw sample
+    /// taken there (what the buffer stores).
+    obs32: Vec<f32>,
+    raw: Vec<f32>,
+    /// The clipped action the env receives, and its state and clock before
+    /// the step (for `on_transition`).
+    action: Vec<f64>,
+    state_before: Vec<f64>,
+    time_before: f64,
+    /// Summed cost signal.
+    cost: f64,
+}
+
+impl EpisodeSteps for RolloutEpisode<'_> {
+    fn env(&mut self) -> &mut dyn Env {
+        self.env
+    }
+
+    fn act(&mut self, _obs: &[f64]) -> Result<Vec<f64>> {
+        let (act_dim, obs_dim) = (self.low.len(), self.buffer.obs_dim());
+        let obs_t = Tensor::from_vec(self.obs32.clone(), (1, obs_dim), &crate::device::current())?;
+        let eps = Tensor::from_vec(standard_normal_f32(self.rng, act_dim), (1, act_dim), &crate::device::current())?;
+        self.raw = self.policy.sample(&obs_t, &eps)?.flatten_all()?.to_vec1::<f32>()?;
+        if let Some(bad) = self.raw.iter().find(|v| !v.is_finite()) {
+            return Err(NlbacError::NonFinite(format!("episode {}: the policy produced action {bad}", self.episode)));
         }
-        let action = clip_action(&raw, low, high);
-        let (state, time) = (env.state().to_vec(), env.time());
-        let step = env.step(&action)?;
-        on_transition(&RealTransition { state: &state, time, action: &action, step: &step })?;
-        let c = cost_signal.pick(step.safety_cost, step.violations);
-        buffer.push(&obs32, &raw, step.reward, c)?;
-        t.totals.add(&step);
-        t.cost += c;
-        on_step(t.totals.steps);
-        obs32 = obs_norm.observe(&step.obs)?;
-        if step.done || step.terminated {
-            buffer.finish_path(&obs32, !step.terminated)?;
-            return Ok(t);
-        }
+        self.action = clip_action(&self.raw, self.low, self.high);
+        self.state_before.clear();
+        self.state_before.extend_from_slice(self.env.state());
+        self.time_before = self.env.time();
+        Ok(self.action.clone())
+    }
+
+    fn after_step(&mut self, _k: usize, _obs: &[f64], step: &Step) -> Result<()> {
+        (self.on_transition)(&RealTransition { state: &self.state_before, time: self.time_before, action: &self.action, step })?;
+        let c = self.cost_signal.pick(step.safety_cost, step.violations);
+        self.buffer.push(&self.obs32, &self.raw, step.reward, c)?;
+        self.cost += c;
+        self.obs32 = self.obs_norm.observe(&step.obs)?;
+        Ok(())
+    }
+
+    fn updates(&self) -> u64 {
+        0
     }
 }
 

@@ -32,8 +32,9 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::{json, Value};
 
+use crate::algo::episode::{run_env_episode, EpisodeSteps};
 use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE};
-use crate::algo::{Controller, EpisodeRecord, EpisodeTotals, TrainingRun};
+use crate::algo::{Controller, EpisodeRecord, TrainingRun};
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
 use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
 use crate::env::{Env, Step};
@@ -170,42 +171,14 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
     /// Run one training episode; `on_step(step_in_episode, updates_so_far)`
     /// is called after every environment step.
     pub fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
-        let dt = self.env.spec().dt;
         let started = Instant::now();
         let updates_before = self.agent.updates();
-        let mut sums: BTreeMap<&'static str, (f64, u64)> = BTreeMap::new();
-        let mut totals = EpisodeTotals::default();
-        let mut obs = self.env.reset(&mut self.rng)?;
-        let mut state = self.env.state().to_vec();
-        loop {
-            for _ in 0..self.agent.updates_before_step(self.total_steps, self.memory.len()) {
-                let values = self.agent.update(&self.memory, &mut self.rng)?;
-                for (name, v) in A::METRICS.iter().zip(values) {
-                    let e = sums.entry(name).or_insert((0.0, 0));
-                    e.0 += v;
-                    e.1 += 1;
-                }
-            }
-            let k = totals.steps as f64;
-            let ctx = ActContext { obs: &obs, state: &state, t: self.env.time(), total_steps: self.total_steps };
-            let action = self.agent.act(&ctx, &mut self.rng)?;
-            let stored = action.stored.iter().map(|&v| v as f64);
-            if let Some(bad) = action.env.iter().copied().chain(stored).find(|v| !v.is_finite()) {
-                return Err(NlbacError::NonFinite(format!("episode {}: the agent produced action {bad}", self.episode)));
-            }
-            let step = self.env.step(&action.env)?;
-            self.agent.observe(&ctx, &action, &step)?;
-            let transition = Transition::from_step(&obs, &action.stored, &step, k, dt, self.agent.mask(&step));
-            self.memory.push(&transition)?;
-            totals.add(&step);
-            self.total_steps += 1;
-            on_step(totals.steps, self.agent.updates());
-            obs = step.obs;
-            state = step.state;
-            if step.done || step.terminated {
-                break;
-            }
-        }
+        let obs = self.env.reset(&mut self.rng)?;
+        let state = self.env.state().to_vec();
+        let episode = self.episode;
+        let mut steps = OffPolicyEpisode { run: self, sums: BTreeMap::new(), state, t: 0.0, action: None };
+        let (totals, _) = run_env_episode(&mut steps, obs, episode, on_step)?;
+        let sums = steps.sums;
         let episode = self.episode;
         self.episode += 1;
         self.agent.end_episode(episode, self.total_steps)?;
@@ -264,6 +237,67 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
         checkpoint::check_side_file(&side_path, &ck.meta)?;
         run.memory = ReplayMemory::load(&side_path, run.dims, A::replay_capacity(run.agent.config()))?;
         Ok(run)
+    }
+}
+
+/// One off-policy training episode's side of the shared loop
+/// ([`run_env_episode`]): the agent's scheduled updates (their metrics
+/// summed for the episode means), its action, its look at the transition
+/// and the store.
+struct OffPolicyEpisode<'a, A: OffPolicyAgent> {
+    run: &'a mut OffPolicyRun<A>,
+    sums: BTreeMap<&'static str, (f64, u64)>,
+    /// The unscaled state and the env's clock at the current step's start.
+    state: Vec<f64>,
+    t: f64,
+    action: Option<StepAction>,
+}
+
+impl<A: OffPolicyAgent> EpisodeSteps for OffPolicyEpisode<'_, A> {
+    fn env(&mut self) -> &mut dyn Env {
+        self.run.env.as_mut()
+    }
+
+    fn before_action(&mut self, _k: usize) -> Result<()> {
+        let run = &mut *self.run;
+        for _ in 0..run.agent.updates_before_step(run.total_steps, run.memory.len()) {
+            let values = run.agent.update(&run.memory, &mut run.rng)?;
+            for (name, v) in A::METRICS.iter().zip(values) {
+                let e = self.sums.entry(name).or_insert((0.0, 0));
+                e.0 += v;
+                e.1 += 1;
+            }
+        }
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &[f64]) -> Result<Vec<f64>> {
+        let run = &mut *self.run;
+        self.t = run.env.time();
+        let ctx = ActContext { obs, state: &self.state, t: self.t, total_steps: run.total_steps };
+        let action = run.agent.act(&ctx, &mut run.rng)?;
+        if let Some(bad) = action.stored.iter().find(|v| !v.is_finite()) {
+            return Err(NlbacError::NonFinite(format!("episode {}: the agent stored action {bad}", run.episode)));
+        }
+        let env_action = action.env.clone();
+        self.action = Some(action);
+        Ok(env_action)
+    }
+
+    fn after_step(&mut self, k: usize, obs: &[f64], step: &Step) -> Result<()> {
+        let run = &mut *self.run;
+        let action = self.action.take().ok_or_else(|| NlbacError::InvalidArgument("an environment step without an action".into()))?;
+        let ctx = ActContext { obs, state: &self.state, t: self.t, total_steps: run.total_steps };
+        run.agent.observe(&ctx, &action, step)?;
+        let transition = Transition::from_step(obs, &action.stored, step, k as f64, run.env.spec().dt, run.agent.mask(step));
+        run.memory.push(&transition)?;
+        run.total_steps += 1;
+        self.state.clone_from(&step.state);
+        Ok(())
+    }
+
+    fn updates(&self) -> u64 {
+        self.run.agent.updates()
     }
 }
 
