@@ -17,6 +17,9 @@
 //! `experiments/results/` and rewrite the generated table and claims of
 //! `paper/REPRODUCTION.md`, no training; `--plot-only` also draws runs still
 //! going),
+//! `--benchmark` (rewrite the generated tables of `paper/BENCHMARK.md`, the
+//! three-task benchmark, from `experiments/results_unicycle` and
+//! `experiments/results_pvtol`, no training),
 //! `--task NAME` (or `--env NAME`: a registered task, default `car-following`; another task
 //! writes to `experiments/results_<NAME>` and `paper/fig_<NAME>` unless
 //! `--results`/`--figure` say otherwise; `--report` and `--reference-check`
@@ -75,6 +78,10 @@ struct Cli {
     /// Redraw paper/fig1.* from the complete runs and rewrite paper/REPRODUCTION.md's generated part.
     #[arg(long)]
     report: bool,
+    /// Rewrite paper/BENCHMARK.md's generated tables from experiments/results_unicycle and
+    /// experiments/results_pvtol (the three-task benchmark), no training.
+    #[arg(long, conflicts_with_all = ["full", "plot_only", "reference_check", "report"])]
+    benchmark: bool,
     /// A registered task (default car-following).
     #[arg(long, alias = "env")]
     task: Option<String>,
@@ -115,7 +122,7 @@ impl Cli {
     /// The run plan, with the defaults of the chosen mode.
     fn resolve(self) -> Result<Args> {
         let bad = |m: String| NlbacError::InvalidArgument(m);
-        let Cli { full, plot_only, reference_check, report, task, seeds, episodes, methods, jobs, shard, results, figure } = self;
+        let Cli { full, plot_only, reference_check, report, task, seeds, episodes, methods, jobs, shard, results, figure, benchmark: _ } = self;
         let (default_seeds, default_episodes) = if full || report {
             (10, 200)
         } else if reference_check {
@@ -367,6 +374,14 @@ fn reference_table(ours: &Series, theirs: &Series) -> String {
     md
 }
 
+/// `--benchmark`: the generated tables of `paper/BENCHMARK.md`.
+fn benchmark() -> Result<()> {
+    let report = Path::new("paper/BENCHMARK.md");
+    nlbac::benchmark::update_benchmark(report, Path::new("experiments"))?;
+    println!("benchmark: {} (generated block rewritten from experiments/results_<task>)", report.display());
+    Ok(())
+}
+
 fn main() -> std::process::ExitCode {
     nlbac::allocator::keep_freed_memory();
     let argv: Vec<String> = std::env::args().collect();
@@ -377,6 +392,7 @@ fn main() -> std::process::ExitCode {
         };
     }
     match nlbac::cli::parse_args::<Cli, _, _>(&argv) {
+        Ok(cli) if cli.benchmark => nlbac::cli::finish(benchmark()),
         Ok(cli) => nlbac::cli::finish(cli.resolve().and_then(|args| orchestrate(&args, &argv[1..]))),
         Err(code) => code,
     }

@@ -35,7 +35,8 @@
 //! - [`report`]: reading runs back, seed aggregation, the two-panel figures.
 //! - [`cli`]: the `nlbac` subcommands as library functions, and `cli::main`
 //!   (the whole command line, for a binary that registers its own tasks).
-//! - [`reproduction`]: Fig. 1's table and the paper's claims from committed runs.
+//! - [`reproduction`]: Fig. 1's table and the paper's claims from committed runs;
+//!   [`benchmark`]: the three-task benchmark's tables, likewise.
 //! - [`checkpoint`]: safetensors checkpoints with a metadata header.
 
 //! ```
@@ -54,6 +55,8 @@
 pub mod algo;
 #[cfg(feature = "mimalloc")]
 pub mod allocator;
+#[cfg(feature = "report")]
+pub mod benchmark;
 pub mod buffer;
 pub mod checkpoint;
 #[cfg(feature = "cli")]

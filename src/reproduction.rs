@@ -43,14 +43,14 @@ pub struct Stat {
 }
 
 impl Stat {
-    fn of(values: &[f64]) -> Self {
+    pub(crate) fn of(values: &[f64]) -> Self {
         let n = values.len() as f64;
         let mean = values.iter().sum::<f64>() / n;
         let std = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { f64::NAN };
         Self { mean, std }
     }
 
-    fn show(&self, decimals: usize) -> String {
+    pub(crate) fn show(&self, decimals: usize) -> String {
         if self.std.is_nan() {
             format!("{:.*} ± -", decimals, self.mean)
         } else {
@@ -74,6 +74,11 @@ pub struct MethodSummary {
     pub reward_all: Stat,
     /// Per-episode violations over all [`EPISODES`].
     pub violations_all: Stat,
+    /// Share of episodes that reached the goal (`reached > 0`) over the
+    /// last [`LAST`] episodes (NaN without a `reached` column).
+    pub goal_rate_last: Stat,
+    /// The same over all [`EPISODES`].
+    pub goal_rate_all: Stat,
     /// Per-episode violations after the first [`EARLY`] episodes.
     pub violations_after_early: Stat,
     /// The most violations in any one episode of any seed.
@@ -89,6 +94,28 @@ fn mean(v: &[f64]) -> f64 {
 /// The summary of `method` from `results/<method>/s*/progress.csv`; `None`
 /// when no seed has [`EPISODES`] episodes.
 pub fn summarize(results: &Path, method: &str) -> Result<Option<MethodSummary>> {
+    summarize_runs(results, method, &Windows { episodes: EPISODES, last: LAST, early: EARLY })
+}
+
+/// The episode counts a summary uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Windows {
+    /// Episodes per run: a seed counts only with at least this many rows, and its first this many are used.
+    pub episodes: usize,
+    /// The late window: the last this many episodes.
+    pub last: usize,
+    /// Episodes counted as early (`violations_after_early` starts after them).
+    pub early: usize,
+}
+
+/// [`summarize`] with other episode counts (the three-task benchmark's
+/// 200- and 400-episode runs); the fields named after [`EPISODES`],
+/// [`LAST`] and [`EARLY`] use `windows` instead.
+pub fn summarize_runs(results: &Path, method: &str, windows: &Windows) -> Result<Option<MethodSummary>> {
+    let &Windows { episodes: n, last, early } = windows;
+    if last > n || early > n || n == 0 {
+        return Err(NlbacError::InvalidArgument(format!("summary windows {windows:?}: last and early must not exceed the episodes")));
+    }
     let dir = results.join(method);
     let mut seeds = Vec::new();
     if let Ok(entries) = std::fs::read_dir(&dir) {
@@ -104,23 +131,28 @@ pub fn summarize(results: &Path, method: &str) -> Result<Option<MethodSummary>> 
     }
     seeds.sort_unstable();
     let (mut used, mut rl, mut vl, mut ra, mut va, mut ve, mut wall) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut gl, mut ga) = (Vec::new(), Vec::new());
     let mut max_v: f64 = 0.0;
     for s in seeds {
         let path = dir.join(format!("s{s}")).join("progress.csv");
         let cols = read_csv_columns(&path)?;
         let get = |c: &str| cols.get(c).ok_or_else(|| NlbacError::InvalidArgument(format!("{} has no column `{c}`", path.display())));
         let (reward, violations, wall_s) = (get("reward")?, get("violations")?, get("wall_seconds")?);
-        if reward.len() < EPISODES {
+        if reward.len() < n {
             continue;
         }
-        let (reward, violations) = (&reward[..EPISODES], &violations[..EPISODES]);
+        let (reward, violations) = (&reward[..n], &violations[..n]);
+        let goals: Vec<f64> =
+            cols.get("reached").map_or_else(|| vec![f64::NAN; n], |r| r[..n.min(r.len())].iter().map(|&v| f64::from(u8::from(v > 0.0))).collect());
         used.push(s);
-        rl.push(mean(&reward[EPISODES - LAST..]));
-        vl.push(mean(&violations[EPISODES - LAST..]));
+        rl.push(mean(&reward[n - last..]));
+        vl.push(mean(&violations[n - last..]));
         ra.push(mean(reward));
         va.push(mean(violations));
-        ve.push(mean(&violations[EARLY..]));
-        wall.push(wall_s[EPISODES - 1]);
+        ve.push(mean(&violations[early..]));
+        gl.push(mean(&goals[goals.len().saturating_sub(last)..]));
+        ga.push(mean(&goals));
+        wall.push(wall_s[n - 1]);
         max_v = violations.iter().copied().fold(max_v, f64::max);
     }
     if used.is_empty() {
@@ -133,6 +165,8 @@ pub fn summarize(results: &Path, method: &str) -> Result<Option<MethodSummary>> 
         violations_last: Stat::of(&vl),
         reward_all: Stat::of(&ra),
         violations_all: Stat::of(&va),
+        goal_rate_last: Stat::of(&gl),
+        goal_rate_all: Stat::of(&ga),
         violations_after_early: Stat::of(&ve),
         max_episode_violations: max_v,
         wall_seconds: Stat::of(&wall),
@@ -302,30 +336,34 @@ pub fn render(results: &Path) -> Result<String> {
     Ok(s)
 }
 
-fn block(text: &str, path: &Path) -> Result<(usize, usize)> {
-    let missing = || NlbacError::InvalidArgument(format!("{} lacks the generated block ({BEGIN} ... {END})", path.display()));
-    let start = text.find(BEGIN).ok_or_else(missing)?;
-    let end = text[start..].find(END).ok_or_else(missing)? + start + END.len();
-    Ok((start, end))
+/// The byte range of the generated block `begin ... end` in `text`.
+fn block(text: &str, path: &Path, begin: &str, end: &str) -> Result<(usize, usize)> {
+    let missing = || NlbacError::InvalidArgument(format!("{} lacks the generated block ({begin} ... {end})", path.display()));
+    let start = text.find(begin).ok_or_else(missing)?;
+    let stop = text[start..].find(end).ok_or_else(missing)? + start + end.len();
+    Ok((start, stop))
 }
 
-/// Rewrite the generated block of `report` from `results` (atomically).
-pub fn update_report(report: &Path, results: &Path) -> Result<()> {
+/// Replace the generated block of `report` (from `fresh`'s first to its
+/// last line) by `fresh`, atomically.
+pub fn update_block(report: &Path, fresh: &str) -> Result<()> {
+    let (begin, end) = markers(fresh)?;
     let text = std::fs::read_to_string(report).map_err(|e| NlbacError::io(report, e))?;
-    let (start, end) = block(&text, report)?;
-    let new = format!("{}{}{}", &text[..start], render(results)?, &text[end..]);
+    let (start, stop) = block(&text, report, begin, end)?;
+    let new = format!("{}{fresh}{}", &text[..start], &text[stop..]);
     crate::util::write_atomic(report, new.as_bytes())
 }
 
-/// Fail unless the generated block of `report` equals a fresh [`render`] of `results`.
-pub fn check_report(report: &Path, results: &Path) -> Result<()> {
+/// Fail unless the generated block of `report` equals `fresh` (made from
+/// `results`; `rerun` is the command that rewrites it).
+pub fn check_block(report: &Path, results: &Path, fresh: &str, rerun: &str) -> Result<()> {
+    let (begin, end) = markers(fresh)?;
     let text = std::fs::read_to_string(report).map_err(|e| NlbacError::io(report, e))?;
-    let (start, end) = block(&text, report)?;
-    let fresh = render(results)?;
-    if text[start..end] != fresh {
-        let first = text[start..end].lines().zip(fresh.lines()).find(|(a, b)| a != b);
+    let (start, stop) = block(&text, report, begin, end)?;
+    if text[start..stop] != *fresh {
+        let first = text[start..stop].lines().zip(fresh.lines()).find(|(a, b)| a != b);
         return Err(NlbacError::InvalidArgument(format!(
-            "{} disagrees with {}: first differing line\n  file:     {}\n  computed: {}\nrerun `cargo run --release --example reproduce_fig1 -- --report`",
+            "{} disagrees with {}: first differing line\n  file:     {}\n  computed: {}\nrerun `{rerun}`",
             report.display(),
             results.display(),
             first.map_or("(lengths differ)", |p| p.0),
@@ -333,4 +371,22 @@ pub fn check_report(report: &Path, results: &Path) -> Result<()> {
         )));
     }
     Ok(())
+}
+
+/// The first and last lines of a generated block.
+fn markers(fresh: &str) -> Result<(&str, &str)> {
+    match (fresh.lines().next(), fresh.lines().last()) {
+        (Some(b), Some(e)) if b != e => Ok((b, e)),
+        _ => Err(NlbacError::InvalidArgument("a generated block needs a first and a last marker line".into())),
+    }
+}
+
+/// Rewrite the generated block of `report` from `results` (atomically).
+pub fn update_report(report: &Path, results: &Path) -> Result<()> {
+    update_block(report, &render(results)?)
+}
+
+/// Fail unless the generated block of `report` equals a fresh [`render`] of `results`.
+pub fn check_report(report: &Path, results: &Path) -> Result<()> {
+    check_block(report, results, &render(results)?, "cargo run --release --example reproduce_fig1 -- --report")
 }

@@ -1,0 +1,49 @@
+//! `paper/BENCHMARK.md` agrees with `experiments/results_<task>/`: its
+//! generated tables are recomputed from the committed CSVs
+//! (`nlbac::benchmark`), and a changed number or CSV is caught.
+
+mod common;
+use common::TempDir;
+use std::path::Path;
+
+use nlbac::benchmark::{check_benchmark, render, update_benchmark, BEGIN, END};
+
+#[test]
+fn the_committed_benchmark_matches_the_committed_csvs() {
+    check_benchmark(Path::new("paper/BENCHMARK.md"), Path::new("experiments")).unwrap();
+}
+
+#[test]
+fn the_tables_count_complete_seeds_and_a_tampered_file_is_caught() {
+    let dir = TempDir::new("bench");
+    let root = dir.path().join("experiments");
+    // Unicycle: two complete seeds of 200 episodes (the second reaches the
+    // goal in every episode) and one short seed.
+    for (seed, episodes, reached) in [(0u64, 200, 0), (1, 200, 1), (2, 150, 1)] {
+        let run = root.join("results_unicycle/ppo-lag").join(format!("s{seed}"));
+        std::fs::create_dir_all(&run).unwrap();
+        let mut csv = String::from("episode,reward,violations,reached,wall_seconds\n");
+        for e in 0..episodes {
+            csv.push_str(&format!("{e},{},{},{reached},{}\n", 10.0 + seed as f64, seed, 3.0 * (e + 1) as f64));
+        }
+        std::fs::write(run.join("progress.csv"), csv).unwrap();
+    }
+    let block = render(&root).unwrap();
+    assert!(block.starts_with(BEGIN) && block.ends_with(END));
+    assert!(block.contains("### unicycle (200 episodes per seed)") && block.contains("### pvtol (400 episodes per seed)"), "{block}");
+    // Mean over seeds 0 and 1: reward 10.5, violations 0.5, goal rate 0.5; wall 600 s = 10 min.
+    assert!(block.contains("| ppo-lag | 2 (0, 1) | 10.5 ± 0.7 | 0.50 ± 0.71 | 0.50 ± 0.71 | 10.5 ± 0.7 | 0.50 ± 0.71 | 0.50 ± 0.71 | 10.0 ± 0.0 |"), "{block}");
+    assert!(block.contains("| nlbac | 0 | - |"), "{block}");
+    let report = dir.file("BENCHMARK.md", &format!("# Benchmark\n\nprose\n\n{BEGIN}\n{END}\n\nmore\n"));
+    update_benchmark(&report, &root).unwrap();
+    check_benchmark(&report, &root).unwrap();
+    let text = std::fs::read_to_string(&report).unwrap();
+    assert!(text.starts_with("# Benchmark\n\nprose\n\n") && text.ends_with("\n\nmore\n"), "the prose around the block changed");
+    std::fs::write(&report, text.replace("10.5 ± 0.7", "12.5 ± 0.7")).unwrap();
+    let err = check_benchmark(&report, &root).unwrap_err().to_string();
+    assert!(err.contains("12.5") && err.contains("--benchmark"), "{err}");
+    update_benchmark(&report, &root).unwrap();
+    let csv = root.join("results_unicycle/ppo-lag/s1/progress.csv");
+    std::fs::write(&csv, std::fs::read_to_string(&csv).unwrap().replacen(",1,1,", ",1,0,", 1)).unwrap();
+    assert!(check_benchmark(&report, &root).is_err(), "a changed CSV went unnoticed");
+}
