@@ -19,6 +19,14 @@
 //! (row-major, little-endian); nothing is converted. Supported dtypes are
 //! `F32`, `F64`, `I64`, `I32`, `I16`, `U32` and `U8`.
 //!
+//! The framing is the [safetensors] crate's (`serialize` with the metadata
+//! map, `SafeTensors::read_metadata` / `deserialize`, its header validation)
+//! and the tensor bytes candle's (`safetensors::View for Tensor`,
+//! [`candle_core::safetensors::Load`]); this module adds the nlbac metadata
+//! and the checks below. Only the header-only reader ([`read_metadata_only`])
+//! reads the 8-byte length prefix itself, as the crate reads a header only
+//! out of the whole file.
+//!
 //! The safetensors `__metadata__` map (string -> string) holds:
 //!
 //! | key              | value                                                    |
@@ -29,7 +37,7 @@
 //! | `algo`, `env`    | which algorithm / environment the run used               |
 //! | `seed`, `episode`, `step` | decimal `u64`                                   |
 //! | `config`         | the full run configuration, as a JSON document           |
-//! | `state`          | arbitrary training state (counters, Lagrange multipliers, RNG state, ...) as a JSON document |
+//! | `state`          | the run's training state (counters, Lagrange multipliers, RNG state, ...) as a JSON document: each algorithm's typed state struct ([`CheckpointMeta::set_state`], [`Checkpoint::state`]) |
 //! | `numerics`       | the writer's CPU, kernel families and threads ([`Numerics`]) as JSON; optional on load (files written before it have none) |
 //!
 //! # Guarantees
@@ -50,15 +58,17 @@
 //!
 //! [safetensors]: https://github.com/huggingface/safetensors
 
-use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs;
-use std::io::Read;
+use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
+use candle_core::safetensors::Load;
 use candle_core::{DType, Device, Tensor};
 use safetensors::tensor::Metadata;
-use safetensors::{Dtype as StDtype, SafeTensorError, SafeTensors, View};
+use safetensors::{SafeTensorError, SafeTensors};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
 
 use crate::error::{NlbacError, Result};
 use crate::provenance::Numerics;
@@ -82,11 +92,9 @@ const KEY_CONFIG: &str = "config";
 const KEY_STATE: &str = "state";
 const KEY_NUMERICS: &str = "numerics";
 
-/// Same limit as the safetensors crate: larger headers are rejected.
-const MAX_HEADER_SIZE: usize = 100_000_000;
-
-/// Size of the little-endian `u64` header-length prefix.
-const PREFIX_LEN: usize = 8;
+/// Size of the little-endian `u64` header-length prefix that opens every
+/// safetensors file (read by hand only by the header-only reader).
+const PREFIX_LEN: u64 = 8;
 
 /// Descriptive metadata stored in a checkpoint's header.
 #[derive(Clone, Debug, PartialEq)]
@@ -103,7 +111,8 @@ pub struct CheckpointMeta {
     pub step: u64,
     /// The full run configuration.
     pub config: serde_json::Value,
-    /// Arbitrary training state (counters, multipliers, RNG state...).
+    /// The run's training state (counters, multipliers, RNG state...),
+    /// written by [`Self::set_state`] and read by [`Checkpoint::state`].
     /// Floats round-trip bit for bit.
     pub state: serde_json::Value,
     /// The numerics of the process that wrote the file: [`save`] always
@@ -134,6 +143,13 @@ impl CheckpointMeta {
         meta.step = step;
         meta.config = serde_json::to_value(config).map_err(|e| NlbacError::json("config", e))?;
         Ok(meta)
+    }
+
+    /// Set [`Self::state`] to the typed run state `state` (read back by
+    /// [`Checkpoint::state`]).
+    pub fn set_state(&mut self, state: &impl Serialize) -> Result<()> {
+        self.state = serde_json::to_value(state).map_err(|e| NlbacError::json("checkpoint state", e))?;
+        Ok(())
     }
 }
 
@@ -203,7 +219,18 @@ pub fn save(path: &Path, meta: &CheckpointMeta, tensors: &[(String, Tensor)]) ->
         if !seen.insert(name.as_str()) {
             return Err(NlbacError::checkpoint(path, format!("cannot save: duplicate tensor name `{name}`")));
         }
-        views.push((name.as_str(), tensor_to_view(path, name, tensor)?));
+        if !SUPPORTED_DTYPES.contains(&tensor.dtype()) {
+            return Err(NlbacError::checkpoint(
+                path,
+                format!("cannot save tensor `{name}`: dtype {:?} is not supported (use F32, F64, I64, I32, I16, U32 or U8)", tensor.dtype()),
+            ));
+        }
+        // Candle's `safetensors::View for Tensor` copies the bytes out and
+        // panics if it cannot, so hand it CPU tensors (a cheap clone for
+        // those already there): reading one of those cannot fail.
+        let cpu = tensor.to_device(&Device::Cpu).map_err(|e| NlbacError::checkpoint(path, format!("cannot read tensor `{name}`: {e}")))?;
+        check_finite_while("write", path, name, &cpu)?;
+        views.push((name.as_str(), cpu));
     }
 
     let bytes = safetensors::serialize(views, Some(build_metadata(path, meta)?))
@@ -259,92 +286,20 @@ fn build_metadata(path: &Path, meta: &CheckpointMeta) -> Result<HashMap<String, 
     Ok(entries.into_iter().map(|(k, v)| (k.to_string(), v)).collect())
 }
 
-/// A tensor's bytes, ready for `safetensors::serialize`.
-struct OwnedView {
-    dtype: StDtype,
-    shape: Vec<usize>,
-    data: Vec<u8>,
-}
-
-impl View for OwnedView {
-    fn dtype(&self) -> StDtype {
-        self.dtype
-    }
-    fn shape(&self) -> &[usize] {
-        &self.shape
-    }
-    fn data(&self) -> Cow<'_, [u8]> {
-        Cow::Borrowed(&self.data)
-    }
-    fn data_len(&self) -> usize {
-        self.data.len()
-    }
-}
-
-/// Little-endian bytes of `tensor`, refusing NaN/Inf and unsupported dtypes.
-fn tensor_to_view(path: &Path, name: &str, tensor: &Tensor) -> Result<OwnedView> {
-    let read_err = |e: candle_core::Error| NlbacError::checkpoint(path, format!("cannot read tensor `{name}`: {e}"));
-    let flat = tensor.flatten_all().map_err(read_err)?;
-    let (dtype, data) = match tensor.dtype() {
-        DType::F32 => {
-            let v = flat.to_vec1::<f32>().map_err(read_err)?;
-            check_finite_while("write", path, name, v.iter().map(|&x| f64::from(x)))?;
-            (StDtype::F32, le_bytes(&v, f32::to_le_bytes))
-        }
-        DType::F64 => {
-            let v = flat.to_vec1::<f64>().map_err(read_err)?;
-            check_finite_while("write", path, name, v.iter().copied())?;
-            (StDtype::F64, le_bytes(&v, f64::to_le_bytes))
-        }
-        DType::I64 => {
-            let v = flat.to_vec1::<i64>().map_err(read_err)?;
-            (StDtype::I64, le_bytes(&v, i64::to_le_bytes))
-        }
-        DType::I32 => {
-            let v = flat.to_vec1::<i32>().map_err(read_err)?;
-            (StDtype::I32, le_bytes(&v, i32::to_le_bytes))
-        }
-        DType::I16 => {
-            let v = flat.to_vec1::<i16>().map_err(read_err)?;
-            (StDtype::I16, le_bytes(&v, i16::to_le_bytes))
-        }
-        DType::U32 => {
-            let v = flat.to_vec1::<u32>().map_err(read_err)?;
-            (StDtype::U32, le_bytes(&v, u32::to_le_bytes))
-        }
-        DType::U8 => (StDtype::U8, flat.to_vec1::<u8>().map_err(read_err)?),
-        other => {
-            return Err(NlbacError::checkpoint(
-                path,
-                format!(
-                    "cannot save tensor `{name}`: dtype {other:?} is not supported \
-                     (use F32, F64, I64, I32, I16, U32 or U8)"
-                ),
-            ))
-        }
-    };
-    Ok(OwnedView { dtype, shape: tensor.dims().to_vec(), data })
-}
-
-fn le_bytes<T: Copy, const N: usize>(values: &[T], f: fn(T) -> [u8; N]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(values.len() * N);
-    for &v in values {
-        out.extend_from_slice(&f(v));
-    }
-    out
-}
+/// The dtypes a checkpoint stores (candle has them all; `safetensors`
+/// names them alike).
+const SUPPORTED_DTYPES: [DType; 7] = [DType::F32, DType::F64, DType::I64, DType::I32, DType::I16, DType::U32, DType::U8];
 
 /// Refuse NaN and infinity in tensor `name`; `doing` says what is refused
 /// ("write" or "load") in the message.
-fn check_finite_while(doing: &str, path: &Path, name: &str, values: impl Iterator<Item = f64>) -> Result<()> {
-    let mut first = None;
-    let mut count = 0usize;
-    for (i, x) in values.enumerate() {
-        if !x.is_finite() {
-            count += 1;
-            first.get_or_insert((i, x));
-        }
-    }
+fn check_finite_while(doing: &str, path: &Path, name: &str, tensor: &Tensor) -> Result<()> {
+    let read_err = |e: candle_core::Error| NlbacError::checkpoint(path, format!("cannot read tensor `{name}`: {e}"));
+    let flat = tensor.flatten_all().map_err(read_err)?;
+    let (count, first) = match tensor.dtype() {
+        DType::F32 => non_finite(flat.to_vec1::<f32>().map_err(read_err)?.into_iter().map(f64::from)),
+        DType::F64 => non_finite(flat.to_vec1::<f64>().map_err(read_err)?.into_iter()),
+        _ => return Ok(()),
+    };
     match first {
         None => Ok(()),
         Some((i, x)) => Err(NlbacError::NonFinite(format!(
@@ -353,6 +308,20 @@ fn check_finite_while(doing: &str, path: &Path, name: &str, values: impl Iterato
             path.display()
         ))),
     }
+}
+
+/// How many of `values` are NaN or infinite, and the first of them (its
+/// index and value).
+fn non_finite(values: impl Iterator<Item = f64>) -> (usize, Option<(usize, f64)>) {
+    let mut first = None;
+    let mut count = 0usize;
+    for (i, x) in values.enumerate() {
+        if !x.is_finite() {
+            count += 1;
+            first.get_or_insert((i, x));
+        }
+    }
+    (count, first)
 }
 
 // ---------------------------------------------------------------------------
@@ -381,31 +350,23 @@ pub fn load(path: &Path) -> Result<Checkpoint> {
 ///   checkpoint this library writes never does: [`save`] refuses them).
 pub fn load_on(path: &Path, device: &Device) -> Result<Checkpoint> {
     let bytes = fs::read(path).map_err(|e| NlbacError::io(path, e))?;
-    let header_len = read_prefix(path, &bytes, bytes.len())?;
-    let header = bytes.get(PREFIX_LEN..PREFIX_LEN + header_len).ok_or_else(|| truncated_header(path, header_len, bytes.len()))?;
-    let metadata = parse_header(path, header, bytes.len())?;
-    let (meta, crate_version) = parse_meta(path, metadata.metadata().as_ref())?;
+    let file_len = bytes.len() as u64;
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| match e {
+        // The crate does not say whether the file is short or long; the
+        // header-only reader, which knows the lengths, does.
+        SafeTensorError::MetadataIncompleteBuffer => read_header(path, &bytes[..], file_len).err().unwrap_or_else(|| container_error(path, &e, file_len)),
+        e => container_error(path, &e, file_len),
+    })?;
+    let (meta, crate_version) = parse_meta(path, header.metadata().as_ref())?;
 
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| st_error(path, &e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| container_error(path, &e, file_len))?;
     let mut tensors = BTreeMap::new();
     for (name, view) in st.iter() {
-        let dtype = match view.dtype() {
-            StDtype::F32 => DType::F32,
-            StDtype::F64 => DType::F64,
-            StDtype::I64 => DType::I64,
-            StDtype::I32 => DType::I32,
-            StDtype::I16 => DType::I16,
-            StDtype::U32 => DType::U32,
-            StDtype::U8 => DType::U8,
-            other => return Err(NlbacError::checkpoint(path, format!("tensor `{name}` has unsupported dtype {other}"))),
-        };
-        match dtype {
-            DType::F32 => check_finite_while("load", path, name, view.data().chunks_exact(4).map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))))?,
-            DType::F64 => check_finite_while("load", path, name, view.data().chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))))?,
-            _ => {}
+        if !DType::try_from(view.dtype()).is_ok_and(|d| SUPPORTED_DTYPES.contains(&d)) {
+            return Err(NlbacError::checkpoint(path, format!("tensor `{name}` has unsupported dtype {}", view.dtype())));
         }
-        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), device)
-            .map_err(|e| NlbacError::checkpoint(path, format!("cannot load tensor `{name}`: {e}")))?;
+        let t = view.load(device).map_err(|e| NlbacError::checkpoint(path, format!("cannot load tensor `{name}`: {e}")))?;
+        check_finite_while("load", path, name, &t)?;
         tensors.insert(name.to_string(), t);
     }
     Ok(Checkpoint { path: path.to_path_buf(), meta, crate_version, tensors })
@@ -413,95 +374,74 @@ pub fn load_on(path: &Path, device: &Device) -> Result<Checkpoint> {
 
 /// Read only the metadata header of the checkpoint at `path`, without
 /// reading the tensor data. The container structure (header, offsets, file
-/// length) is still fully validated, with the same errors as [`load`].
+/// length) is still fully validated, with the same errors as [`load`] (but
+/// for the safetensors crate's 100 MB cap on headers, which only [`load`]
+/// applies; [`save`] never writes more).
 pub fn read_metadata_only(path: &Path) -> Result<CheckpointMeta> {
-    let mut file = fs::File::open(path).map_err(|e| NlbacError::io(path, e))?;
+    let file = fs::File::open(path).map_err(|e| NlbacError::io(path, e))?;
     let file_len = file.metadata().map_err(|e| NlbacError::io(path, e))?.len();
-    let file_len = usize::try_from(file_len).map_err(|_| NlbacError::checkpoint(path, "file is too large for this platform"))?;
-    let mut prefix = Vec::with_capacity(PREFIX_LEN);
-    (&mut file).take(PREFIX_LEN as u64).read_to_end(&mut prefix).map_err(|e| NlbacError::io(path, e))?;
-    let header_len = read_prefix(path, &prefix, file_len)?;
-    if PREFIX_LEN + header_len > file_len {
-        return Err(truncated_header(path, header_len, file_len));
-    }
-    let mut header = Vec::with_capacity(header_len);
-    file.take(header_len as u64).read_to_end(&mut header).map_err(|e| NlbacError::io(path, e))?;
-    if header.len() != header_len {
-        return Err(truncated_header(path, header_len, PREFIX_LEN + header.len()));
-    }
-    let metadata = parse_header(path, &header, file_len)?;
-    parse_meta(path, metadata.metadata().as_ref()).map(|(meta, _)| meta)
+    let header = read_header(path, file, file_len)?;
+    parse_meta(path, header.metadata().as_ref()).map(|(meta, _)| meta)
 }
 
-fn container_error(path: &Path, message: String) -> NlbacError {
-    NlbacError::SafeTensors { path: path.to_path_buf(), message }
+/// The validated header of the safetensors file of `file_len` bytes that
+/// `file` reads from its start.
+///
+/// The safetensors crate reads a header only out of a buffer holding the
+/// whole file (`SafeTensors::read_metadata` checks the buffer's length), and
+/// a replay memory is gigabytes; so this reads the 8-byte length prefix
+/// itself, lets the crate's own `Metadata` deserializer parse and validate
+/// the header straight from the file (dtypes, shapes, contiguous offsets),
+/// and makes the crate's last check, that the tensor data ends where the
+/// file does.
+fn read_header(path: &Path, file: impl Read, file_len: u64) -> Result<Metadata> {
+    if file_len < PREFIX_LEN {
+        return Err(container_error(path, &SafeTensorError::HeaderTooSmall, file_len));
+    }
+    let mut file = BufReader::new(file);
+    let mut prefix = [0; PREFIX_LEN as usize];
+    file.read_exact(&mut prefix).map_err(|e| NlbacError::io(path, e))?;
+    let header_len = u64::from_le_bytes(prefix);
+    if header_len > file_len - PREFIX_LEN {
+        return Err(container_error(path, &SafeTensorError::InvalidHeaderLength, file_len));
+    }
+    let header: Metadata =
+        serde_json::from_reader(file.take(header_len)).map_err(|e| container_error(path, &SafeTensorError::InvalidHeaderDeserialization(e), file_len))?;
+    let data_len = file_len - PREFIX_LEN - header_len;
+    let described = header.data_len() as u64;
+    if described != data_len {
+        let problem = if described > data_len { "truncated" } else { "longer than its header describes (trailing bytes)" };
+        return Err(NlbacError::SafeTensors {
+            path: path.to_path_buf(),
+            message: format!("the header describes {described} bytes of tensor data but the file holds {data_len}: the file is {problem}"),
+        });
+    }
+    Ok(header)
 }
 
-fn truncated_header(path: &Path, header_len: usize, file_len: usize) -> NlbacError {
-    container_error(
-        path,
-        format!(
-            "the header declares {header_len} bytes but the file holds only {} after the \
-             8-byte length prefix: the file is truncated or not a safetensors file",
+/// The one-line error for a file of `file_len` bytes that is not a
+/// well-formed safetensors file, from the safetensors crate's reason.
+fn container_error(path: &Path, e: &SafeTensorError, file_len: u64) -> NlbacError {
+    let message = match e {
+        SafeTensorError::HeaderTooSmall => {
+            let what = if file_len == 0 { "the file is empty".to_string() } else { format!("the file is only {file_len} bytes") };
+            format!("{what}: too short to hold a safetensors header (8-byte length prefix); truncated or not a checkpoint")
+        }
+        SafeTensorError::HeaderTooLarge => {
+            "the length prefix declares a header over the safetensors limit (100 MB): the file is corrupt or not a safetensors file".to_string()
+        }
+        SafeTensorError::InvalidHeaderLength => format!(
+            "the length prefix declares a header longer than the {} bytes after it: the file is truncated or not a safetensors file",
             file_len.saturating_sub(PREFIX_LEN)
         ),
-    )
-}
-
-/// Check the 8-byte length prefix (`prefix` holds the first bytes of a file
-/// of `file_len` bytes) and return the declared header length.
-fn read_prefix(path: &Path, prefix: &[u8], file_len: usize) -> Result<usize> {
-    let first: [u8; PREFIX_LEN] = match prefix.get(..PREFIX_LEN).map(<[u8; PREFIX_LEN]>::try_from) {
-        Some(Ok(b)) => b,
-        _ => {
-            let what = if file_len == 0 { "the file is empty".to_string() } else { format!("the file is only {file_len} bytes") };
-            return Err(container_error(
-                path,
-                format!(
-                    "{what}: too short to hold a safetensors header \
-                     (8-byte length prefix); truncated or not a checkpoint"
-                ),
-            ));
+        SafeTensorError::InvalidHeader(e) => format!("corrupt header: not valid UTF-8 ({e}); the file is corrupt or not a safetensors file"),
+        SafeTensorError::InvalidHeaderDeserialization(e) => format!("corrupt header: {e}; the file is corrupt or not a safetensors file"),
+        SafeTensorError::MetadataIncompleteBuffer => {
+            "the tensor data does not end where the file does: the file is truncated, or has trailing bytes".to_string()
         }
+        e => format!("corrupt header: {e}; the file is corrupt or not a safetensors file"),
     };
-    let n = u64::from_le_bytes(first);
-    match usize::try_from(n) {
-        Ok(n) if n <= MAX_HEADER_SIZE => Ok(n),
-        _ => Err(container_error(
-            path,
-            format!(
-                "the length prefix declares a {n}-byte header, over the {MAX_HEADER_SIZE}-byte \
-                 limit: the file is corrupt or not a safetensors file"
-            ),
-        )),
-    }
-}
-
-/// Parse and validate the JSON header (tensor table and `__metadata__`)
-/// of a file of `file_len` bytes.
-fn parse_header(path: &Path, header: &[u8], file_len: usize) -> Result<Metadata> {
-    let text = std::str::from_utf8(header)
-        .map_err(|e| container_error(path, format!("corrupt header: not valid UTF-8 ({e}); the file is corrupt or not a safetensors file")))?;
-    let metadata: Metadata =
-        serde_json::from_str(text).map_err(|e| container_error(path, format!("corrupt header: {e}; the file is corrupt or not a safetensors file")))?;
-    let expected = PREFIX_LEN + header.len() + metadata.data_len();
-    if expected != file_len {
-        let problem = if file_len < expected { "truncated" } else { "longer than its header describes (trailing bytes)" };
-        return Err(container_error(
-            path,
-            format!(
-                "the header describes {} bytes of tensor data but the file holds {}: \
-                 the file is {problem}",
-                metadata.data_len(),
-                file_len.saturating_sub(PREFIX_LEN + header.len())
-            ),
-        ));
-    }
-    Ok(metadata)
-}
-
-fn st_error(path: &Path, e: &SafeTensorError) -> NlbacError {
-    container_error(path, format!("invalid safetensors file: {e}"))
+    NlbacError::SafeTensors { path: path.to_path_buf(), message }
 }
 
 /// Decode and validate the nlbac metadata map.
@@ -603,6 +543,20 @@ impl Checkpoint {
             return Err(NlbacError::shape(format!("tensor `{name}` in checkpoint {}", self.path.display()), format!("{shape:?}"), format!("{:?}", t.dims())));
         }
         Ok(t.clone())
+    }
+
+    /// The `state` metadata as the typed run state `T` (what
+    /// [`CheckpointMeta::set_state`] wrote). A missing or malformed field
+    /// gives [`NlbacError::Checkpoint`] naming the field: "metadata `state`:
+    /// `rng`: RNG state: missing field `stream`".
+    pub fn state<T: DeserializeOwned>(&self) -> Result<T> {
+        self.parse_state("state", &self.meta.state)
+    }
+
+    /// `value`, the part `what` (e.g. `"state.agent"`) of this checkpoint's
+    /// state, as `T`; errors as [`Self::state`]'s.
+    pub fn parse_state<T: DeserializeOwned>(&self, what: &str, value: &serde_json::Value) -> Result<T> {
+        crate::util::from_json_value(value).map_err(|e| NlbacError::checkpoint(&self.path, format!("metadata `{what}`: {e}")))
     }
 
     /// The tensor called `name`, whatever its shape, if present.

@@ -1,10 +1,25 @@
-//! Small file-system helpers shared by the writers.
+//! Small helpers shared by the writers and readers of files.
 
 use std::io::Write;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use serde::de::DeserializeOwned;
+
 use crate::error::{NlbacError, Result};
+
+/// `T` from the JSON `value`; the error names the field it failed at
+/// ("`rng.stream`: invalid type: ..."; serde's own message when it is the
+/// whole value, e.g. "missing field `episode`").
+pub(crate) fn from_json_value<T: DeserializeOwned>(value: &serde_json::Value) -> std::result::Result<T, String> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        if e.path().iter().next().is_none() {
+            e.inner().to_string()
+        } else {
+            format!("`{}`: {}", e.path(), e.inner())
+        }
+    })
+}
 
 /// Distinguishes the temporary files of concurrent writes within a process.
 static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);

@@ -9,7 +9,9 @@ use std::process::Command;
 use candle_core::{DType, Device, Tensor};
 use nlbac::checkpoint::{self, Checkpoint, CheckpointMeta, FORMAT_VERSION};
 use nlbac::provenance::Numerics;
+use nlbac::rng::SeedRng;
 use nlbac::NlbacError;
+use rand::RngCore;
 use serde_json::json;
 
 // ---------------------------------------------------------------------------
@@ -118,7 +120,10 @@ fn bits(t: &Tensor) -> Vec<u64> {
         DType::F32 => flat.to_vec1::<f32>().unwrap().iter().map(|x| u64::from(x.to_bits())).collect(),
         DType::F64 => flat.to_vec1::<f64>().unwrap().iter().map(|x| x.to_bits()).collect(),
         DType::I64 => flat.to_vec1::<i64>().unwrap().iter().map(|&x| x as u64).collect(),
+        DType::I32 => flat.to_vec1::<i32>().unwrap().iter().map(|&x| x as u64).collect(),
+        DType::I16 => flat.to_vec1::<i16>().unwrap().iter().map(|&x| x as u64).collect(),
         DType::U32 => flat.to_vec1::<u32>().unwrap().iter().map(|&x| u64::from(x)).collect(),
+        DType::U8 => flat.to_vec1::<u8>().unwrap().iter().map(|&x| u64::from(x)).collect(),
         other => panic!("unexpected dtype {other:?}"),
     }
 }
@@ -633,4 +638,125 @@ fn python_safetensors_reads_the_checkpoint() {
     // Python's JSON reading of `config` agrees with ours (its floats are short).
     assert_eq!(report["parsed"]["config"], sample_meta().config);
     assert_eq!(report["parsed"]["state"]["u64_max"].as_u64(), Some(u64::MAX));
+}
+
+// ---------------------------------------------------------------------------
+// RNG state (`nlbac::rng::stored`)
+// ---------------------------------------------------------------------------
+
+/// The hex form checkpoints held before rand_chacha's serde form.
+fn hex_form(rng: &SeedRng) -> serde_json::Value {
+    let seed: String = rng.get_seed().iter().map(|b| format!("{b:02x}")).collect();
+    json!({ "seed": seed, "stream": rng.get_stream(), "word_pos": rng.get_word_pos().to_string() })
+}
+
+fn next_draws(rng: &mut SeedRng) -> (Vec<u64>, Vec<f32>) {
+    ((0..50).map(|_| rng.next_u64()).collect(), nlbac::rng::standard_normal_f32(rng, 50))
+}
+
+/// New checkpoints hold rand_chacha's own serde form; the old hex form and
+/// the serde form of one generator restore the same generator, which
+/// continues the stream exactly where the saved one stopped.
+#[test]
+fn rng_state_in_either_form_continues_the_same_stream() {
+    for stream in [0, 5] {
+        let mut rng = nlbac::rng::seeded(7);
+        rng.set_stream(stream);
+        let _ = next_draws(&mut rng);
+        let _ = rng.next_u32(); // an odd word position
+        let serde_form = nlbac::rng::stored::serialize(&rng, serde_json::value::Serializer).unwrap();
+        assert_eq!(serde_form, serde_json::to_value(&rng).unwrap(), "rand_chacha's own serde form");
+        assert!(serde_form["seed"].is_array() && serde_form["word_pos"].is_u64());
+        let mut from_serde: SeedRng = nlbac::rng::stored::deserialize(&serde_form).unwrap();
+        let mut from_hex: SeedRng = nlbac::rng::stored::deserialize(&hex_form(&rng)).unwrap();
+        assert_eq!(from_serde, rng);
+        assert_eq!(from_hex, rng);
+        let expected = next_draws(&mut rng);
+        assert_eq!(next_draws(&mut from_serde), expected);
+        assert_eq!(next_draws(&mut from_hex), expected);
+    }
+}
+
+/// Two real checkpoints of one seed-0 PPO-Lag run at the same word position,
+/// one per form (`checkpoints/` holds the hex form,
+/// `tests/data/ppo_lag_before_issue22.safetensors` the serde form), restore
+/// the same generator.
+#[test]
+fn shipped_rng_states_of_both_forms_restore_the_same_generator() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let rng_of = |file: &str| checkpoint::load(&root.join(file)).unwrap().meta.state["rng"].clone();
+    let (hex, serde_form) = (rng_of("checkpoints/ppo-lag__car-following__s0.safetensors"), rng_of("tests/data/ppo_lag_before_issue22.safetensors"));
+    assert!(hex["seed"].is_string() && serde_form["seed"].is_array(), "{hex} {serde_form}");
+    let (mut a, mut b): (SeedRng, SeedRng) = (nlbac::rng::stored::deserialize(&hex).unwrap(), nlbac::rng::stored::deserialize(&serde_form).unwrap());
+    assert_eq!(a, b);
+    assert_eq!(a.get_seed(), nlbac::rng::seeded(0).get_seed());
+    assert_eq!(next_draws(&mut a), next_draws(&mut b));
+}
+
+#[test]
+fn bad_rng_states_are_one_line_errors_naming_the_field() {
+    let rng = nlbac::rng::seeded(3);
+    let mut cases: Vec<(serde_json::Value, Vec<&str>)> = Vec::new();
+    let mut v = hex_form(&rng);
+    v["seed"] = "00ff".into();
+    cases.push((v, vec!["64 hex digits"]));
+    let mut v = hex_form(&rng);
+    v["seed"] = "zz".repeat(32).into();
+    cases.push((v, vec!["not hex"]));
+    let mut v = hex_form(&rng);
+    v["word_pos"] = "12x".into();
+    cases.push((v, vec!["`word_pos`", "12x"]));
+    let mut v = serde_json::to_value(&rng).unwrap();
+    v.as_object_mut().unwrap().remove("stream");
+    cases.push((v, vec!["missing field `stream`"]));
+    let mut v = serde_json::to_value(&rng).unwrap();
+    v["seed"] = json!([1, 2, 3]);
+    cases.push((v, vec!["`seed`"]));
+    cases.push((json!(null), vec!["RNG state"]));
+    for (v, needles) in cases {
+        let err = nlbac::rng::stored::deserialize(&v).unwrap_err().to_string();
+        assert!(err.starts_with("RNG state: ") && !err.contains('\n'), "{err}");
+        for n in needles {
+            assert!(err.contains(n), "expected {n:?} in {err}");
+        }
+    }
+}
+
+/// All seven supported dtypes round-trip through candle's safetensors views;
+/// others are refused on save, and on load (a file from another writer).
+#[test]
+fn every_supported_dtype_round_trips_and_others_are_refused() {
+    let dir = test_dir("dtypes");
+    let dev = Device::Cpu;
+    let tensors: Vec<(String, Tensor)> = vec![
+        ("f32".into(), Tensor::from_slice(&[1.5f32, -0.0], 2, &dev).unwrap()),
+        ("f64".into(), Tensor::from_slice(&[TRICKY_F64[0], 5e-324], 2, &dev).unwrap()),
+        ("i64".into(), Tensor::from_slice(&[i64::MIN, i64::MAX], 2, &dev).unwrap()),
+        ("i32".into(), Tensor::from_slice(&[i32::MIN, 7], 2, &dev).unwrap()),
+        ("i16".into(), Tensor::from_slice(&[i16::MIN, i16::MAX], 2, &dev).unwrap()),
+        ("u32".into(), Tensor::from_slice(&[0u32, u32::MAX], 2, &dev).unwrap()),
+        ("u8".into(), Tensor::from_slice(&[0u8, 255], 2, &dev).unwrap()),
+        // A transposed (non-contiguous) view is stored in its logical order.
+        ("t".into(), Tensor::from_slice(&[1f32, 2., 3., 4., 5., 6.], (2, 3), &dev).unwrap().t().unwrap()),
+    ];
+    let path = dir.join("dtypes.safetensors");
+    checkpoint::save(&path, &sample_meta(), &tensors).unwrap();
+    let ck = checkpoint::load(&path).unwrap();
+    for (name, t) in &tensors {
+        let got = ck.tensor(name, t.dims()).unwrap();
+        assert_eq!((got.dtype(), bits(&got)), (t.dtype(), bits(t)), "{name}");
+    }
+
+    let bf16 = vec![("w".to_string(), Tensor::from_slice(&[1f32, 2.], 2, &dev).unwrap().to_dtype(DType::BF16).unwrap())];
+    let msg = checkpoint::save(&path, &sample_meta(), &bf16).unwrap_err().to_string();
+    assert_contains(&msg, &["`w`", "BF16", "not supported"]);
+    assert!(checkpoint::load(&path).is_ok(), "the refused save left the file as it was");
+
+    // A BF16 tensor under a valid nlbac header (another writer).
+    let bytes = fs::read(save_sample(&dir)).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let foreign = dir.join("bf16.safetensors");
+    fs::write(&foreign, safetensors::serialize([("w", &bf16[0].1)], header.metadata().clone()).unwrap()).unwrap();
+    let msg = checkpoint::load(&foreign).unwrap_err().to_string();
+    assert_contains(&msg, &["bf16.safetensors", "`w`", "unsupported dtype BF16"]);
 }

@@ -7,10 +7,11 @@ use std::path::{Path, PathBuf};
 use nlbac::algo::nlbac::switch::{Acting, BackupSwitch, NeverSwitch};
 use nlbac::algo::nlbac::train::{check_switch, task_setup};
 use nlbac::algo::nlbac::{NlbacConfig, NlbacTrainer};
-use nlbac::algo::registry::{load_controller, resolve_config};
+use nlbac::algo::registry::{load_controller, resolve_config, resume_run};
 use nlbac::checkpoint;
 use nlbac::cli::eval::evaluate;
 use nlbac::env::{make_env, Step};
+use nlbac::rng::SeedRng;
 use nlbac::task::car_following::{CarFollowingSwitch, CarFollowingSwitchConfig};
 use nlbac::task::MaskConvention;
 
@@ -197,12 +198,16 @@ fn the_checkpoint_records_the_switching_rule() {
 }
 
 /// Every shipped checkpoint (NLBAC's in the config layout before the task
-/// seam) loads and evaluates to the numbers the code before the refactor
-/// printed (`nlbac eval --checkpoint F --episodes 2 --seed 5` at e5fc524, on
-/// an AVX2 machine; another CPU kind may differ in the last digits).
+/// seam, all with the RNG state in the hex form of before rand_chacha's serde)
+/// loads and evaluates to the numbers the code before the refactor printed
+/// (`nlbac eval --checkpoint F --episodes 2 --seed 5` at e5fc524, on an AVX2
+/// machine; another CPU kind may differ in the last digits). The list is
+/// every file of `checkpoints/`; run checkpoints under
+/// `experiments/results*/<algo>/s<seed>/` (none is committed) load and
+/// evaluate too.
 #[test]
 fn shipped_checkpoints_evaluate_as_before_the_refactor() {
-    for (algo, reward_mean, violations_mean) in [
+    let expected = [
         ("cpo", -0.0450901351362204, 22.0),
         ("lac", 54.589121584158754, 4.0),
         ("mbppo-lag", -0.0735625112264996, 0.0),
@@ -210,11 +215,88 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
         ("ppo-lag", 70.62809512631077, 0.0),
         ("sac-rcbf", 71.90673141450613, 0.0),
         ("trpo-lag", -0.0578566759614645, 23.0),
-    ] {
+    ];
+    let mut shipped: Vec<String> = std::fs::read_dir(root().join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".safetensors"))
+        .collect();
+    shipped.sort();
+    let listed: Vec<String> = expected.iter().map(|(algo, ..)| format!("{algo}__car-following__s0.safetensors")).collect();
+    assert_eq!(shipped, listed, "every file of checkpoints/ is checked");
+    for (algo, reward_mean, violations_mean) in expected {
         let path = root().join(format!("checkpoints/{algo}__car-following__s0.safetensors"));
+        assert!(checkpoint::load(&path).unwrap().meta.state["rng"]["seed"].is_string(), "{algo}: the old RNG form");
         let s = evaluate(&path, 2, 5, false, &mut std::io::sink()).unwrap()["summary"].clone();
         let r = s["reward_mean"].as_f64().unwrap();
         assert!((r - reward_mean).abs() <= 1e-9 * reward_mean.abs().max(1.0), "{algo}: reward {r} vs {reward_mean}");
         assert_eq!(s["violations_mean"].as_f64().unwrap(), violations_mean, "{algo}");
     }
+    for results in std::fs::read_dir(root().join("experiments")).unwrap().map(|e| e.unwrap().path()) {
+        if !results.file_name().unwrap().to_string_lossy().starts_with("results") || !results.is_dir() {
+            continue;
+        }
+        for run in std::fs::read_dir(&results).unwrap().flat_map(|algo| std::fs::read_dir(algo.unwrap().path()).into_iter().flatten()) {
+            let path = run.unwrap().path().join("checkpoint.safetensors");
+            if path.is_file() {
+                let s = evaluate(&path, 1, 5, false, &mut std::io::sink()).unwrap()["summary"].clone();
+                assert!(s["reward_mean"].as_f64().unwrap().is_finite(), "{}", path.display());
+            }
+        }
+    }
+}
+
+/// The shipped files that need no side file (on-policy methods, MBPPO-Lag)
+/// resume, with their run state typed and the RNG in the old hex form, and
+/// the resumed episode is the same when the file's RNG state is first
+/// rewritten in rand_chacha's serde form (what this build writes). A missing
+/// or malformed state field is a one-line error naming the file and the field.
+#[test]
+fn shipped_checkpoints_resume_from_either_rng_form() {
+    let dir = std::env::temp_dir().join(format!("nlbac-seam-resume-{}", std::process::id()));
+    let episode = |algo: &str, run_dir: &Path, ck: &checkpoint::Checkpoint| {
+        let mut run = resume_run(algo, "car-following", &ck.meta.config, run_dir)?;
+        let row = run.run_episode(&mut |_, _| {})?.row;
+        Ok::<_, nlbac::NlbacError>(row.0.into_iter().filter(|(k, _)| !k.ends_with("_second") && !k.ends_with("_seconds")).collect::<Vec<_>>())
+    };
+    // Rewrite the checkpoint of `src` into `run_dir` with its state edited.
+    let rewrite = |src: &checkpoint::Checkpoint, run_dir: &Path, edit: &dyn Fn(&mut serde_json::Value)| {
+        std::fs::create_dir_all(run_dir).unwrap();
+        let mut meta = src.meta.clone();
+        edit(&mut meta.state);
+        let tensors: Vec<_> = src.names().map(|n| (n.to_string(), src.get(n).unwrap().clone())).collect();
+        checkpoint::save(&run_dir.join("checkpoint.safetensors"), &meta, &tensors).unwrap();
+    };
+    for algo in ["cpo", "ppo-lag", "trpo-lag", "mbppo-lag"] {
+        let ck = checkpoint::load(&root().join(format!("checkpoints/{algo}__car-following__s0.safetensors"))).unwrap();
+        let (hex, serde_form) = (dir.join(format!("{algo}-hex")), dir.join(format!("{algo}-serde")));
+        rewrite(&ck, &hex, &|_| {});
+        rewrite(&ck, &serde_form, &|state| {
+            let rng: SeedRng = nlbac::rng::stored::deserialize(&state["rng"]).unwrap();
+            state["rng"] = serde_json::to_value(&rng).unwrap();
+        });
+        assert!(checkpoint::load(&serde_form.join("checkpoint.safetensors")).unwrap().meta.state["rng"]["seed"].is_array());
+        let (a, b) = (episode(algo, &hex, &ck).unwrap(), episode(algo, &serde_form, &ck).unwrap());
+        assert_eq!(a, b, "{algo}: the episode after resuming");
+        assert!(a.iter().any(|(k, v)| k == "episode" && v == "200"), "{algo}: {a:?}");
+    }
+    let ck = checkpoint::load(&root().join("checkpoints/ppo-lag__car-following__s0.safetensors")).unwrap();
+    let bad = dir.join("bad");
+    for (edit, needles) in [
+        (
+            &(|s: &mut serde_json::Value| drop(s.as_object_mut().unwrap().remove("episode"))) as &dyn Fn(&mut serde_json::Value),
+            &["missing field `episode`"][..],
+        ),
+        (&|s: &mut serde_json::Value| s["updates"] = "many".into(), &["`updates`", "invalid type"]),
+        (&|s: &mut serde_json::Value| s["rng"]["stream"] = (-1).into(), &["`rng`", "RNG state", "stream"]),
+        (&|s: &mut serde_json::Value| s["rng"]["seed"] = "abc".into(), &["`rng`", "64 hex digits"]),
+    ] {
+        rewrite(&ck, &bad, edit);
+        let err = episode("ppo-lag", &bad, &ck).unwrap_err().to_string();
+        assert!(!err.contains('\n') && err.contains(&bad.join("checkpoint.safetensors").display().to_string()), "{err}");
+        for n in needles {
+            assert!(err.contains(n), "expected {n:?} in {err}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -26,6 +26,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{Tensor, Var};
 use rand::Rng;
+use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use super::config::LacConfig;
@@ -37,7 +38,7 @@ use crate::algo::Controller;
 use crate::buffer::ReplayMemory;
 use crate::checkpoint::Checkpoint;
 use crate::env::{Env, Step};
-use crate::error::{NlbacError, Result};
+use crate::error::Result;
 use crate::nn::ops::relu;
 use crate::nn::{soft_update, Init, Mlp, Parameterized, TanhGaussianPolicy};
 use crate::optim::{Adam, AdamConfig};
@@ -104,6 +105,18 @@ impl Parameterized for LyapunovCritic {
     fn named_vars(&self) -> Vec<(String, Var)> {
         self.net.named_vars()
     }
+}
+
+/// The agent's part of a LAC checkpoint's state.
+#[derive(Serialize, Deserialize)]
+struct AgentState {
+    updates: u64,
+    alpha: f32,
+    lambda: f32,
+    /// The step training started at (`null` before).
+    training_start: Option<u64>,
+    /// Learning rates of the policy, temperature and Lyapunov optimizers.
+    lr: [f64; 3],
 }
 
 /// The LAC agent.
@@ -307,12 +320,12 @@ impl OffPolicyAgent for LacAgent {
     }
 
     fn scalar_state(&self) -> Value {
-        json!({
-            "updates": self.updates,
-            "alpha": self.actor.alpha,
-            "lambda": self.lambda,
-            "training_start": self.training_start,
-            "lr": [self.actor.policy_opt.config().lr, self.actor.alpha_opt.config().lr, self.lyapunov_opt.config().lr],
+        json!(AgentState {
+            updates: self.updates,
+            alpha: self.actor.alpha,
+            lambda: self.lambda,
+            training_start: self.training_start,
+            lr: [self.actor.policy_opt.config().lr, self.actor.alpha_opt.config().lr, self.lyapunov_opt.config().lr],
         })
     }
 
@@ -330,18 +343,15 @@ impl OffPolicyAgent for LacAgent {
         for opt in [&mut self.actor.policy_opt, &mut self.actor.alpha_opt, &mut self.lyapunov_opt, &mut self.lambda_opt] {
             opt.import("optim", &lookup)?;
         }
-        let missing = |k: &str| NlbacError::checkpoint(&path, format!("agent state lacks `{k}`"));
-        self.updates = state.get("updates").and_then(Value::as_u64).ok_or_else(|| missing("updates"))?;
-        self.actor.alpha = state.get("alpha").and_then(Value::as_f64).ok_or_else(|| missing("alpha"))? as f32;
-        self.lambda = state.get("lambda").and_then(Value::as_f64).ok_or_else(|| missing("lambda"))? as f32;
-        self.training_start = state.get("training_start").and_then(Value::as_u64);
-        let lr: Vec<f64> = state.get("lr").and_then(Value::as_array).map(|a| a.iter().filter_map(Value::as_f64).collect()).ok_or_else(|| missing("lr"))?;
-        if lr.len() != 3 {
-            return Err(missing("lr (3 rates)"));
-        }
-        self.actor.policy_opt.set_lr(lr[0]);
-        self.actor.alpha_opt.set_lr(lr[1]);
-        self.lyapunov_opt.set_lr(lr[2]);
+        let state: AgentState = ck.parse_state("state.agent", state)?;
+        self.updates = state.updates;
+        self.actor.alpha = state.alpha;
+        self.lambda = state.lambda;
+        self.training_start = state.training_start;
+        let [policy_lr, alpha_lr, lyapunov_lr] = state.lr;
+        self.actor.policy_opt.set_lr(policy_lr);
+        self.actor.alpha_opt.set_lr(alpha_lr);
+        self.lyapunov_opt.set_lr(lyapunov_lr);
         Ok(())
     }
 

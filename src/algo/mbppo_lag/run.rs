@@ -50,7 +50,8 @@ use std::time::Instant;
 
 use candle_core::Tensor;
 use rand::Rng;
-use serde_json::{json, Value};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 
 use super::config::MbppoLagConfig;
 use super::imagine::{EnvPool, Imagination};
@@ -87,6 +88,28 @@ struct EpochStats {
     fit: ValueFit,
     imagine_seconds: f64,
     update_seconds: f64,
+}
+
+/// The `state` metadata of an MBPPO-Lag checkpoint.
+#[derive(Serialize, Deserialize)]
+struct RunState {
+    updates: u64,
+    outer_epochs: u64,
+    total_steps: u64,
+    episode: u64,
+    #[serde(with = "crate::rng::stored")]
+    rng: SeedRng,
+    /// Training seconds before this process (0 when absent).
+    #[serde(default)]
+    wall_seconds: f64,
+    /// Steps of the unfinished epoch (`rollout.*` tensors).
+    rollout_steps: usize,
+    /// Real transitions in the model's pool (`pool.*` tensors).
+    pool_rows: usize,
+    /// The actor's scalars ([`ActorUpdate::scalar_state`]).
+    actor: Value,
+    /// The ensemble's scalars ([`Ensemble::state_json`]).
+    model: Value,
 }
 
 /// A training run of MBPPO-Lagrangian.
@@ -349,18 +372,18 @@ impl MbppoLagRun {
     /// Write the checkpoint into `dir` (atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
         let mut meta = CheckpointMeta::for_run(MBPPO_LAG, &self.env_name, self.seed, self.episode, self.total_steps, &self.cfg)?;
-        meta.state = json!({
-            "updates": self.updates,
-            "outer_epochs": self.outer_epochs,
-            "total_steps": self.total_steps,
-            "episode": self.episode,
-            "rng": crate::rng::state_json(&self.rng),
-            "wall_seconds": self.wall_seconds(),
-            "rollout_steps": self.buffer.len(),
-            "pool_rows": self.pool.len(),
-            "actor": self.actor.scalar_state()?,
-            "model": self.model.state_json(),
-        });
+        meta.set_state(&RunState {
+            updates: self.updates,
+            outer_epochs: self.outer_epochs,
+            total_steps: self.total_steps,
+            episode: self.episode,
+            rng: self.rng.clone(),
+            wall_seconds: self.wall_seconds(),
+            rollout_steps: self.buffer.len(),
+            pool_rows: self.pool.len(),
+            actor: self.actor.scalar_state()?,
+            model: self.model.state_json(),
+        })?;
         let mut tensors = self.nets.export()?;
         tensors.extend(self.actor.export()?);
         tensors.extend(self.model.export(MODEL)?);
@@ -378,22 +401,19 @@ impl MbppoLagRun {
         if saved != cfg {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }
+        let state: RunState = ck.state()?;
         let mut run = Self::new(cfg, env, ck.meta.seed)?;
         run.nets.import(&ck)?;
-        let state = &ck.meta.state;
-        let need = |k: &str| state.get(k).ok_or_else(|| NlbacError::checkpoint(&path, format!("state lacks `{k}`")));
-        let count = |k: &str| need(k).and_then(|v| v.as_u64().ok_or_else(|| NlbacError::checkpoint(&path, format!("state `{k}` is not a count"))));
-        let rows = |k: &str| count(k).and_then(|v| usize::try_from(v).map_err(|_| NlbacError::checkpoint(&path, format!("state `{k}` is too large"))));
-        run.actor.import(&ck, need("actor")?)?;
-        run.model.import(&ck, MODEL, need("model")?)?;
-        run.rng = crate::rng::restore_state(need("rng")?, &path.display().to_string())?;
-        run.updates = count("updates")?;
-        run.outer_epochs = count("outer_epochs")?;
-        run.total_steps = count("total_steps")?;
-        run.episode = count("episode")?;
-        run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
-        run.buffer.import(&ck, ROLLOUT, rows("rollout_steps")?)?;
-        run.pool.import(&ck, POOL, rows("pool_rows")?)?;
+        run.actor.import(&ck, &state.actor)?;
+        run.model.import(&ck, MODEL, &state.model)?;
+        run.rng = state.rng;
+        run.updates = state.updates;
+        run.outer_epochs = state.outer_epochs;
+        run.total_steps = state.total_steps;
+        run.episode = state.episode;
+        run.wall_before = state.wall_seconds;
+        run.buffer.import(&ck, ROLLOUT, state.rollout_steps)?;
+        run.pool.import(&ck, POOL, state.pool_rows)?;
         if run.pool.len() as u64 != run.total_steps {
             return Err(NlbacError::checkpoint(&path, format!("the pool holds {} transitions but the run took {} steps", run.pool.len(), run.total_steps)));
         }

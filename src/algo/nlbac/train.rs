@@ -27,7 +27,8 @@ use std::time::Instant;
 
 use candle_core::Tensor;
 use rand::Rng;
-use serde_json::{json, Value};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 
 use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
 use super::config::{NlbacConfig, NodeTime, WarmupActions};
@@ -43,6 +44,26 @@ use crate::task::{MaskConvention, NlbacTaskParts};
 
 /// The algorithm name written into checkpoints.
 pub const ALGO: &str = "nlbac";
+
+/// The `state` metadata of an NLBAC checkpoint (the keys every NLBAC
+/// checkpoint has had).
+#[derive(Serialize, Deserialize)]
+struct RunState {
+    /// The agent's scalars (multipliers, counters, ...), which
+    /// [`NlbacAgent::import_all`] reads.
+    agent: Value,
+    total_steps: u64,
+    episode: u64,
+    #[serde(with = "crate::rng::stored")]
+    rng: SeedRng,
+    /// Training seconds before this process (0 when absent).
+    #[serde(default)]
+    wall_seconds: f64,
+    /// The switching rule's description ([`BackupSwitch::describe`]);
+    /// absent in checkpoints from before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    switch: Option<Value>,
+}
 /// File names inside a run directory.
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 /// Side file of the primary replay memory.
@@ -383,14 +404,14 @@ impl NlbacTrainer {
         let mut meta = self.meta()?;
         self.memory.save(&dir.join(MEMORY_FILE), &meta)?;
         self.node_memory.save(&dir.join(NODE_MEMORY_FILE), &meta)?;
-        meta.state = json!({
-            "agent": self.agent.scalar_state(),
-            "total_steps": self.total_steps,
-            "episode": self.episode,
-            "rng": crate::rng::state_json(&self.rng),
-            "wall_seconds": self.wall_seconds(),
-            "switch": self.switch.describe(),
-        });
+        meta.set_state(&RunState {
+            agent: self.agent.scalar_state(),
+            total_steps: self.total_steps,
+            episode: self.episode,
+            rng: self.rng.clone(),
+            wall_seconds: self.wall_seconds(),
+            switch: Some(self.switch.describe()),
+        })?;
         checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
     }
 
@@ -405,19 +426,19 @@ impl NlbacTrainer {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }
         check_switch(&ck, parts.switch.as_ref())?;
+        let state: RunState = ck.state()?;
         let mut run = Self::new(cfg, env, parts, ck.meta.seed)?;
         run.agent.import_all(&ck)?;
-        let state = &ck.meta.state;
-        run.rng = crate::rng::restore_state(state.get("rng").unwrap_or(&Value::Null), &path.display().to_string())?;
-        run.total_steps = state.get("total_steps").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `total_steps`"))?;
-        run.episode = state.get("episode").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "state lacks `episode`"))?;
+        run.rng = state.rng;
+        run.total_steps = state.total_steps;
+        run.episode = state.episode;
         if let Some(gym) = run.gym_warmup.as_mut() {
             // The sampler is a function of the seed alone: replay the draws taken.
             for _ in 0..run.total_steps.min(run.agent.config().start_steps) {
                 gym.sample();
             }
         }
-        run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
+        run.wall_before = state.wall_seconds;
         let dims = TransitionDims { obs: run.agent.spec().obs_dim, act: run.agent.spec().act_dim, lyapunov: run.agent.spec().lyapunov_dim };
         let capacity = run.agent.config().replay_capacity;
         for file in [MEMORY_FILE, NODE_MEMORY_FILE] {
@@ -432,8 +453,8 @@ impl NlbacTrainer {
 /// Check that `switch` is the rule the checkpoint `ck` was trained with
 /// (checkpoints from before the record was kept pass).
 pub fn check_switch(ck: &checkpoint::Checkpoint, switch: &dyn BackupSwitch) -> Result<()> {
-    match ck.meta.state.get("switch") {
-        Some(saved) if *saved != switch.describe() => Err(NlbacError::checkpoint(
+    match ck.state::<RunState>()?.switch {
+        Some(saved) if saved != switch.describe() => Err(NlbacError::checkpoint(
             &ck.path,
             format!("was trained with the switching rule {saved}, not {}; build the controller with that rule", switch.describe()),
         )),

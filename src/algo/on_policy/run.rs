@@ -19,7 +19,7 @@
 //! one normal per action dimension and step. Updates draw nothing.
 //!
 //! Checkpoints (after any episode) hold the networks, every optimizer state,
-//! the actor's scalars, the RNG state (`rng::state_json`: seed, stream, word
+//! the actor's scalars, the RNG state (rand_chacha's serde, [`crate::rng::stored`]: seed, stream, word
 //! position), the counters, the normaliser's statistics (`obs_norm.*`) and,
 //! when an epoch is under way, the epoch's finished episodes (`rollout.*`
 //! tensors in the same file), so a resumed run continues bit for bit. No side
@@ -38,7 +38,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use candle_core::Tensor;
-use serde_json::{json, Value};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 
 use super::actor::ActorUpdate;
 use super::buffer::RolloutBuffer;
@@ -58,6 +59,23 @@ pub use crate::algo::nlbac::train::CHECKPOINT_FILE;
 
 /// Checkpoint prefix of the epoch's stored experience.
 const ROLLOUT: &str = "rollout";
+
+/// The `state` metadata of an on-policy checkpoint.
+#[derive(Serialize, Deserialize)]
+struct RunState {
+    updates: u64,
+    total_steps: u64,
+    episode: u64,
+    #[serde(with = "crate::rng::stored")]
+    rng: SeedRng,
+    /// Training seconds before this process (0 when absent).
+    #[serde(default)]
+    wall_seconds: f64,
+    /// Steps of the unfinished epoch (`rollout.*` tensors).
+    rollout_steps: usize,
+    /// The actor's scalars ([`ActorUpdate::scalar_state`]).
+    actor: Value,
+}
 
 /// A training run of one on-policy method.
 pub struct OnPolicyRun<A: ActorUpdate> {
@@ -189,15 +207,15 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
     /// Write the checkpoint into `dir` (atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
         let mut meta = CheckpointMeta::for_run(A::ALGO, &self.env_name, self.seed, self.episode, self.total_steps, &self.cfg)?;
-        meta.state = json!({
-            "updates": self.updates,
-            "total_steps": self.total_steps,
-            "episode": self.episode,
-            "rng": crate::rng::state_json(&self.rng),
-            "wall_seconds": self.wall_seconds(),
-            "rollout_steps": self.buffer.len(),
-            "actor": self.actor.scalar_state()?,
-        });
+        meta.set_state(&RunState {
+            updates: self.updates,
+            total_steps: self.total_steps,
+            episode: self.episode,
+            rng: self.rng.clone(),
+            wall_seconds: self.wall_seconds(),
+            rollout_steps: self.buffer.len(),
+            actor: self.actor.scalar_state()?,
+        })?;
         let mut tensors = self.nets.export()?;
         tensors.extend(self.actor.export()?);
         tensors.extend(self.buffer.export(ROLLOUT)?);
@@ -213,19 +231,16 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         if saved != cfg {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }
+        let state: RunState = ck.state()?;
         let mut run = Self::new(cfg, env, ck.meta.seed)?;
         run.nets.import(&ck)?;
-        let state = &ck.meta.state;
-        let need = |k: &str| state.get(k).ok_or_else(|| NlbacError::checkpoint(&path, format!("state lacks `{k}`")));
-        let count = |k: &str| need(k).and_then(|v| v.as_u64().ok_or_else(|| NlbacError::checkpoint(&path, format!("state `{k}` is not a count"))));
-        run.actor.import(&ck, need("actor")?)?;
-        run.rng = crate::rng::restore_state(need("rng")?, &path.display().to_string())?;
-        run.updates = count("updates")?;
-        run.total_steps = count("total_steps")?;
-        run.episode = count("episode")?;
-        run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
-        let rollout = usize::try_from(count("rollout_steps")?).map_err(|_| NlbacError::checkpoint(&path, "state `rollout_steps` is too large"))?;
-        run.buffer.import(&ck, ROLLOUT, rollout)?;
+        run.actor.import(&ck, &state.actor)?;
+        run.rng = state.rng;
+        run.updates = state.updates;
+        run.total_steps = state.total_steps;
+        run.episode = state.episode;
+        run.wall_before = state.wall_seconds;
+        run.buffer.import(&ck, ROLLOUT, state.rollout_steps)?;
         Ok(run)
     }
 }

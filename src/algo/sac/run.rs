@@ -29,8 +29,8 @@ use std::time::Instant;
 
 use candle_core::Tensor;
 use serde::de::DeserializeOwned;
-use serde::Serialize;
-use serde_json::{json, Value};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 
 use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE};
 use crate::algo::{Controller, EpisodeRecord, EpisodeTotals, TrainingRun};
@@ -105,6 +105,20 @@ pub trait OffPolicyAgent: Sized {
     fn import_all(&mut self, ck: &Checkpoint, state: &Value) -> Result<()>;
     /// The trained controller (evaluation, `nlbac act`).
     fn into_controller(self) -> Result<Box<dyn Controller>>;
+}
+
+/// The `state` metadata of an off-policy checkpoint.
+#[derive(Serialize, Deserialize)]
+struct RunState {
+    /// The agent's scalars ([`OffPolicyAgent::scalar_state`]).
+    agent: Value,
+    total_steps: u64,
+    episode: u64,
+    #[serde(with = "crate::rng::stored")]
+    rng: SeedRng,
+    /// Training seconds before this process (0 when absent).
+    #[serde(default)]
+    wall_seconds: f64,
 }
 
 /// A training run of one off-policy agent.
@@ -231,13 +245,13 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
     pub fn save(&self, dir: &Path) -> Result<()> {
         let mut meta = self.meta()?;
         self.memory.save(&dir.join(MEMORY_FILE), &meta)?;
-        meta.state = json!({
-            "agent": self.agent.scalar_state(),
-            "total_steps": self.total_steps,
-            "episode": self.episode,
-            "rng": crate::rng::state_json(&self.rng),
-            "wall_seconds": self.wall_seconds(),
-        });
+        meta.set_state(&RunState {
+            agent: self.agent.scalar_state(),
+            total_steps: self.total_steps,
+            episode: self.episode,
+            rng: self.rng.clone(),
+            wall_seconds: self.wall_seconds(),
+        })?;
         checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
     }
 
@@ -251,15 +265,13 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
         if saved != cfg {
             return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
         }
+        let state: RunState = ck.state()?;
         let mut run = Self::new(cfg, env, ck.meta.seed)?;
-        let state = &ck.meta.state;
-        let need = |k: &str| state.get(k).ok_or_else(|| NlbacError::checkpoint(&path, format!("state lacks `{k}`")));
-        let count = |k: &str| need(k).and_then(|v| v.as_u64().ok_or_else(|| NlbacError::checkpoint(&path, format!("state `{k}` is not a count"))));
-        run.agent.import_all(&ck, need("agent")?)?;
-        run.rng = crate::rng::restore_state(need("rng")?, &path.display().to_string())?;
-        run.total_steps = count("total_steps")?;
-        run.episode = count("episode")?;
-        run.wall_before = state.get("wall_seconds").and_then(Value::as_f64).unwrap_or(0.0);
+        run.agent.import_all(&ck, &state.agent)?;
+        run.rng = state.rng;
+        run.total_steps = state.total_steps;
+        run.episode = state.episode;
+        run.wall_before = state.wall_seconds;
         let side_path = dir.join(MEMORY_FILE);
         checkpoint::check_side_file(&side_path, &ck.meta)?;
         run.memory = ReplayMemory::load(&side_path, run.dims, A::replay_capacity(run.agent.config()))?;
@@ -312,7 +324,6 @@ pub fn load_controller<A: OffPolicyAgent>(ck: &Checkpoint) -> Result<(Box<dyn Co
     let cfg = parse_config::<A>(&ck.meta.config).map_err(|e| NlbacError::checkpoint(&ck.path, format!("its {} config does not parse: {e}", A::ALGO)))?;
     let env = crate::env::make_env(&ck.meta.env)?;
     let mut agent = A::new(cfg, env.as_ref(), &mut seeded(0))?;
-    let state = ck.meta.state.get("agent").ok_or_else(|| NlbacError::checkpoint(&ck.path, "metadata state lacks `agent`"))?;
-    agent.import_all(ck, state)?;
+    agent.import_all(ck, &ck.state::<RunState>()?.agent)?;
     Ok((agent.into_controller()?, env))
 }

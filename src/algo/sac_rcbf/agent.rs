@@ -25,6 +25,7 @@ use std::collections::BTreeMap;
 
 use candle_core::Tensor;
 use rand::Rng;
+use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use super::config::{RcbfMode, SacRcbfConfig};
@@ -45,6 +46,16 @@ pub const SAC_RCBF: &str = "sac-rcbf";
 
 /// Checkpoint prefix of the safety layer.
 const SAFETY: &str = "safety";
+
+/// The agent's part of a SAC-RCBF checkpoint's state.
+#[derive(Serialize, Deserialize)]
+struct AgentState {
+    updates: u64,
+    episode: u64,
+    alpha: f32,
+    /// The safety layer's scalars ([`SafetyLayer::scalar_state`]).
+    safety: Value,
+}
 
 /// The SAC-RCBF agent.
 pub struct SacRcbfAgent {
@@ -264,12 +275,7 @@ impl OffPolicyAgent for SacRcbfAgent {
     }
 
     fn scalar_state(&self) -> Value {
-        json!({
-            "updates": self.updates,
-            "episode": self.episode,
-            "alpha": self.actor.alpha,
-            "safety": self.safety.scalar_state(),
-        })
+        json!(AgentState { updates: self.updates, episode: self.episode, alpha: self.actor.alpha, safety: self.safety.scalar_state() })
     }
 
     fn import_all(&mut self, ck: &Checkpoint, state: &Value) -> Result<()> {
@@ -284,11 +290,11 @@ impl OffPolicyAgent for SacRcbfAgent {
         for opt in [&mut self.critic.opt, &mut self.actor.policy_opt, &mut self.actor.alpha_opt] {
             opt.import("optim", &lookup)?;
         }
-        let missing = |k: &str| NlbacError::checkpoint(&path, format!("agent state lacks `{k}`"));
-        self.updates = state.get("updates").and_then(Value::as_u64).ok_or_else(|| missing("updates"))?;
-        self.episode = state.get("episode").and_then(Value::as_u64).ok_or_else(|| missing("episode"))?;
-        self.actor.alpha = state.get("alpha").and_then(Value::as_f64).ok_or_else(|| missing("alpha"))? as f32;
-        self.safety.import(ck, SAFETY, state.get("safety").ok_or_else(|| missing("safety"))?)
+        let state: AgentState = ck.parse_state("state.agent", state)?;
+        self.updates = state.updates;
+        self.episode = state.episode;
+        self.actor.alpha = state.alpha;
+        self.safety.import(ck, SAFETY, &state.safety)
     }
 
     fn into_controller(self) -> Result<Box<dyn Controller>> {
