@@ -64,6 +64,7 @@ struct RunState {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     switch: Option<Value>,
 }
+
 /// File names inside a run directory.
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 /// Side file of the primary replay memory.
@@ -451,7 +452,8 @@ impl NlbacTrainer {
 }
 
 /// Check that `switch` is the rule the checkpoint `ck` was trained with
-/// (checkpoints from before the record was kept pass).
+/// (checkpoints from before the record was kept pass; a run state that does
+/// not parse is an error).
 pub fn check_switch(ck: &checkpoint::Checkpoint, switch: &dyn BackupSwitch) -> Result<()> {
     match ck.state::<RunState>()?.switch {
         Some(saved) if saved != switch.describe() => Err(NlbacError::checkpoint(
