@@ -11,7 +11,7 @@
 pub mod agent;
 pub mod config;
 pub mod controller;
-mod persist;
+pub mod persist;
 pub mod switch;
 pub mod train;
 

@@ -10,17 +10,42 @@
 //! and each learned constraint's training state under `constraint.<name>.`
 //! ([`crate::constraint::LearnedConstraint::export_state`]).
 //! Scalars that must survive exactly (counters, multipliers, penalty,
-//! temperatures) go in the metadata `state` as JSON numbers.
+//! temperatures) go in the metadata `state.agent` as JSON numbers
+//! ([`AgentState`]).
 
 use std::collections::BTreeMap;
 
 use candle_core::Tensor;
-use serde_json::{json, Value};
+use serde::{Deserialize, Serialize};
 
 use super::agent::NlbacAgent;
 use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};
 use crate::nn::Parameterized;
+
+/// The agent's scalar state in a checkpoint (`state.agent`), with the keys
+/// every NLBAC checkpoint has had.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentState {
+    /// The global update counter.
+    pub updates: u64,
+    /// The shared penalty coefficient.
+    pub penalty: f64,
+    /// The backup's own penalty, with `backup_own_penalty` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backup_penalty: Option<f64>,
+    /// The primary's temperature.
+    pub alpha: f32,
+    /// The backup's temperature.
+    pub backup_alpha: f32,
+    /// The primary's multipliers, in constraint order.
+    pub multipliers: Vec<f64>,
+    /// The backup's multipliers, in the order of its constraints.
+    pub backup_multipliers: Vec<f64>,
+    /// The constraint names, in order (checked on restore).
+    #[serde(default)]
+    pub constraints: Vec<String>,
+}
 
 impl NlbacAgent {
     fn networks(&self) -> Vec<(&'static str, &dyn Parameterized)> {
@@ -103,20 +128,17 @@ impl NlbacAgent {
 
     /// The scalar state (exact JSON numbers); `backup_penalty` only with
     /// `backup_own_penalty`.
-    pub fn scalar_state(&self) -> Value {
-        let mut state = json!({
-            "updates": self.updates,
-            "penalty": self.penalty.0,
-            "alpha": self.primary.actor.alpha,
-            "backup_alpha": self.backup.actor.alpha,
-            "multipliers": self.primary.lagrangian.values(),
-            "backup_multipliers": self.backup.lagrangian.values(),
-            "constraints": self.constraints.iter().map(|c| c.name().to_string()).collect::<Vec<_>>(),
-        });
-        if self.cfg.backup_own_penalty {
-            state["backup_penalty"] = json!(self.backup_penalty.0);
+    pub fn scalar_state(&self) -> AgentState {
+        AgentState {
+            updates: self.updates,
+            penalty: self.penalty.0,
+            backup_penalty: self.cfg.backup_own_penalty.then_some(self.backup_penalty.0),
+            alpha: self.primary.actor.alpha,
+            backup_alpha: self.backup.actor.alpha,
+            multipliers: self.primary.lagrangian.values(),
+            backup_multipliers: self.backup.lagrangian.values(),
+            constraints: self.constraints.iter().map(|c| c.name().to_string()).collect(),
         }
-        state
     }
 
     /// Load only the networks (enough for acting and evaluation).
@@ -129,8 +151,9 @@ impl NlbacAgent {
     }
 
     /// Restore the complete training state written by [`NlbacAgent::export_tensors`]
-    /// and [`NlbacAgent::scalar_state`].
-    pub fn import_all(&mut self, ck: &Checkpoint) -> Result<()> {
+    /// (the tensors of `ck`) and [`NlbacAgent::scalar_state`] (`state`, the
+    /// checkpoint's `state.agent`).
+    pub fn import_all(&mut self, ck: &Checkpoint, state: &AgentState) -> Result<()> {
         self.import_networks(ck)?;
         let path = ck.path.clone();
         let lookup = |name: &str, shape: &[usize]| ck.tensor(name, shape);
@@ -147,30 +170,19 @@ impl NlbacAgent {
         ] {
             opt.import("optim", &lookup)?;
         }
-        let state = ck.meta.state.get("agent").ok_or_else(|| NlbacError::checkpoint(&path, "metadata state lacks `agent`"))?;
-        let num = |k: &str| state.get(k).and_then(Value::as_f64).ok_or_else(|| NlbacError::checkpoint(&path, format!("agent state lacks `{k}`")));
-        let list = |k: &str| -> Result<Vec<f64>> {
-            state
-                .get(k)
-                .and_then(Value::as_array)
-                .map(|a| a.iter().filter_map(Value::as_f64).collect())
-                .ok_or_else(|| NlbacError::checkpoint(&path, format!("agent state lacks `{k}`")))
-        };
-        let names: Vec<String> =
-            state.get("constraints").and_then(Value::as_array).map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect()).unwrap_or_default();
         let ours: Vec<String> = self.constraints.iter().map(|c| c.name().to_string()).collect();
-        if names != ours {
-            return Err(NlbacError::checkpoint(&path, format!("checkpoint was trained with constraints {names:?}, this agent has {ours:?}")));
+        if state.constraints != ours {
+            return Err(NlbacError::checkpoint(&path, format!("checkpoint was trained with constraints {:?}, this agent has {ours:?}", state.constraints)));
         }
-        self.updates = state.get("updates").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&path, "agent state lacks `updates`"))?;
-        self.penalty.0 = num("penalty")?;
+        self.updates = state.updates;
+        self.penalty.0 = state.penalty;
         if self.cfg.backup_own_penalty {
-            self.backup_penalty.0 = num("backup_penalty")?;
+            self.backup_penalty.0 = state.backup_penalty.ok_or_else(|| NlbacError::checkpoint(&path, "agent state lacks `backup_penalty`"))?;
         }
-        self.primary.actor.alpha = num("alpha")? as f32;
-        self.backup.actor.alpha = num("backup_alpha")? as f32;
-        self.primary.lagrangian.set_values(&list("multipliers")?)?;
-        self.backup.lagrangian.set_values(&list("backup_multipliers")?)?;
+        self.primary.actor.alpha = state.alpha;
+        self.backup.actor.alpha = state.backup_alpha;
+        self.primary.lagrangian.set_values(&state.multipliers)?;
+        self.backup.lagrangian.set_values(&state.backup_multipliers)?;
         for c in self.constraints.iter_mut() {
             let prefix = format!("constraint.{}", c.name());
             if let Some(learned) = c.learned_mut() {

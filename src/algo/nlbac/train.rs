@@ -32,6 +32,7 @@ use serde_json::Value;
 
 use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};
 use super::config::{NlbacConfig, NodeTime, WarmupActions};
+use super::persist::AgentState;
 use super::switch::{Acting, BackupSwitch};
 use crate::algo::episode::{run_env_episode, EpisodeSteps};
 use crate::algo::{EpisodeRecord, TrainingRun};
@@ -50,8 +51,8 @@ pub const ALGO: &str = "nlbac";
 #[derive(Serialize, Deserialize)]
 struct RunState {
     /// The agent's scalars (multipliers, counters, ...), which
-    /// [`NlbacAgent::import_all`] reads.
-    agent: Value,
+    /// [`NlbacAgent::import_all`] restores.
+    agent: AgentState,
     total_steps: u64,
     episode: u64,
     #[serde(with = "crate::rng::stored")]
@@ -397,7 +398,7 @@ impl NlbacTrainer {
         check_switch(&ck, parts.switch.as_ref())?;
         let state: RunState = ck.state()?;
         let mut run = Self::new(cfg, env, parts, ck.meta.seed)?;
-        run.agent.import_all(&ck)?;
+        run.agent.import_all(&ck, &state.agent)?;
         run.rng = state.rng;
         run.total_steps = state.total_steps;
         run.episode = state.episode;
