@@ -626,17 +626,19 @@ impl Ensemble {
         if let Some(i) = std.iter().position(|s| !(*s > 0.0 && s.is_finite())) {
             return Err(NlbacError::checkpoint(&ck.path, format!("`{prefix}.scaler.std[{i}]` is {}, not a positive scale", std[i])));
         }
-        let elites: Vec<usize> = state
-            .get("elites")
-            .and_then(|v| serde_json::from_value(v.clone()).ok())
-            .ok_or_else(|| NlbacError::checkpoint(&ck.path, "model state lacks a list `elites`"))?;
+        /// What [`Ensemble::state_json`] writes.
+        #[derive(serde::Deserialize)]
+        struct ModelState {
+            elites: Vec<usize>,
+            fits: u64,
+        }
+        let ModelState { elites, fits } = ck.parse_state(&format!("model state of `{prefix}`"), state)?;
         if elites.len() != self.cfg.elites || elites.iter().any(|&k| k >= self.cfg.members) {
             return Err(NlbacError::checkpoint(
                 &ck.path,
                 format!("model elites {elites:?} do not fit {} elites of {} members", self.cfg.elites, self.cfg.members),
             ));
         }
-        let fits = state.get("fits").and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(&ck.path, "model state lacks a count `fits`"))?;
         self.opt.import(&format!("{prefix}_optim"), &|name, shape| ck.tensor(name, shape))?;
         for (layer, (w, b)) in self.layers.iter().zip(values) {
             crate::nn::set_var(&layer.weight, &w)?;

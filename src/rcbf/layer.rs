@@ -59,6 +59,15 @@ impl SafetyLayerConfig {
     }
 }
 
+/// The counters of a [`SafetyLayer`] in a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct LayerState {
+    len: usize,
+    position: usize,
+    since_fit: usize,
+    fits: u64,
+}
+
 /// The GP, its labels and the QP.
 #[derive(Clone)]
 pub struct SafetyLayer {
@@ -174,14 +183,13 @@ impl SafetyLayer {
 
     /// The layer's scalar state.
     pub fn scalar_state(&self) -> Value {
-        json!({ "len": self.len, "position": self.position, "since_fit": self.since_fit, "fits": self.fits })
+        json!(LayerState { len: self.len, position: self.position, since_fit: self.since_fit, fits: self.fits })
     }
 
     /// Restore what [`Self::export`] and [`Self::scalar_state`] wrote.
     pub fn import(&mut self, ck: &Checkpoint, prefix: &str, state: &Value) -> Result<()> {
         let path = &ck.path;
-        let count = |k: &str| state.get(k).and_then(Value::as_u64).ok_or_else(|| NlbacError::checkpoint(path, format!("safety layer state lacks `{k}`")));
-        let (len, position) = (count("len")? as usize, count("position")? as usize);
+        let LayerState { len, position, since_fit, fits } = ck.parse_state("safety layer state", state)?;
         if len > self.cfg.gp_capacity || position >= self.cfg.gp_capacity {
             return Err(NlbacError::checkpoint(path, format!("safety layer holds {len} labels at {position}, capacity {}", self.cfg.gp_capacity)));
         }
@@ -194,8 +202,8 @@ impl SafetyLayer {
         self.targets[..n].copy_from_slice(&values("data.targets", &[len, sd])?);
         self.len = len;
         self.position = position;
-        self.since_fit = count("since_fit")? as usize;
-        self.fits = count("fits")?;
+        self.since_fit = since_fit;
+        self.fits = fits;
         self.gp = DisturbanceGp::new(self.model.prior_std());
         if let Some(t) = ck.get(&format!("{prefix}.fit.inputs")) {
             let m = t.dims().first().copied().unwrap_or(0);

@@ -7,8 +7,6 @@
 //!   current policy against the epoch's old policy (all three);
 //! - the trust region (TRPO-Lag, CPO) in [`super::trust_region`].
 
-use std::path::Path;
-
 use candle_core::{DType, Tensor};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -17,7 +15,7 @@ use serde_json::Value;
 use super::config::{OnPolicyConfig, PenaltyConfig};
 use super::nets::EpochBatch;
 use crate::checkpoint::Checkpoint;
-use crate::error::{NlbacError, Result};
+use crate::error::Result;
 use crate::lagrange::{Multiplier, SoftplusAdamMultiplier};
 use crate::nn::gaussian::{diagonal_gaussian_kl, gaussian_log_prob, DiagGaussianPolicy};
 
@@ -66,9 +64,20 @@ pub fn lagrangian_advantage(adv: &Tensor, cost_adv: &Tensor, lambda: f64) -> Res
 /// policy's own Adam (its `train_pi` has no `var_list`); that side effect is
 /// dropped on purpose here, for both methods: `lambda` is moved only by its
 /// dual step.
-#[derive(Clone, Debug, PartialEq)]
+/// Its checkpoint form is the multiplier's state (`xi`, Adam moments, step
+/// count), as [`PenaltyState`]'s `penalty`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(transparent)]
 pub struct LagrangePenalty {
     multiplier: SoftplusAdamMultiplier,
+}
+
+/// The checkpoint state of a method whose only scalar state is its
+/// [`LagrangePenalty`] (PPO-Lag, TRPO-Lag).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PenaltyState {
+    /// The penalty.
+    pub penalty: LagrangePenalty,
 }
 
 impl LagrangePenalty {
@@ -86,17 +95,6 @@ impl LagrangePenalty {
     pub fn step(&mut self, batch: &EpochBatch) -> f64 {
         self.multiplier.update(batch.cost_gap(), 0.0);
         self.value()
-    }
-
-    /// The state as JSON (`xi`, Adam moments, step count).
-    pub fn to_json(&self) -> Result<Value> {
-        serde_json::to_value(&self.multiplier).map_err(|e| NlbacError::json("penalty state", e))
-    }
-
-    /// Restore the state written by [`LagrangePenalty::to_json`].
-    pub fn from_json(v: &Value, path: &Path) -> Result<Self> {
-        let multiplier = serde_json::from_value(v.clone()).map_err(|e| NlbacError::checkpoint(path, format!("penalty state does not parse: {e}")))?;
-        Ok(Self { multiplier })
     }
 }
 

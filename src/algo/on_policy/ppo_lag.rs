@@ -16,7 +16,7 @@
 //! clipped, the OmniSafe form, as issue 5 specifies.
 
 use candle_core::Tensor;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use super::actor::{lagrangian_advantage, policy_terms, scalar, ActorUpdate, LagrangePenalty};
 use super::config::{OnPolicyConfig, PpoLagConfig};
@@ -97,13 +97,12 @@ impl ActorUpdate for PpoLag {
     }
 
     fn scalar_state(&self) -> Result<Value> {
-        Ok(json!({ "penalty": self.penalty.to_json()? }))
+        serde_json::to_value(super::actor::PenaltyState { penalty: self.penalty.clone() }).map_err(|e| NlbacError::json("penalty state", e))
     }
 
     fn import(&mut self, ck: &Checkpoint, scalars: &Value) -> Result<()> {
         self.opt.import("optim", &|name, shape| ck.tensor(name, shape))?;
-        let p = scalars.get("penalty").ok_or_else(|| NlbacError::checkpoint(&ck.path, "actor state lacks `penalty`"))?;
-        self.penalty = LagrangePenalty::from_json(p, &ck.path)?;
+        self.penalty = ck.parse_state::<super::actor::PenaltyState>("actor state", scalars)?.penalty;
         Ok(())
     }
 }

@@ -12,7 +12,7 @@
 //!    (`backtrack_step` = -1 in the row).
 
 use candle_core::Tensor;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use super::actor::{lagrangian_advantage, ActorUpdate, LagrangePenalty};
 use super::config::{OnPolicyConfig, TrpoLagConfig};
@@ -105,12 +105,11 @@ impl ActorUpdate for TrpoLag {
     }
 
     fn scalar_state(&self) -> Result<Value> {
-        Ok(json!({ "penalty": self.penalty.to_json()? }))
+        serde_json::to_value(super::actor::PenaltyState { penalty: self.penalty.clone() }).map_err(|e| NlbacError::json("penalty state", e))
     }
 
     fn import(&mut self, ck: &Checkpoint, scalars: &Value) -> Result<()> {
-        let p = scalars.get("penalty").ok_or_else(|| NlbacError::checkpoint(&ck.path, "actor state lacks `penalty`"))?;
-        self.penalty = LagrangePenalty::from_json(p, &ck.path)?;
+        self.penalty = ck.parse_state::<super::actor::PenaltyState>("actor state", scalars)?.penalty;
         Ok(())
     }
 }
