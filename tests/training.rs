@@ -574,3 +574,24 @@ fn node_options_train_through_the_loop() {
     let err = NlbacConfig::from_json(r#"{"node_step_control": {"rtol": 1e-4}}"#, "euler").unwrap_err().to_string();
     assert!(err.contains("fixed steps"), "{err}");
 }
+
+/// A run directory whose `config.json` predates fields added since (here
+/// `backup_controller`, `constraints` and `lagrangian.clf_balancing`, which
+/// every run before session 10 lacks) resumes: the saved config is completed
+/// with their defaults before it is compared with the config given now.
+#[test]
+fn a_config_json_without_later_fields_resumes() {
+    let dir = TempDir::new("older_config");
+    let cfg = dir.file("tiny.json", TINY);
+    let out = dir.path().join("run");
+    assert_eq!(run_train(&opts(&out, &cfg, 3, 1, 1)).unwrap(), 1);
+    let path = out.join("config.json");
+    let mut saved: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let top = saved.as_object_mut().unwrap();
+    assert!(top.remove("backup_controller").is_some() && top.remove("constraints").is_some());
+    assert!(top["lagrangian"].as_object_mut().unwrap().remove("clf_balancing").is_some());
+    std::fs::write(&path, serde_json::to_string_pretty(&saved).unwrap()).unwrap();
+    let mut o = opts(&out, &cfg, 3, 2, 1);
+    o.resume = true;
+    assert_eq!(run_train(&o).unwrap(), 2);
+}
