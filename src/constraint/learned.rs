@@ -209,7 +209,7 @@ impl LearnedConstraint for LearnedBarrier {
 
     /// One Adam step on `MSE(B(o, a), b + m gamma B_target(o', a'))`.
     fn train_step(&mut self, tb: &TransitionBatch) -> Result<f32> {
-        let (k, name) = (tb.update, self.name.clone());
+        let (k, name) = (tb.update, &self.name);
         let nets =
             self.nets.as_mut().ok_or_else(|| NlbacError::InvalidArgument(format!("learned constraint `{name}` is trained before it was initialised")))?;
         let b = tb.batch;
@@ -217,8 +217,8 @@ impl LearnedConstraint for LearnedBarrier {
         let discount = b.mask.affine(tb.gamma, 0.0)?;
         let y = (&b.barrier_signal + (&discount * next)?)?.detach();
         let loss = mse(&nets.net.forward(&Tensor::cat(&[&b.obs, &b.action], 1)?)?, &y)?;
-        let value = finite(scalar(&loss)?, k, &name, "barrier_td")?;
-        nets.opt.step(&loss.backward()?).map_err(|e| context(k, &name, e))?;
+        let value = finite(scalar(&loss)?, k, name, "barrier_td")?;
+        nets.opt.step(&loss.backward()?).map_err(|e| context(k, name, e))?;
         Ok(value)
     }
 

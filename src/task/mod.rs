@@ -114,6 +114,41 @@ pub trait Task: Send + Sync {
 /// (the authors' `neural_barrier_certificate` variant).
 pub const LEARNED_BARRIER: &str = "learned_barrier";
 
+/// NLBAC's task parameters of a task that offers both the `hand_written`
+/// and the `learned_barrier` constraint sets (Unicycle, PVTOL). Such a
+/// task's [`Task::nlbac_parts`], [`Task::nlbac_constraint_set`] and
+/// [`Task::nlbac_constraint_set_defaults`] are [`barrier_set_parts`] and
+/// [`barrier_set_defaults`] over it.
+pub trait BarrierSetParams: Sized {
+    /// The parameters of a resolved `task` section, validated.
+    fn parse(params: &Value) -> Result<Self>;
+    /// The `hand_written` set's parts: the constraints, the rule, the state map, the masks.
+    fn parts(&self) -> NlbacTaskParts;
+    /// The `learned_barrier` set's parts.
+    fn learned_barrier_parts(&self) -> NlbacTaskParts;
+    /// The settings that come with the `learned_barrier` set (laid over the
+    /// task's NLBAC defaults).
+    fn learned_barrier_defaults() -> Value;
+}
+
+/// The parts of constraint set `set` of task `task`, whose parameters are `P`.
+pub fn barrier_set_parts<P: BarrierSetParams>(task: &str, set: &str, params: &Value) -> Result<NlbacTaskParts> {
+    match set {
+        HAND_WRITTEN => Ok(P::parse(params)?.parts()),
+        LEARNED_BARRIER => Ok(P::parse(params)?.learned_barrier_parts()),
+        other => Err(unknown_constraint_set(task, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
+    }
+}
+
+/// The settings of constraint set `set` of task `task`, whose parameters are `P`.
+pub fn barrier_set_defaults<P: BarrierSetParams>(task: &str, set: &str) -> Result<Value> {
+    match set {
+        HAND_WRITTEN => Ok(json!({})),
+        LEARNED_BARRIER => Ok(P::learned_barrier_defaults()),
+        other => Err(unknown_constraint_set(task, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
+    }
+}
+
 /// The error for a constraint set `set` that task `task` does not offer;
 /// `known` lists those it does.
 pub fn unknown_constraint_set(task: &str, set: &str, known: &[&str]) -> NlbacError {

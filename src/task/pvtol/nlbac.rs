@@ -19,11 +19,11 @@
 //!   of which hands over to the backup.
 //! - **Masks**: the reference's `1 if step == max_steps else not done`.
 //!
-//! The `learned_barrier` constraint set ([`PvtolParams::learned_barrier_parts`],
+//! The `learned_barrier` constraint set ([`BarrierSetParams::learned_barrier_parts`],
 //! spec "Learned barrier certificate variant") replaces the nine CBFs by one
 //! discrete first-order [`LearnedBarrier`] (gain `gamma_b`, 1 in the README)
 //! and keeps the CLF with its balancing ratio; it comes without a backup
-//! ([`learned_barrier_defaults`]).
+//! ([`BarrierSetParams::learned_barrier_defaults`]).
 
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
@@ -35,7 +35,7 @@ use crate::constraint::{Barrier, Clf, Constraint, HighOrderCbf, LearnedBarrier, 
 use crate::env::Step;
 use crate::error::{NlbacError, Result};
 use crate::task::planar::{heading, heading_and_compass};
-use crate::task::{MaskConvention, NlbacTaskParts, StateMap};
+use crate::task::{BarrierSetParams, MaskConvention, NlbacTaskParts, StateMap};
 
 /// NLBAC's task parameters on PVTOL (the `task` section of its config).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -77,13 +77,6 @@ impl Default for PvtolParams {
 }
 
 impl PvtolParams {
-    /// The parameters of a resolved `task` section, validated.
-    pub fn parse(params: &Value) -> Result<Self> {
-        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (pvtol)", e))?;
-        p.validate()?;
-        Ok(p)
-    }
-
     /// Reject values that cannot work, naming the field.
     pub fn validate(&self) -> Result<()> {
         let bad = |field: &str, why: &str| Err(NlbacError::Config(format!("task.{field}: {why}")));
@@ -145,34 +138,40 @@ impl PvtolParams {
         Box::new(Clf::with_input("clf", input, self.clf_beta))
     }
 
-    /// The `learned_barrier` set's parts: the learned barrier
-    /// (`learned_barrier`, gain `gamma_b`) and the CLF, with the same rule,
-    /// state map and masks.
-    pub fn learned_barrier_parts(&self) -> NlbacTaskParts {
-        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
-        self.parts_with(vec![Box::new(barrier), self.clf()])
-    }
-
-    /// NLBAC's parts: the constraints, the rule, the state map, the masks.
-    pub fn parts(&self) -> NlbacTaskParts {
-        self.parts_with(self.constraints())
-    }
-
     fn parts_with(&self, constraints: Vec<Box<dyn Constraint>>) -> NlbacTaskParts {
         let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(PvtolSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
         NlbacTaskParts { constraints, switch, state_map: Box::new(PvtolStateMap), masks: MaskConvention::Reference }
     }
 }
 
-/// The settings of the `learned_barrier` set on PVTOL (its README command
-/// `--gamma_b 1`; no backup policy; `B` 13-256-256-1 with Adam 4e-4), laid
-/// over [`nlbac_defaults`]. The README's `--max_episodes 210` is the run
-/// length, not a config setting.
-pub fn learned_barrier_defaults() -> Value {
-    json!({
-        "backup_controller": false,
-        "task": { "gamma_b": 1.0, "backup": { "enabled": false }, "learned_barrier": LearnedBarrierConfig::default() },
-    })
+impl BarrierSetParams for PvtolParams {
+    fn parse(params: &Value) -> Result<Self> {
+        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (pvtol)", e))?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    fn parts(&self) -> NlbacTaskParts {
+        self.parts_with(self.constraints())
+    }
+
+    /// The learned barrier (`learned_barrier`, gain `gamma_b`) and the CLF,
+    /// with the same rule, state map and masks.
+    fn learned_barrier_parts(&self) -> NlbacTaskParts {
+        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
+        self.parts_with(vec![Box::new(barrier), self.clf()])
+    }
+
+    /// The settings of the `learned_barrier` set on PVTOL (its README command
+    /// `--gamma_b 1`; no backup policy; `B` 13-256-256-1 with Adam 4e-4), laid
+    /// over [`nlbac_defaults`]. The README's `--max_episodes 210` is the run
+    /// length, not a config setting.
+    fn learned_barrier_defaults() -> Value {
+        json!({
+            "backup_controller": false,
+            "task": { "gamma_b": 1.0, "backup": { "enabled": false }, "learned_barrier": LearnedBarrierConfig::default() },
+        })
+    }
 }
 
 /// The per-task defaults of NLBAC on PVTOL: the README command

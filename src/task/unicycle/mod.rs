@@ -25,7 +25,7 @@ use serde_json::Value;
 use crate::algo::nlbac::HAND_WRITTEN;
 use crate::env::{Env, EnvSpec, TransitionSignals};
 use crate::error::Result;
-use crate::task::{unknown_constraint_set, NlbacTaskParts, Task, LEARNED_BARRIER};
+use crate::task::{barrier_set_defaults, barrier_set_parts, NlbacTaskParts, Task};
 
 /// The Unicycle task.
 #[derive(Clone, Copy, Debug, Default)]
@@ -60,22 +60,14 @@ impl Task for UnicycleTask {
     }
 
     fn nlbac_parts(&self, params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
-        Ok(nlbac::UnicycleParams::parse(params)?.parts())
+        barrier_set_parts::<nlbac::UnicycleParams>(NAME, HAND_WRITTEN, params)
     }
 
-    fn nlbac_constraint_set(&self, set: &str, params: &Value, spec: &EnvSpec) -> Result<NlbacTaskParts> {
-        match set {
-            LEARNED_BARRIER => Ok(nlbac::UnicycleParams::parse(params)?.learned_barrier_parts()),
-            HAND_WRITTEN => self.nlbac_parts(params, spec),
-            other => Err(unknown_constraint_set(NAME, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
-        }
+    fn nlbac_constraint_set(&self, set: &str, params: &Value, _spec: &EnvSpec) -> Result<NlbacTaskParts> {
+        barrier_set_parts::<nlbac::UnicycleParams>(NAME, set, params)
     }
 
     fn nlbac_constraint_set_defaults(&self, set: &str) -> Result<Value> {
-        match set {
-            LEARNED_BARRIER => Ok(nlbac::learned_barrier_defaults()),
-            HAND_WRITTEN => Ok(serde_json::json!({})),
-            other => Err(unknown_constraint_set(NAME, other, &[HAND_WRITTEN, LEARNED_BARRIER])),
-        }
+        barrier_set_defaults::<nlbac::UnicycleParams>(NAME, set)
     }
 }

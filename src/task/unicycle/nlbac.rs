@@ -16,11 +16,11 @@
 //!   after 30 steps or once it is 0.6^(1/2) m from where it took over.
 //! - **Masks**: the reference's `1 if step == max_steps else not done`.
 //!
-//! The `learned_barrier` constraint set ([`UnicycleParams::learned_barrier_parts`],
+//! The `learned_barrier` constraint set ([`BarrierSetParams::learned_barrier_parts`],
 //! spec "Learned barrier certificate variant") replaces the seven CBFs by
 //! one [`LearnedBarrier`] (discrete, no `/dt`, gain `gamma_b` 5 in the
 //! README) and keeps the CLF with `/dt`; it comes without a backup and with
-//! plain (unbalanced) CLF terms ([`learned_barrier_defaults`]).
+//! plain (unbalanced) CLF terms ([`BarrierSetParams::learned_barrier_defaults`]).
 
 use std::sync::Arc;
 
@@ -34,7 +34,7 @@ use crate::constraint::{Clf, Constraint, HighOrderCbf, LearnedBarrier, LearnedBa
 use crate::env::Step;
 use crate::error::{NlbacError, Result};
 use crate::task::planar::{heading, heading_and_compass};
-use crate::task::{MaskConvention, NlbacTaskParts, StateMap};
+use crate::task::{BarrierSetParams, MaskConvention, NlbacTaskParts, StateMap};
 
 /// NLBAC's task parameters on Unicycle (the `task` section of its config).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -61,13 +61,6 @@ impl Default for UnicycleParams {
 }
 
 impl UnicycleParams {
-    /// The parameters of a resolved `task` section, validated.
-    pub fn parse(params: &Value) -> Result<Self> {
-        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (unicycle)", e))?;
-        p.validate()?;
-        Ok(p)
-    }
-
     /// Reject values that cannot work, naming the field.
     pub fn validate(&self) -> Result<()> {
         let bad = |field: &str, why: &str| Err(NlbacError::Config(format!("task.{field}: {why}")));
@@ -108,35 +101,41 @@ impl UnicycleParams {
         Box::new(Clf::with_input("clf", input, self.clf_beta).per_second(DT))
     }
 
-    /// NLBAC's parts: the constraints, the rule, the state map, the masks.
-    pub fn parts(&self) -> NlbacTaskParts {
-        self.parts_with(self.constraints())
-    }
-
-    /// The `learned_barrier` set's parts: the learned barrier
-    /// (`learned_barrier`, gain `gamma_b`) and the CLF, with the same rule,
-    /// state map and masks.
-    pub fn learned_barrier_parts(&self) -> NlbacTaskParts {
-        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
-        self.parts_with(vec![Box::new(barrier), self.clf()])
-    }
-
     fn parts_with(&self, constraints: Vec<Box<dyn Constraint>>) -> NlbacTaskParts {
         let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(StuckSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
         NlbacTaskParts { constraints, switch, state_map: Box::new(UnicycleStateMap), masks: MaskConvention::Reference }
     }
 }
 
-/// The settings of the `learned_barrier` set on Unicycle (its README
-/// command `--gamma_b 5`; no backup policy; the two terms of the loss plain,
-/// no CLF balancing; `B` 9-256-256-1 with Adam 4e-4), laid over
-/// [`nlbac_defaults`].
-pub fn learned_barrier_defaults() -> Value {
-    json!({
-        "backup_controller": false,
-        "lagrangian": { "clf_balancing": false },
-        "task": { "gamma_b": 5.0, "backup": { "enabled": false }, "learned_barrier": LearnedBarrierConfig::default() },
-    })
+impl BarrierSetParams for UnicycleParams {
+    fn parse(params: &Value) -> Result<Self> {
+        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (unicycle)", e))?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    fn parts(&self) -> NlbacTaskParts {
+        self.parts_with(self.constraints())
+    }
+
+    /// The learned barrier (`learned_barrier`, gain `gamma_b`) and the CLF,
+    /// with the same rule, state map and masks.
+    fn learned_barrier_parts(&self) -> NlbacTaskParts {
+        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
+        self.parts_with(vec![Box::new(barrier), self.clf()])
+    }
+
+    /// The settings of the `learned_barrier` set on Unicycle (its README
+    /// command `--gamma_b 5`; no backup policy; the two terms of the loss plain,
+    /// no CLF balancing; `B` 9-256-256-1 with Adam 4e-4), laid over
+    /// [`nlbac_defaults`].
+    fn learned_barrier_defaults() -> Value {
+        json!({
+            "backup_controller": false,
+            "lagrangian": { "clf_balancing": false },
+            "task": { "gamma_b": 5.0, "backup": { "enabled": false }, "learned_barrier": LearnedBarrierConfig::default() },
+        })
+    }
 }
 
 /// The per-task defaults of NLBAC on Unicycle: the README command
