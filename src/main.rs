@@ -1,4 +1,4 @@
-//! The `nlbac` command line: `replay`, `train`, `eval`, `act`, `check-update`
+//! The `nlbac` command line: `replay`, `train`, `eval`, `act`, `check-update`, `check-loop`
 //! (see [`nlbac::cli::main`]; every subcommand is a thin wrapper over a
 //! library function in `nlbac::cli`).
 

@@ -3,12 +3,15 @@
 //! - [`train`]: `nlbac train`, a resumable run in a directory;
 //! - [`eval`]: `nlbac eval` and `nlbac act` on a checkpoint;
 //! - [`check_update`]: `nlbac check-update`, a recorded reference update replayed;
+//! - [`check_loop`]: `nlbac check-loop`, a recorded training loop of another
+//!   implementation compared with ours on the same draws, step by step;
 //! - [`main`]: the whole command line (`replay`, `train`, `eval`, `act`,
-//!   `check-update`), so that a user binary that registers its own tasks
+//!   `check-update`, `check-loop`), so that a user binary that registers its own tasks
 //!   runs every subcommand on them. Errors are printed as one line naming the
-//!   problem and the process exits with status 1 (2 for `check-update`
-//!   beyond tolerance).
+//!   problem and the process exits with status 1 (2 for `check-update` and
+//!   `check-loop` beyond tolerance).
 
+pub mod check_loop;
 pub mod check_update;
 pub mod eval;
 pub mod train;
@@ -116,6 +119,24 @@ enum Command {
         #[arg(long, default_value_t = check_update::DEFAULT_WEIGHT_TOL, value_parser = tolerance)]
         weight_tol: f64,
     },
+    /// Run our training loop on a recorded loop's draws and compare every step and update.
+    CheckLoop {
+        /// The record directory (config.json, run.json, theirs.jsonl).
+        #[arg(long)]
+        record: PathBuf,
+        /// Keep our tape and events in this directory.
+        #[arg(long, conflicts_with = "ours")]
+        out: Option<PathBuf>,
+        /// Compare these events of ours (an earlier trace of the record's config and seed) instead of rerunning.
+        #[arg(long)]
+        ours: Option<PathBuf>,
+        /// Absolute tolerance of the actions (finite, >= 0).
+        #[arg(long, default_value_t = check_loop::DEFAULT_ACTION_TOL, value_parser = tolerance)]
+        action_tol: f64,
+        /// Relative tolerance of losses, multipliers, penalty and temperatures (finite, >= 0).
+        #[arg(long, default_value_t = check_loop::DEFAULT_VALUE_TOL, value_parser = tolerance)]
+        value_tol: f64,
+    },
 }
 
 /// Parse `args` (the first is the program name) as the clap command `P`, the
@@ -164,7 +185,7 @@ fn one_line(rendered: &str) -> String {
         .join(" ")
 }
 
-/// A `check-update` tolerance, by [`check_update::check_tolerance`]'s rule.
+/// A `check-update` or `check-loop` tolerance, by [`check_update::check_tolerance`]'s rule.
 fn tolerance(text: &str) -> std::result::Result<f64, String> {
     let tol = text.parse::<f64>().map_err(|e| e.to_string())?;
     check_update::check_tolerance("the tolerance", tol).map_err(|e| e.to_string())?;
@@ -202,6 +223,23 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::CheckUpdate { record, value_tol, weight_tol } => {
             if !check_update::run_check_update(&record, value_tol, weight_tol, &mut out)? {
                 eprintln!("check-update: deviations beyond tolerance (value {value_tol}, weight {weight_tol} lr)");
+                return Ok(ExitCode::from(2));
+            }
+        }
+        Command::CheckLoop { record, out: keep, ours, action_tol, value_tol } => {
+            let ours = match &ours {
+                Some(events) => check_loop::OurLoop::Events(events),
+                None => check_loop::OurLoop::Rerun(keep.as_deref()),
+            };
+            let (comparison, pass) = check_loop::check_loop(&record, ours, action_tol, value_tol)?;
+            writeln!(out, "{}", comparison.markdown()).map_err(io)?;
+            if !pass {
+                eprintln!(
+                    "check-loop: the loops differ (first decision difference: {}; max action diff {:.1e}, tolerance {action_tol}; max value diff {:.1e}, tolerance {value_tol})",
+                    comparison.first_decision.as_ref().map_or("none", |(_, d)| d.as_str()),
+                    comparison.max_action(),
+                    comparison.max_value()
+                );
                 return Ok(ExitCode::from(2));
             }
         }

@@ -7,12 +7,15 @@
 //! - [`switch`]: the backup switching rule (a trait, supplied by the task; [`NeverSwitch`]).
 //! - [`controller`]: the trained primary + backup policies acting together.
 //! - [`train`]: the training loop, checkpoints and resumption.
+//! - [`trace`]: a loop-level trace of every draw, step and update, for
+//!   comparing this loop with another implementation's.
 
 pub mod agent;
 pub mod config;
 pub mod controller;
 pub mod persist;
 pub mod switch;
+pub mod trace;
 pub mod train;
 
 pub use agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecord};

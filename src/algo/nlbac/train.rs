@@ -34,6 +34,7 @@ use super::agent::{AgentSpec, NlbacAgent, UpdateInputs, UpdateNoise, UpdateRecor
 use super::config::{NlbacConfig, NodeTime, WarmupActions};
 use super::persist::AgentState;
 use super::switch::{Acting, BackupSwitch};
+use super::trace::{LoopPosition, LoopTrace, StepEvent};
 use crate::algo::episode::{run_env_episode, EpisodeSteps};
 use crate::algo::{EpisodeRecord, TrainingRun};
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
@@ -159,6 +160,10 @@ pub struct NlbacTrainer {
     pub episode: u64,
     wall_before: f64,
     started: Instant,
+    /// The loop-level trace, when one is set ([`NlbacTrainer::set_loop_trace`]).
+    trace: Option<LoopTrace>,
+    /// The step within the current episode (for the trace's positions).
+    episode_step: usize,
 }
 
 /// The agent's view of an environment: dims, bounds and the control interval.
@@ -227,6 +232,8 @@ impl NlbacTrainer {
             episode: 0,
             wall_before: 0.0,
             started: Instant::now(),
+            trace: None,
+            episode_step: 0,
         })
     }
 
@@ -247,6 +254,31 @@ impl NlbacTrainer {
         self.switch.as_ref()
     }
 
+    /// Trace every random draw and every step and update from now on
+    /// ([`super::trace`]).
+    pub fn set_loop_trace(&mut self, trace: LoopTrace) {
+        self.trace = Some(trace);
+    }
+
+    /// The primary memory (transitions stored while the primary acts).
+    pub fn memory(&self) -> &ReplayMemory {
+        &self.memory
+    }
+
+    /// Where the loop is, for the trace.
+    fn position(&self) -> LoopPosition {
+        LoopPosition { episode: self.episode, step: self.episode_step, update: self.agent.updates }
+    }
+
+    /// Record a draw in the trace, if one is set.
+    fn trace_draw(&mut self, role: &str, shape: &[usize], values: impl IntoIterator<Item = f64>) -> Result<()> {
+        let at = self.position();
+        match self.trace.as_mut() {
+            Some(t) => t.draw(role, at, shape, values),
+            None => Ok(()),
+        }
+    }
+
     /// The run seed.
     pub fn seed(&self) -> u64 {
         self.seed
@@ -259,15 +291,16 @@ impl NlbacTrainer {
 
     fn do_update(&mut self) -> Result<UpdateRecord> {
         let cfg = self.agent.config();
-        let (batch_size, node_cap) = (cfg.batch_size, cfg.node_batch_cap);
+        let (batch_size, node_cap, horizon) = (cfg.batch_size, cfg.node_batch_cap, cfg.node_horizon);
         let idx = self.memory.sample_indices(&mut self.rng, batch_size)?;
+        self.trace_draw("replay_indices", &[idx.len()], idx.iter().map(|&i| i as f64))?;
         let batch = self.memory.gather(&idx)?;
-        let horizon = cfg.node_horizon;
         let node_batch = if !self.agent.node_step_due() {
             None
         } else if horizon == 1 {
             let n = self.node_memory.len().min(node_cap);
             let idx = self.node_memory.sample_indices(&mut self.rng, n)?;
+            self.trace_draw("node_indices", &[idx.len()], idx.iter().map(|&i| i as f64))?;
             Some(vec![self.node_memory.gather_dynamics(&idx)?])
         } else {
             let starts = self.node_memory.window_starts(horizon);
@@ -281,20 +314,36 @@ impl NlbacTrainer {
         };
         let act_dim = self.agent.spec().act_dim;
         let noise = UpdateNoise::draw(&mut self.rng, batch_size, act_dim, self.agent.rollout_draws())?;
-        self.agent.update(&UpdateInputs { batch: &batch, node_batch: node_batch.as_deref(), noise: &noise })
+        if self.trace.is_some() {
+            let tensors = [&noise.target, &noise.primary, &noise.backup].into_iter().chain(&noise.primary_rollout).chain(&noise.backup_rollout);
+            for t in tensors {
+                let values = t.flatten_all()?.to_vec1::<f32>()?;
+                self.trace_draw("update_noise", t.dims(), values.into_iter().map(f64::from))?;
+            }
+        }
+        let at = self.position();
+        let record = self.agent.update(&UpdateInputs { batch: &batch, node_batch: node_batch.as_deref(), noise: &noise })?;
+        if let Some(t) = self.trace.as_mut() {
+            t.update(at, &record)?;
+        }
+        Ok(record)
     }
 
     fn choose_action(&mut self, obs: &[f64], acting: Acting) -> Result<Vec<f32>> {
         let spec = self.agent.spec().clone();
         if self.total_steps < self.agent.config().start_steps {
-            if let Some(gym) = self.gym_warmup.as_mut() {
-                return Ok(gym.sample());
-            }
-            return Ok((0..spec.act_dim).map(|j| self.rng.random_range(spec.action_low[j]..spec.action_high[j]) as f32).collect());
+            let action = match self.gym_warmup.as_mut() {
+                Some(gym) => gym.sample(),
+                None => (0..spec.act_dim).map(|j| self.rng.random_range(spec.action_low[j]..spec.action_high[j]) as f32).collect(),
+            };
+            self.trace_draw("warmup_action", &[spec.act_dim], action.iter().map(|&v| f64::from(v)))?;
+            return Ok(action);
         }
         let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
         let obs_t = Tensor::from_vec(obs32, (1, spec.obs_dim), &crate::device::current())?;
-        let eps = Tensor::from_vec(standard_normal_f32(&mut self.rng, spec.act_dim), (1, spec.act_dim), &crate::device::current())?;
+        let eps_values = standard_normal_f32(&mut self.rng, spec.act_dim);
+        self.trace_draw("acting_noise", &[1, spec.act_dim], eps_values.iter().map(|&v| f64::from(v)))?;
+        let eps = Tensor::from_vec(eps_values, (1, spec.act_dim), &crate::device::current())?;
         let policy = match acting {
             Acting::Primary => &self.agent.primary.actor.policy,
             Acting::Backup => &self.agent.backup.actor.policy,
@@ -317,6 +366,9 @@ impl NlbacTrainer {
         self.switch.reset(Some(self.episode));
         self.agent.set_episode(self.episode);
         let obs = self.env.reset(&mut self.rng)?;
+        self.episode_step = 0;
+        let reset_state = self.env.state().to_vec();
+        self.trace_draw("reset_state", &[reset_state.len()], reset_state)?;
         let updates_before = self.agent.updates;
         let episode_start = Instant::now();
         let episode = self.episode;
@@ -332,6 +384,9 @@ impl NlbacTrainer {
         };
         let (totals, _) = run_env_episode(&mut steps, obs, episode, on_step)?;
         let means = steps.means;
+        if let Some(t) = self.trace.as_mut() {
+            t.flush()?;
+        }
         let episode = self.episode;
         self.episode += 1;
         let updates = self.agent.updates - updates_before;
@@ -475,14 +530,31 @@ impl EpisodeSteps for NlbacEpisode<'_> {
         let (dt, max_steps) = (run.env.spec().dt, run.env.spec().max_steps);
         let mask = run.masks.mask(step, k + 1, max_steps);
         let transition = |k: f64| Transition::from_step(obs, &self.action, step, k, dt, mask);
-        if self.acting == Acting::Primary {
-            run.memory.push(&transition(k as f64))?;
+        let memory_k = (self.acting == Acting::Primary).then_some(k as f64);
+        if let Some(k) = memory_k {
+            run.memory.push(&transition(k))?;
         }
         let node_k = match run.agent.config().node_time {
             NodeTime::StepStart => k as f64,
             NodeTime::Reference => k as f64 + 1.0,
         };
         run.node_memory.push(&transition(node_k))?;
+        let at = run.position();
+        if let Some(t) = run.trace.as_mut() {
+            let event = StepEvent {
+                acting: self.acting,
+                action: &self.action,
+                obs,
+                next_obs: &step.obs,
+                reward: step.reward,
+                done: step.done,
+                mask: f64::from(mask),
+                memory_k,
+                node_k,
+            };
+            t.step(at, &event)?;
+        }
+        run.episode_step = k + 1;
         run.switch.observe(step);
         (self.observe)(step);
         run.total_steps += 1;
