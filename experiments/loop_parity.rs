@@ -59,6 +59,9 @@ fn config(args: &Args) -> Result<NlbacConfig> {
 }
 
 fn run(args: Args) -> Result<()> {
+    // Taken before anything is written: a run directory inside the checkout
+    // would otherwise make git report `-dirty`.
+    let commit = nlbac::provenance::commit();
     let cfg = config(&args)?;
     let io = |p: &std::path::Path, e| NlbacError::io(p, e);
     std::fs::create_dir_all(args.out.join("init")).map_err(|e| io(&args.out, e))?;
@@ -74,7 +77,7 @@ fn run(args: Args) -> Result<()> {
     }
     let info = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
-        "commit": nlbac::provenance::commit(),
+        "commit": commit,
         "machine": nlbac::provenance::machine(),
         "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "1".into()),
         "env": ENV,
