@@ -19,7 +19,8 @@ draws a random number, so that each draw is taken from the tape instead, role by
 
 and the networks start from our initial weights. No line of their files is changed; the patches
 are the functions below (and `device` -> cpu, as `cpu_patch.diff` of the reference kit does). It
-writes `RUN_DIR/theirs.jsonl`, the same events as ours (`step` and `update` records), and
+writes `RUN_DIR/theirs.jsonl`, the same events as ours (`step` and `update` records; the hinged
+expectations and the CLF ratio are read from the locals of their loss functions as those return), and
 `RUN_DIR/theirs_info.json` (how far it got, draws left on the tape). A draw that their loop asks
 for and the tape does not hold next (wrong role count or shape) stops the run with a message
 naming the draw: that is a difference of the loops' schedules, reported by `compare.py`.
@@ -91,6 +92,7 @@ class Loop:
         self.memory_k = None
         self.node_mse = None
         self.constraint_loss = {}
+        self.internals = {}       # per controller: the hinged expectations (and the CLF ratio) of the update
         self.memories = []        # ReplayMemory instances in creation order: [memory, NODE_memory]
         self.armed = False        # set once the agent exists: resets before that are their env's constructor's
 
@@ -251,21 +253,42 @@ def install_patches(ref_dir, run_dir, tape, loop, events):
     capture("get_cbf_clf_part", "primary")
     capture("backup_get_cbf_clf_part", "backup")
 
+    # The constraint internals are locals of their loss functions: read them as each returns, through a
+    # trace function that follows only those two frames (and only during updates).
+    internal_frames = {agent_mod.SAC_CBF_CLF.get_policy_loss_2.__code__: ("primary", "required_matrix", "ratio"),
+                       agent_mod.SAC_CBF_CLF.backup_get_policy_loss_2.__code__: ("backup", "backup_required_matrix", None)}
+
+    def trace_calls(frame, event, _arg):
+        spec = internal_frames.get(frame.f_code)
+        if event != "call" or spec is None:
+            return None
+
+        def on_return(frame, event, _arg):
+            if event == "return":
+                side, matrix, ratio = spec
+                values = frame.f_locals[matrix].detach().reshape(-1)
+                loop.internals[side] = {"expectations": [number(v) for v in values],
+                                        "clf_ratio": number(frame.f_locals[ratio]) if ratio else "nan"}
+            return on_return
+        return on_return
+
     update = agent_mod.SAC_CBF_CLF.update_parameters
 
     def patched_update(self, memory, batch_size, updates, *args, **kwargs):
-        loop.mode, loop.node_mse, loop.constraint_loss = "update", None, {}
+        loop.mode, loop.node_mse, loop.constraint_loss, loop.internals = "update", None, {}, {}
+        sys.settrace(trace_calls)
         try:
             qf1, qf2, lf, policy_loss_1, _alpha_loss, _alpha = update(self, memory, batch_size, updates, *args, **kwargs)
         finally:
+            sys.settrace(None)
             loop.mode = None
         emit({"kind": "update", "episode": loop.episode, "step": loop.step, "update": updates,
               "node_mse": None if loop.node_mse is None else number(loop.node_mse),
               "qf1_loss": number(qf1), "qf2_loss": number(qf2), "lyapunov_loss": number(lf),
               "primary": {"sac_loss": number(policy_loss_1), "constraint_loss": loop.constraint_loss.get("primary"),
-                          "multipliers": [number(v) for v in self.lambda_values]},
+                          "multipliers": [number(v) for v in self.lambda_values], **loop.internals.get("primary", {})},
               "backup": {"constraint_loss": loop.constraint_loss.get("backup"),
-                         "multipliers": [number(v) for v in self.backup_lambda_values]},
+                         "multipliers": [number(v) for v in self.backup_lambda_values], **loop.internals.get("backup", {})},
               "alpha": number(self.alpha), "backup_alpha": number(self.backup_alpha), "penalty": number(self.augmented_term)})
         loop.updates = updates + 1
         return qf1, qf2, lf, policy_loss_1, _alpha_loss, _alpha

@@ -167,8 +167,10 @@ pub struct GapWindow {
     pub max_obs: f64,
     /// Largest relative difference of the critic and Lyapunov losses.
     pub max_loss: f64,
-    /// Largest relative difference of the constraint parts, the multipliers,
-    /// the penalty, the temperatures and the NODE MSE.
+    /// Largest relative difference of the constraint parts, their hinged
+    /// expectations and CLF ratio, the multipliers, the penalty, the
+    /// temperatures and the NODE MSE (a quantity the other loop does not
+    /// record is skipped).
     pub max_other: f64,
 }
 
@@ -293,6 +295,9 @@ pub fn compare_events(ours: &[Value], theirs: &[Value], window: usize) -> Result
             let others = [
                 (&a["primary"]["constraint_loss"], &b["primary"]["constraint_loss"]),
                 (&a["backup"]["constraint_loss"], &b["backup"]["constraint_loss"]),
+                (&a["primary"]["expectations"], &b["primary"]["expectations"]),
+                (&a["backup"]["expectations"], &b["backup"]["expectations"]),
+                (&a["primary"]["clf_ratio"], &b["primary"]["clf_ratio"]),
                 (&a["primary"]["multipliers"], &b["primary"]["multipliers"]),
                 (&a["backup"]["multipliers"], &b["backup"]["multipliers"]),
                 (&a["penalty"], &b["penalty"]),
@@ -339,7 +344,7 @@ impl LoopComparison {
             self.theirs.1,
             self.first_decision.as_ref().map_or("none (every branch, schedule and decision is the same)".to_string(), |(_, d)| d.clone())
         );
-        s.push_str("| steps | episode | median abs. action diff | max abs. action diff | max abs. next-obs diff | max rel. critic/Lyapunov loss diff | max rel. diff of constraint parts, multipliers, penalty, temperatures, NODE MSE |\n");
+        s.push_str("| steps | episode | median abs. action diff | max abs. action diff | max abs. next-obs diff | max rel. critic/Lyapunov loss diff | max rel. diff of constraint parts, hinged expectations, CLF ratio, multipliers, penalty, temperatures, NODE MSE |\n");
         s.push_str("|---|---|---|---|---|---|---|\n");
         for w in &self.windows {
             s.push_str(&format!(
