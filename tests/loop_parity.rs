@@ -53,6 +53,15 @@ fn the_authors_loop_takes_our_decisions_on_our_draws() {
     let last = &comparison.windows[2];
     assert!(last.max_action > 0.0 && last.max_action < 1e-4, "episode-0 action gap {}", last.max_action);
     assert!(last.max_loss < 1e-4 && last.max_other < 1e-5, "episode-0 value gaps {} {}", last.max_loss, last.max_other);
+    // Their record carries the constraint internals the comparison covers: the
+    // hinged expectations of both controllers (two CBFs and the CLF; the backup
+    // has the CBFs only) and the CLF ratio.
+    let theirs = read_events(&record().join("theirs.jsonl")).unwrap();
+    for u in theirs.iter().filter(|e| e["kind"] == "update") {
+        assert_eq!(u["primary"]["expectations"].as_array().map(Vec::len), Some(3), "{u}");
+        assert_eq!(u["backup"]["expectations"].as_array().map(Vec::len), Some(2), "{u}");
+        assert!(u["primary"]["clf_ratio"].as_f64().is_some_and(|r| r > 0.0), "{u}");
+    }
     // The kept events, read back instead of rerun, give the same comparison.
     let (again, _) = check_loop(&record(), OurLoop::Events(&dir.join("ours.jsonl")), DEFAULT_ACTION_TOL, DEFAULT_VALUE_TOL).unwrap();
     assert_eq!(again, comparison);
