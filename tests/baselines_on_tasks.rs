@@ -1,6 +1,7 @@
 //! The baselines on the authors' other tasks (issue 17): the Lagrangian
 //! methods get per-task defaults sized in full-length episodes with the
-//! task's cost limit (`nlbac::task::lagrangian_baseline_defaults`), and every
+//! task's cost limit, LAC its target entropy and learning-rate decay from the
+//! task's action dimension and step budget (`nlbac::task::baseline_defaults`), and every
 //! baseline but SAC-RCBF (whose robust barriers for these tasks are not
 //! written yet) trains and evaluates on Unicycle and PVTOL through the common
 //! entry points, from its defaults alone.
@@ -15,6 +16,19 @@ use nlbac::env::make_env;
 
 /// (task, episode length, the task's cost limit).
 const TASKS: [(&str, usize, f64); 2] = [("unicycle", 1200, 1.0), ("pvtol", 2000, 10.0)];
+
+#[test]
+fn lac_takes_the_task_action_dimension_and_step_budget() {
+    // Both tasks have 2-D actions; their README budgets are 200 x 1200 and 400 x 2000 steps.
+    for (task, budget) in [("unicycle", 240_000), ("pvtol", 800_000)] {
+        let cfg = resolve_config("lac", task, None).unwrap();
+        assert_eq!(cfg["target_entropy"], -2.0, "lac on {task}");
+        assert_eq!(cfg["max_global_steps"], budget, "lac on {task}");
+    }
+    // Car following keeps LAC's own: -dim(A) = -1 and its 200 x 300 budget.
+    let cfg = resolve_config("lac", "car-following", None).unwrap();
+    assert_eq!((cfg["target_entropy"].as_f64(), cfg["max_global_steps"].as_u64()), (Some(-1.0), Some(60_000)));
+}
 
 #[test]
 fn lagrangian_baselines_are_sized_by_the_task_episode_and_take_its_cost_limit() {

@@ -155,12 +155,26 @@ pub fn unknown_constraint_set(task: &str, set: &str, known: &[&str]) -> NlbacErr
     NlbacError::Config(format!("constraints: task `{task}` has no constraint set {set:?}; it has {}", known.join(", ")))
 }
 
-/// Per-task defaults of the Lagrangian baselines (the on-policy three and
-/// MBPPO-Lag) for a task whose episodes last at most `episode_steps` steps,
-/// with the constraint `J_c <= cost_limit` on the episode's summed
-/// `safety_cost`; `{}` for every other algorithm. The sizes follow car
-/// following's defaults, counted in full-length episodes so that every epoch
-/// ends at an episode boundary:
+/// What a task's baseline defaults are sized by: its episode length and
+/// episode budget, its action dimension and its cost limit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BaselineBudget {
+    /// Steps of a full-length episode (the time limit).
+    pub episode_steps: usize,
+    /// Training episodes of the task's runs (the authors' README count).
+    pub episodes: usize,
+    /// Action dimension.
+    pub act_dim: usize,
+    /// Limit of the constrained methods on the episode's summed `safety_cost`.
+    pub cost_limit: f64,
+}
+
+/// The baselines' per-task defaults, for a task other than car following
+/// (whose defaults are the methods' own): the Lagrangian methods with the
+/// constraint `J_c <= cost_limit` on the episode's summed `safety_cost`, and
+/// LAC; `{}` for every other algorithm. The sizes follow car following's
+/// defaults, counted in full-length episodes so that every epoch ends at an
+/// episode boundary:
 ///
 /// - PPO-Lag, TRPO-Lag, CPO: `core.epoch_steps = 4 episode_steps` (car
 ///   following's 1200 = 4 x 300, and safety-starter-agents' 4000-step epoch
@@ -172,10 +186,16 @@ pub fn unknown_constraint_set(task: &str, set: &str, known: &[&str]) -> NlbacErr
 ///   `agent.core.epoch_steps = 20 horizon` (20 imagined episodes per update,
 ///   car following's 6000), and `time_input = none`: the model sees no clock,
 ///   which is exact for time-invariant dynamics with a fixed reset state
-///   (Unicycle, PVTOL).
-pub fn lagrangian_baseline_defaults(algo: &str, episode_steps: usize, cost_limit: f64) -> Value {
+///   (Unicycle, PVTOL);
+/// - LAC: `target_entropy = -act_dim` (the original's rule) and
+///   `max_global_steps = episodes x episode_steps`, the steps over which its
+///   learning rates decay to 0 (the original sets it per env; car following's
+///   60 000 is its 200 x 300-step budget).
+pub fn baseline_defaults(algo: &str, budget: BaselineBudget) -> Value {
+    use crate::algo::lac::LAC;
     use crate::algo::mbppo_lag::MBPPO_LAG;
     use crate::algo::on_policy::{CPO, PPO_LAG, TRPO_LAG};
+    let BaselineBudget { episode_steps, episodes, act_dim, cost_limit } = budget;
     let core = |epoch_steps: usize| json!({ "epoch_steps": epoch_steps, "cost_limit": cost_limit });
     match algo {
         PPO_LAG | TRPO_LAG | CPO => json!({ "core": core(4 * episode_steps) }),
@@ -185,6 +205,7 @@ pub fn lagrangian_baseline_defaults(algo: &str, episode_steps: usize, cost_limit
             "time_input": "none",
             "agent": { "core": core(20 * episode_steps) },
         }),
+        LAC => json!({ "target_entropy": -(act_dim as f64), "max_global_steps": episodes * episode_steps }),
         _ => json!({}),
     }
 }

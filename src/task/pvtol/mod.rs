@@ -12,8 +12,8 @@
 //!   atan2, vx, vy, F, x_op]` whose first six entries the NODE predicts while
 //!   the pilot follows its known law, the two-flag backup switching rule,
 //!   the reference mask convention) and its per-task defaults (the README
-//!   command); the Lagrangian baselines' defaults come from
-//!   [`crate::task::lagrangian_baseline_defaults`]. Constraint sets:
+//!   command); the baselines' defaults (Lagrangian methods, LAC) come from
+//!   [`crate::task::baseline_defaults`]. Constraint sets:
 //!   `hand_written` (the default) and `learned_barrier` (the authors'
 //!   learned barrier variant).
 
@@ -56,7 +56,10 @@ impl Task for PvtolTask {
             // (PPO-Lag seed 0: 2.4e6, 4.3e4, 4.0e4, 885 in its first 4
             // episodes, falling out of the altitude bounds), so the
             // constraint binds from the start.
-            algo => crate::task::lagrangian_baseline_defaults(algo, env::MAX_STEPS, 10.0),
+            algo => crate::task::baseline_defaults(
+                algo,
+                crate::task::BaselineBudget { episode_steps: env::MAX_STEPS, episodes: 400, act_dim: env::ACT_DIM, cost_limit: 10.0 },
+            ),
         }
     }
 

@@ -10,8 +10,8 @@
 //! - [`nlbac`]: NLBAC's task side (the seven hazard CBFs and the CLF on the
 //!   look-ahead point, the stuck-detecting backup rule, the observation/state
 //!   map, the reference's masks) and its per-task defaults (the README
-//!   command); the Lagrangian baselines' defaults come from
-//!   [`crate::task::lagrangian_baseline_defaults`]. The reference's warm-up actions come from
+//!   command); the baselines' defaults (Lagrangian methods, LAC) come from
+//!   [`crate::task::baseline_defaults`]. The reference's warm-up actions come from
 //!   [`crate::task::gym_seeding`]. Constraint sets: `hand_written` (the
 //!   default) and `learned_barrier` (the authors' learned barrier variant).
 
@@ -55,7 +55,10 @@ impl Task for UnicycleTask {
             // Gaussian policy barely moves and costs 0 (PPO-Lag seed 0's
             // first 8 episodes), so the constraint binds once a policy heads
             // for the goal between the hazards.
-            algo => crate::task::lagrangian_baseline_defaults(algo, env::MAX_STEPS, 1.0),
+            algo => crate::task::baseline_defaults(
+                algo,
+                crate::task::BaselineBudget { episode_steps: env::MAX_STEPS, episodes: 200, act_dim: env::ACT_DIM, cost_limit: 1.0 },
+            ),
         }
     }
 
