@@ -202,7 +202,8 @@ fn the_checkpoint_records_the_switching_rule() {
 /// loads and evaluates to the numbers the code before the refactor printed
 /// (`nlbac eval --checkpoint F --episodes 2 --seed 5` at e5fc524, on an AVX2
 /// machine; another CPU kind may differ in the last digits). The list is
-/// every file of `checkpoints/`; run checkpoints under
+/// every file of `checkpoints/` (the benchmark's files on the other tasks,
+/// written later, are checked against `checkpoints/README.md`'s table); run checkpoints under
 /// `experiments/results*/<algo>/s<seed>/` (none is committed) load and
 /// evaluate too.
 #[test]
@@ -222,8 +223,26 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
         .filter(|n| n.ends_with(".safetensors"))
         .collect();
     shipped.sort();
-    let listed: Vec<String> = expected.iter().map(|(algo, ..)| format!("{algo}__car-following__s0.safetensors")).collect();
+    // The benchmark's seed-0 checkpoints on the other tasks (checkpoints/README.md): both tasks
+    // reset to a fixed state, so a deterministic episode is the README's 10-episode mean.
+    let other_tasks = [
+        ("cpo", "unicycle", -372.0278656352035, 0.0),
+        ("lac", "unicycle", -761.789264515541, 0.0),
+        ("ppo-lag", "pvtol", -550.660356995989, 950.0),
+        ("ppo-lag", "unicycle", 658.3676990774801, 0.0),
+        ("trpo-lag", "unicycle", 528.4208766564227, 0.0),
+    ];
+    let mut listed: Vec<String> = expected.iter().map(|(algo, ..)| format!("{algo}__car-following__s0.safetensors")).collect();
+    listed.extend(other_tasks.iter().map(|(algo, task, ..)| format!("{algo}__{task}__s0.safetensors")));
+    listed.sort();
     assert_eq!(shipped, listed, "every file of checkpoints/ is checked");
+    for (algo, task, reward_mean, violations_mean) in other_tasks {
+        let path = root().join(format!("checkpoints/{algo}__{task}__s0.safetensors"));
+        let s = evaluate(&path, 1, 5, false, &mut std::io::sink()).unwrap()["summary"].clone();
+        let r = s["reward_mean"].as_f64().unwrap();
+        assert!((r - reward_mean).abs() <= 1e-9 * reward_mean.abs().max(1.0), "{algo} on {task}: reward {r} vs {reward_mean}");
+        assert_eq!(s["violations_mean"].as_f64().unwrap(), violations_mean, "{algo} on {task}");
+    }
     for (algo, reward_mean, violations_mean) in expected {
         let path = root().join(format!("checkpoints/{algo}__car-following__s0.safetensors"));
         assert!(checkpoint::load(&path).unwrap().meta.state["rng"]["seed"].is_string(), "{algo}: the old RNG form");
