@@ -188,13 +188,13 @@ fn bench(Args { reps, only }: Args) -> nlbac::Result<()> {
         // The GP on 2000 labels of a random-action rollout: one refit
         // (eigendecomposition + noise fits) and one filtered action.
         let model = nlbac::task::lookup("car-following")?.robust_cbf(&serde_json::json!({}))?;
-        let mut layer = SafetyLayer::new(SafetyLayerConfig { label_every: 1, ..SafetyLayerConfig::default() }, model, -3.0, 3.0)?;
+        let mut layer = SafetyLayer::new(SafetyLayerConfig { label_every: 1, ..SafetyLayerConfig::default() }, model, &[-3.0], &[3.0])?;
         env.reset(&mut rng)?;
         for _ in 0..1999 {
             let (x, t) = (env.state().to_vec(), env.time());
             let u = rng.random_range(-3.0..3.0);
             let step = env.step(&[u])?;
-            layer.add_label(&x, u, &step.state, t, 0.02)?;
+            layer.add_label(&x, &[u], &step.state, t, 0.02)?;
             if step.done {
                 env.reset(&mut rng)?;
             }
@@ -204,9 +204,9 @@ fn bench(Args { reps, only }: Args) -> nlbac::Result<()> {
         let mut refit = layer.clone();
         time("sac-rcbf GP refit (2000 labels, 10 dims)", reps.min(5), || {
             refit = layer.clone();
-            refit.add_label(&x, 0.0, &step.state, t, 0.02).map(|_| ())
+            refit.add_label(&x, &[0.0], &step.state, t, 0.02).map(|_| ())
         })?;
-        time("sac-rcbf filtered action (GP 2000 + QP)", reps * 10, || refit.filter(&x, 1.0).map(|_| ()))?;
+        time("sac-rcbf filtered action (GP 2000 + QP)", reps * 10, || refit.filter(&x, &[1.0]).map(|_| ()))?;
     }
     if run("env") {
         env.reset(&mut rng)?;

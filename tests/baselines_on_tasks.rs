@@ -1,9 +1,9 @@
 //! The baselines on the authors' other tasks (issue 17): the Lagrangian
 //! methods get per-task defaults sized in full-length episodes with the
 //! task's cost limit (`nlbac::task::lagrangian_baseline_defaults`), and every
-//! baseline but SAC-RCBF (whose robust barriers for these tasks are not
-//! written yet) trains and evaluates on Unicycle and PVTOL through the common
-//! entry points, from its defaults alone.
+//! baseline (SAC-RCBF with the task's robust barriers) trains and evaluates
+//! on Unicycle and PVTOL through the common entry points, from its defaults
+//! alone.
 
 mod common;
 use common::{single_threaded, TempDir};
@@ -38,11 +38,11 @@ fn lagrangian_baselines_are_sized_by_the_task_episode_and_take_its_cost_limit() 
 }
 
 #[test]
-fn every_baseline_but_sac_rcbf_trains_and_evaluates_on_both_tasks_from_its_defaults() {
+fn every_baseline_trains_and_evaluates_on_both_tasks_from_its_defaults() {
     single_threaded();
     let dir = TempDir::new("baselines_on_tasks");
     for (task, _, _) in TASKS {
-        for algo in ["ppo-lag", "trpo-lag", "cpo", "mbppo-lag", "lac"] {
+        for algo in ["ppo-lag", "trpo-lag", "cpo", "mbppo-lag", "lac", "sac-rcbf"] {
             let out = dir.path().join(format!("{algo}_{task}"));
             let opts = TrainOptions {
                 algo: algo.into(),

@@ -83,17 +83,17 @@ fn resume_is_bit_identical_and_the_checkpoint_rebuilds_the_filter() {
     // The restored layer filters exactly as one refitted from the saved data.
     let safety = serde_json::from_value::<SafetyLayerConfig>(ck.meta.config["safety"].clone()).unwrap();
     let model = nlbac::task::lookup("car-following").unwrap().robust_cbf(&safety.qp).unwrap();
-    let mut layer = SafetyLayer::new(safety, model, -3.0, 3.0).unwrap();
+    let mut layer = SafetyLayer::new(safety, model, &[-3.0], &[3.0]).unwrap();
     layer.import(&ck, "safety", &ck.meta.state["agent"]["safety"]).unwrap();
     let noise = ck.tensor("safety.fit.noise", &[10]).unwrap().to_vec1::<f64>().unwrap();
     assert_eq!(layer.gp().hyper().unwrap().noise, noise);
     let state = [42.0, 3.0, 34.0, 3.0, 22.5, 3.0, 18.0, 5.0, 12.0, 3.0];
-    let (u, sol) = layer.filter(&state, 2.0).unwrap();
-    let sigma = layer.gp().predict(&state).unwrap().std;
+    let (u, sol) = layer.filter(&state, &[2.0]).unwrap();
+    let gp = layer.gp().predict(&state).unwrap();
     let qp: cars::CbfQpConfig = serde_json::from_value(layer.config().qp.clone()).unwrap();
     assert_eq!(qp, cars::CbfQpConfig::retuned(), "the resolved config holds the per-task QP constants");
-    assert_eq!((u, sol), cars::filter(&qp, &state, &sigma, 2.0, -3.0, 3.0).unwrap());
-    assert!(u < 2.0, "closing at 2 m/s on car 3 at 4.5 m: the filter brakes ({u})");
+    assert_eq!((u.clone(), sol), nlbac::rcbf::filter(&cars::CarFollowingRcbf { qp }, &state, &gp, &[2.0], &[-3.0], &[3.0]).unwrap());
+    assert!(u[0] < 2.0, "closing at 2 m/s on car 3 at 4.5 m: the filter brakes ({u:?})");
 
     // eval and act run the filtered policy from the file alone.
     let (mut controller, _) = load_controller(&path).unwrap();
@@ -124,5 +124,51 @@ fn registry_defaults_and_named_typos() {
         let p = dir.file("bad.json", text);
         let err = resolve_config("sac-rcbf", "car-following", Some(&p)).unwrap_err().to_string();
         assert!(err.contains(needle), "{text}: {err}");
+    }
+}
+
+/// Tiny nets and GP on the planar tasks (their QP constants from the task's
+/// per-task defaults): updates from step 65, 150 random steps, a GP refit
+/// every 20 labels.
+const TINY_PLANAR: &str = r#"{"batch_size": 64, "hidden": 16, "start_steps": 150, "safety": {"gp_capacity": 200}}"#;
+
+/// On Unicycle and PVTOL (two-dimensional actions through the same QP):
+/// the per-task defaults, training with GP refits, resume bit for bit, and
+/// the checkpoint's filtered policy in `eval`.
+#[test]
+fn planar_tasks_train_and_resume_bit_for_bit() {
+    use nlbac::task::pvtol::rcbf::PvtolQpConfig;
+    use nlbac::task::unicycle::rcbf::UnicycleQpConfig;
+    let dir = TempDir::new("planar");
+    let cfg = dir.file("tiny.json", TINY_PLANAR);
+    for (task, qp, noise) in [
+        ("unicycle", serde_json::to_value(UnicycleQpConfig::default()).unwrap(), "gp_noise_x"),
+        ("pvtol", serde_json::to_value(PvtolQpConfig::default()).unwrap(), "gp_noise_vx"),
+    ] {
+        let resolved = resolve_config("sac-rcbf", task, None).unwrap();
+        assert_eq!(resolved["target_entropy"], -2.0, "{task}");
+        assert_eq!(resolved["safety"]["qp"], qp, "{task}: the task's QP constants");
+        let run = |name: &str, episodes: u64, resume: bool| {
+            let mut o = opts(&dir.path().join(format!("{task}_{name}")), &cfg, episodes, 1);
+            o.env = task.into();
+            o.resume = resume;
+            assert_eq!(run_train(&o).unwrap_or_else(|e| panic!("{task} {name}: {e}")), episodes);
+        };
+        run("full", 2, false);
+        run("part", 1, false);
+        run("part", 2, true);
+        let (full, part) = (dir.path().join(format!("{task}_full")), dir.path().join(format!("{task}_part")));
+        let csv = full.join("progress.csv");
+        assert_eq!(non_timing(&csv), non_timing(&part.join("progress.csv")), "{task}: resume repeats the run");
+        let path = full.join("checkpoint.safetensors");
+        assert_eq!(checkpoint_bits(&path), checkpoint_bits(&part.join("checkpoint.safetensors")), "{task}");
+        let fits = column_f64(&csv, "gp_fits");
+        assert!(fits[0] >= 1.0 && fits[1] > fits[0], "{task}: the GP refits on schedule: {fits:?}");
+        assert!(column_f64(&csv, noise).iter().all(|v| v.is_finite()), "{task}: {noise}");
+        assert!(column_f64(&csv, "loss_qf1").iter().all(|v| v.is_finite()), "{task}");
+        let ck = checkpoint::load(&path).unwrap();
+        ck.tensor("safety.fit.noise", &[if task == "unicycle" { 3 } else { 6 }]).unwrap();
+        let summary = evaluate(&path, 1, 0, false, &mut Vec::new()).unwrap();
+        assert!(summary["summary"]["reward_mean"].as_f64().unwrap().is_finite(), "{task}: {summary}");
     }
 }

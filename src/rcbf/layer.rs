@@ -1,7 +1,8 @@
 //! The safety layer as SAC-RCBF runs it: the GP disturbance model, the ring
 //! buffer of its labels with the original's refit schedule, and the CBF-QP.
 //!
-//! Labels `(x, d)` ([`super::RobustCbfModel::disturbance_label`]) are collected on
+//! Labels `(x, d)` (`x` the GP's state [`super::RobustCbfModel::gp_state`], `d`
+//! [`super::RobustCbfModel::disturbance_label`]) are collected on
 //! every `label_every`-th environment step of the first `label_episodes`
 //! episodes into a ring buffer of `capacity`; after every `capacity / 10`
 //! appended labels the GPs are rebuilt from scratch on the whole buffer
@@ -21,7 +22,7 @@ use std::sync::Arc;
 
 use super::gp::DisturbanceGp;
 use super::qp::QpSolution;
-use super::RobustCbfModel;
+use super::{filter, RobustCbfModel};
 use crate::checkpoint::Checkpoint;
 use crate::error::{NlbacError, Result};
 
@@ -73,36 +74,46 @@ struct LayerState {
 pub struct SafetyLayer {
     cfg: SafetyLayerConfig,
     model: Arc<dyn RobustCbfModel>,
-    state_dim: usize,
+    /// Width of the GP's state ([`RobustCbfModel::gp_dim`]).
+    gp_dim: usize,
     gp: DisturbanceGp,
     inputs: Vec<f64>,
     targets: Vec<f64>,
     len: usize,
     position: usize,
     since_fit: usize,
-    u_min: f64,
-    u_max: f64,
+    low: Vec<f64>,
+    high: Vec<f64>,
     fits: u64,
 }
 
 impl SafetyLayer {
     /// A layer with no labels (the GP prior) of the task's `model` for the
-    /// action box `[u_min, u_max]`.
-    pub fn new(cfg: SafetyLayerConfig, model: Arc<dyn RobustCbfModel>, u_min: f64, u_max: f64) -> Result<Self> {
+    /// action box `[low, high]` (per entry, length [`RobustCbfModel::action_dim`]).
+    pub fn new(cfg: SafetyLayerConfig, model: Arc<dyn RobustCbfModel>, low: &[f64], high: &[f64]) -> Result<Self> {
         cfg.validate()?;
-        let state_dim = model.state_dim();
-        let n = cfg.gp_capacity * state_dim;
+        let (gp_dim, act_dim) = (model.gp_dim(), model.action_dim());
+        if model.prior_std().len() != gp_dim {
+            return Err(NlbacError::shape("robust-CBF GP prior std", gp_dim, model.prior_std().len()));
+        }
+        if low.len() != act_dim || high.len() != act_dim {
+            return Err(NlbacError::shape("safety-layer action box", act_dim, if low.len() != act_dim { low.len() } else { high.len() }));
+        }
+        if let Some(j) = (0..act_dim).find(|&j| low[j].partial_cmp(&high[j]) != Some(std::cmp::Ordering::Less)) {
+            return Err(NlbacError::InvalidArgument(format!("safety-layer action box entry {j}: [{}, {}] is empty", low[j], high[j])));
+        }
+        let n = cfg.gp_capacity * gp_dim;
         Ok(Self {
             gp: DisturbanceGp::new(model.prior_std()),
             model,
-            state_dim,
+            gp_dim,
             inputs: vec![0.0; n],
             targets: vec![0.0; n],
             len: 0,
             position: 0,
             since_fit: 0,
-            u_min,
-            u_max,
+            low: low.to_vec(),
+            high: high.to_vec(),
             fits: 0,
             cfg,
         })
@@ -128,11 +139,12 @@ impl SafetyLayer {
         self.fits
     }
 
-    /// The filtered action at the unscaled `state` for the nominal `u_nom`,
-    /// and the QP solution (its active set and affine coefficients).
-    pub fn filter(&self, state: &[f64], u_nom: f64) -> Result<(f64, QpSolution)> {
-        let sigma = self.gp.predict(state)?.std;
-        self.model.filter(state, &sigma, u_nom, self.u_min, self.u_max)
+    /// The filtered action at the unscaled `state` for the nominal `u_nom`
+    /// (both per entry), and the QP solution (its active set and affine
+    /// coefficients), with the GP's prediction at the state ([`filter`]).
+    pub fn filter(&self, state: &[f64], u_nom: &[f64]) -> Result<(Vec<f64>, QpSolution)> {
+        let gp = self.gp.predict(&self.model.gp_state(state)?)?;
+        filter(self.model.as_ref(), state, &gp, u_nom, &self.low, &self.high)
     }
 
     /// Whether a label is due at global step `total_steps` of episode `episode`.
@@ -141,14 +153,15 @@ impl SafetyLayer {
     }
 
     /// Append the label of one transition; refits when due. Returns whether it refitted.
-    pub fn add_label(&mut self, state: &[f64], u: f64, next_state: &[f64], t: f64, dt: f64) -> Result<bool> {
+    pub fn add_label(&mut self, state: &[f64], u: &[f64], next_state: &[f64], t: f64, dt: f64) -> Result<bool> {
         let d = self.model.disturbance_label(state, u, next_state, t, dt)?;
-        let sd = self.state_dim;
-        if state.len() != sd || d.len() != sd {
-            return Err(NlbacError::shape("safety-layer label", sd, state.len().max(d.len())));
+        let x = self.model.gp_state(state)?;
+        let sd = self.gp_dim;
+        if x.len() != sd || d.len() != sd {
+            return Err(NlbacError::shape("safety-layer label", sd, if x.len() != sd { x.len() } else { d.len() }));
         }
         let at = self.position * sd;
-        self.inputs[at..at + sd].copy_from_slice(state);
+        self.inputs[at..at + sd].copy_from_slice(&x);
         self.targets[at..at + sd].copy_from_slice(&d);
         self.position = (self.position + 1) % self.cfg.gp_capacity;
         self.len = (self.len + 1).min(self.cfg.gp_capacity);
@@ -166,7 +179,7 @@ impl SafetyLayer {
 
     /// The layer's tensors under `prefix` (f64).
     pub fn export(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
-        let (dev, sd) = (Device::Cpu, self.state_dim);
+        let (dev, sd) = (Device::Cpu, self.gp_dim);
         let n = self.len * sd;
         let mut out = vec![
             (format!("{prefix}.data.inputs"), Tensor::from_vec(self.inputs[..n].to_vec(), (self.len, sd), &dev)?),
@@ -196,7 +209,7 @@ impl SafetyLayer {
         let values = |name: &str, shape: &[usize]| -> Result<Vec<f64>> {
             Ok(ck.tensor(&format!("{prefix}.{name}"), shape)?.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
         };
-        let sd = self.state_dim;
+        let sd = self.gp_dim;
         let n = len * sd;
         self.inputs[..n].copy_from_slice(&values("data.inputs", &[len, sd])?);
         self.targets[..n].copy_from_slice(&values("data.targets", &[len, sd])?);

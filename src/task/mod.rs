@@ -189,6 +189,12 @@ pub fn lagrangian_baseline_defaults(algo: &str, episode_steps: usize, cost_limit
     }
 }
 
+/// The `safety.qp` section `params` of SAC-RCBF's config on task `task`,
+/// parsed as the task's QP constants `T` (unknown fields are errors).
+pub fn robust_cbf_params<T: serde::de::DeserializeOwned>(task: &str, params: &Value) -> Result<T> {
+    serde_json::from_value(params.clone()).map_err(|e| NlbacError::json(format!("sac-rcbf config `safety.qp` ({task})"), e))
+}
+
 /// What NLBAC takes from a task.
 pub struct NlbacTaskParts {
     /// Every constraint, in order; the primary keeps all, the backup those of

@@ -1,6 +1,8 @@
-//! Tensor pieces shared by the state maps of the planar tasks (Unicycle,
-//! PVTOL): the heading recovered from an observation's `(cos, sin)` pair, and
-//! the observation's heading and goal-compass entries of a predicted state.
+//! Pieces shared by the planar tasks (Unicycle, PVTOL): for their state
+//! maps, the heading recovered from an observation's `(cos, sin)` pair and
+//! the observation's heading and goal-compass entries of a predicted state
+//! (tensors); for their SAC-RCBF models, the heading wrap and the
+//! disturbance label with a wrapped heading difference.
 
 use candle_core::Tensor;
 
@@ -30,4 +32,42 @@ pub fn heading_and_compass(x: &Tensor, y: &Tensor, th: &Tensor, goal: [f64; 2], 
     let n = (bx.sqr()? + by.sqr()?)?.sqrt()?.affine(1.0, eps)?;
     let compass = Tensor::cat(&[bx.broadcast_div(&n)?, by.broadcast_div(&n)?], 1)?;
     Ok((c, s, compass, goal_dist.neg()?.exp()?))
+}
+
+/// `a` wrapped into `(-pi, pi]`; returned unchanged (bit for bit) when it
+/// already lies there.
+pub fn wrap_angle(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    if a > -PI && a <= PI {
+        return a;
+    }
+    let w = a - TAU * ((a + PI) / TAU).floor();
+    // `w` lies in [-pi, pi) up to rounding; move the ends into (-pi, pi].
+    if w <= -PI {
+        w + TAU
+    } else if w > PI {
+        w - TAU
+    } else {
+        w
+    }
+}
+
+/// The disturbance label `(x' - x - dt xdot) / dt` of one explicit-Euler
+/// transition `state -> next` under the nominal field `xdot` (all of the
+/// same length, the first `xdot.len()` entries of the states), with the
+/// difference of entry `heading` (an angle) wrapped into `(-pi, pi]`: a
+/// heading that is itself wrapped (as the agent's `atan2` of an
+/// observation) jumps by `2 pi` when it crosses `pi`, which must not read as
+/// a disturbance of `2 pi / dt`. SAC-RCBF's labels, in units of `dx/dt`.
+pub fn euler_label(state: &[f64], next: &[f64], xdot: &[f64], dt: f64, heading: usize) -> Vec<f64> {
+    (0..xdot.len())
+        .map(|i| {
+            let residual = next[i] - state[i] - dt * xdot[i];
+            if i == heading {
+                wrap_angle(residual) / dt
+            } else {
+                residual / dt
+            }
+        })
+        .collect()
 }

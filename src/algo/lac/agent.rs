@@ -356,6 +356,7 @@ impl OffPolicyAgent for LacAgent {
     }
 
     fn into_controller(self) -> Result<Box<dyn Controller>> {
-        Ok(Box::new(PolicyController::new(self.actor.policy, self.action_low, self.action_high, -1.0, 1.0, None)?))
+        let n = self.action_low.len();
+        Ok(Box::new(PolicyController::new(self.actor.policy, self.action_low, self.action_high, vec![-1.0; n], vec![1.0; n], None)?))
     }
 }

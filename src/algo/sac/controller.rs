@@ -1,10 +1,11 @@
 //! A trained tanh-Gaussian policy acting in an environment, optionally
 //! through a safety filter: the controller of LAC and SAC-RCBF checkpoints.
 //!
-//! The policy's action `a` in `[policy_low, policy_high]` maps affinely onto
-//! the env's box `[low, high]` (identity when the two agree, `3 a` for
-//! LAC's `[-1, 1]` policy on car following). A filter ([`ActionFilter`])
-//! then replaces the env action by a safe one, given the unscaled state.
+//! The policy's action entry `a_j` in `[policy_low_j, policy_high_j]` maps
+//! affinely onto the env's box `[low_j, high_j]` (identity when the two
+//! agree, `3 a` for LAC's `[-1, 1]` policy on car following). A filter
+//! ([`ActionFilter`]) then replaces the env action by a safe one, given the
+//! observation.
 
 use candle_core::Tensor;
 
@@ -16,8 +17,8 @@ use crate::rng::{standard_normal_f32, SeedRng};
 
 /// A map from a proposed env action to the one applied.
 pub trait ActionFilter: Send {
-    /// The applied action for `action` at the unscaled `state`.
-    fn filter(&self, state: &[f64], action: &[f64]) -> Result<Vec<f64>>;
+    /// The applied action for `action` at the observation `obs`.
+    fn filter(&self, obs: &[f64], action: &[f64]) -> Result<Vec<f64>>;
 }
 
 /// A policy (and optional filter) acting from observations.
@@ -25,34 +26,29 @@ pub struct PolicyController {
     policy: TanhGaussianPolicy,
     low: Vec<f64>,
     high: Vec<f64>,
-    policy_low: f64,
-    policy_high: f64,
-    /// `(filter, obs -> state scale)`.
-    filter: Option<(Box<dyn ActionFilter>, Vec<f64>)>,
+    policy_low: Vec<f64>,
+    policy_high: Vec<f64>,
+    filter: Option<Box<dyn ActionFilter>>,
 }
 
 impl PolicyController {
-    /// A controller for the env box `[low, high]` of a policy whose actions
-    /// lie in `[policy_low, policy_high]`; `filter` comes with the
-    /// element-wise scale `state = obs * scale`.
+    /// A controller for the env box `[low, high]` of a policy whose action
+    /// entries lie in `[policy_low, policy_high]` (all four per entry, of the
+    /// policy's action width), with an optional `filter`.
     pub fn new(
         policy: TanhGaussianPolicy,
         low: Vec<f64>,
         high: Vec<f64>,
-        policy_low: f64,
-        policy_high: f64,
-        filter: Option<(Box<dyn ActionFilter>, Vec<f64>)>,
+        policy_low: Vec<f64>,
+        policy_high: Vec<f64>,
+        filter: Option<Box<dyn ActionFilter>>,
     ) -> Result<Self> {
-        if low.len() != policy.act_dim() || high.len() != policy.act_dim() {
-            return Err(NlbacError::shape("action bounds", policy.act_dim(), low.len().min(high.len())));
+        let n = policy.act_dim();
+        if let Some(len) = [low.len(), high.len(), policy_low.len(), policy_high.len()].into_iter().find(|&l| l != n) {
+            return Err(NlbacError::shape("action bounds", n, len));
         }
-        if policy_high.partial_cmp(&policy_low) != Some(std::cmp::Ordering::Greater) {
-            return Err(NlbacError::InvalidArgument(format!("policy range [{policy_low}, {policy_high}] is empty")));
-        }
-        if let Some((_, scale)) = &filter {
-            if scale.len() != policy.obs_dim() {
-                return Err(NlbacError::shape("filter obs scale", policy.obs_dim(), scale.len()));
-            }
+        if let Some(j) = (0..n).find(|&j| policy_high[j].partial_cmp(&policy_low[j]) != Some(std::cmp::Ordering::Greater)) {
+            return Err(NlbacError::InvalidArgument(format!("policy range [{}, {}] of action entry {j} is empty", policy_low[j], policy_high[j])));
         }
         Ok(Self { policy, low, high, policy_low, policy_high, filter })
     }
@@ -70,20 +66,20 @@ impl Controller for PolicyController {
         } else {
             self.policy.deterministic(&o)?
         };
-        let span = self.policy_high - self.policy_low;
         let action: Vec<f64> = a
             .flatten_all()?
             .to_vec1::<f32>()?
             .iter()
-            .zip(self.low.iter().zip(&self.high))
-            .map(|(&v, (&lo, &hi))| (lo + (v as f64 - self.policy_low) * (hi - lo) / span).clamp(lo, hi))
+            .enumerate()
+            .map(|(j, &v)| {
+                let (lo, hi, p_lo) = (self.low[j], self.high[j], self.policy_low[j]);
+                let span = self.policy_high[j] - p_lo;
+                (lo + (v as f64 - p_lo) * (hi - lo) / span).clamp(lo, hi)
+            })
             .collect();
         match &self.filter {
             None => Ok(action),
-            Some((filter, scale)) => {
-                let state: Vec<f64> = obs.iter().zip(scale).map(|(o, s)| o * s).collect();
-                filter.filter(&state, &action)
-            }
+            Some(filter) => filter.filter(obs, &action),
         }
     }
 

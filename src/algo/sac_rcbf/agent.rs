@@ -13,13 +13,20 @@
 //! a' ~ pi(s'),  at' = QP(s', a') in `diff` mode (values only), a' otherwise
 //! y  = r + gamma m (min_j Qbar_j(s', at') - alpha log pi(a'|s'))
 //! J_Q = MSE(Q1(s, a), y) + MSE(Q2(s, a), y)
-//! a_pi ~ pi(s) (reparameterised);  at = clamp(c0 + (1 + c1) a_pi) in `diff` mode, a_pi otherwise
+//! a_pi ~ pi(s) (reparameterised);  at = clamp(c0 + (I + C) a_pi) in `diff` mode, a_pi otherwise
 //! J_pi = mean(alpha log pi(a_pi|s) - min_j Q_j(s, at))
 //! ```
 //! then the temperature step and the Polyak update. In `diff` mode
-//! `u_c = c0 + c1 u_nom` is the QP solution with its active set held fixed
-//! ([`crate::rcbf::qp`]), so the gradient through the QP is exact wherever
-//! the active set is locally constant.
+//! `du = c0 + C u_nom` (`C` the `n x n` Jacobian) is the QP solution with its
+//! active set held fixed ([`crate::rcbf::qp`]), so the gradient through the
+//! QP is exact wherever the active set is locally constant. The clamp is to
+//! the env's box, per action entry.
+//!
+//! Nothing here is task specific: the task supplies the nominal model and
+//! the barriers ([`crate::task::Task::robust_cbf`]), its environment the map
+//! from observations to the states the model reads
+//! ([`crate::env::Env::obs_to_state`]), for the batches of an update and for
+//! the evaluation controller.
 
 use std::collections::BTreeMap;
 
@@ -66,10 +73,13 @@ pub struct SacRcbfAgent {
     pub critic: SacCritic,
     /// The GP and the QP.
     pub safety: SafetyLayer,
-    obs_scale: Vec<f64>,
+    /// The task's environment, for its map from observations to states.
+    states_of: Box<dyn Env>,
     act_dim: usize,
-    low: f64,
-    high: f64,
+    low: Vec<f64>,
+    high: Vec<f64>,
+    /// `low` and `high` as `(1, act_dim)` f32 rows (the clamp of `diff` mode).
+    bounds: (Tensor, Tensor),
     dt: f64,
     updates: u64,
     episode: u64,
@@ -77,12 +87,16 @@ pub struct SacRcbfAgent {
     interventions: u64,
 }
 
-impl ActionFilter for SafetyLayer {
-    fn filter(&self, state: &[f64], action: &[f64]) -> Result<Vec<f64>> {
-        match action {
-            [u] => Ok(vec![SafetyLayer::filter(self, state, *u)?.0]),
-            other => Err(NlbacError::shape("SAC-RCBF action", 1, other.len())),
-        }
+/// The safety layer on observations: the evaluation controller's filter.
+struct ObservedSafetyLayer {
+    layer: SafetyLayer,
+    /// The task's environment, for its map from observations to states.
+    states_of: Box<dyn Env>,
+}
+
+impl ActionFilter for ObservedSafetyLayer {
+    fn filter(&self, obs: &[f64], action: &[f64]) -> Result<Vec<f64>> {
+        Ok(self.layer.filter(&self.states_of.obs_to_state(obs), action)?.0)
     }
 }
 
@@ -91,34 +105,47 @@ impl SacRcbfAgent {
         Ok(Tensor::from_vec(standard_normal_f32(rng, rows * self.act_dim), (rows, self.act_dim), &crate::device::current())?)
     }
 
-    /// Unscaled states of a batch of observations `(B, obs_dim)`.
+    /// Unscaled states of a batch of observations `(B, obs_dim)` (the
+    /// environment's [`Env::obs_to_state`] of each row, in f64).
     fn states(&self, obs: &Tensor) -> Result<Vec<Vec<f64>>> {
-        Ok(obs.to_vec2::<f32>()?.into_iter().map(|row| row.iter().zip(&self.obs_scale).map(|(&o, s)| o as f64 * s).collect()).collect())
+        Ok(obs.to_vec2::<f32>()?.into_iter().map(|row| self.states_of.obs_to_state(&row.iter().map(|&o| o as f64).collect::<Vec<f64>>())).collect())
     }
 
-    /// The QP's `(c0, 1 + c1)` at every row of `obs` for the actions
-    /// `action (B, 1)`, as `(B, 1)` f32 tensors (detached), and the fraction
-    /// of rows where the QP is active.
-    fn qp_affine(&self, obs: &Tensor, action: &Tensor) -> Result<(Tensor, Tensor, f64)> {
+    /// The QP's affine form at every row of `obs` for the actions `action`
+    /// `(B, n)`: `c0` `(B, n)` and the columns `J_j = e_j + C e_j` of the
+    /// filtered action's Jacobian `I + C`, `J_j[b, i] = d u_i / d a_j` `(B, n)`
+    /// each, as f32 tensors (detached); and the fraction of rows where the
+    /// QP is active.
+    fn qp_affine(&self, obs: &Tensor, action: &Tensor) -> Result<(Tensor, Vec<Tensor>, f64)> {
         let states = self.states(obs)?;
-        let u: Vec<f32> = action.flatten_all()?.to_vec1::<f32>()?;
-        let (mut c0, mut slope) = (Vec::with_capacity(u.len()), Vec::with_capacity(u.len()));
+        let u = action.to_vec2::<f32>()?;
+        let (b, n) = (u.len(), self.act_dim);
+        let mut c0 = Vec::with_capacity(b * n);
+        let mut columns = vec![Vec::with_capacity(b * n); n];
         let mut active = 0usize;
-        for (s, &un) in states.iter().zip(&u) {
-            let (_, sol) = self.safety.filter(s, un as f64)?;
+        for (s, row) in states.iter().zip(&u) {
+            let un: Vec<f64> = row.iter().map(|&v| v as f64).collect();
+            let (_, sol) = self.safety.filter(s, &un)?;
             active += (sol.active != 0) as usize;
-            c0.push(sol.c0 as f32);
-            slope.push((1.0 + sol.c1) as f32);
+            c0.extend(sol.c0[..n].iter().map(|&c| c as f32));
+            for (j, column) in columns.iter_mut().enumerate() {
+                column.extend((0..n).map(|i| ((i == j) as u8 as f64 + sol.c[i][j]) as f32));
+            }
         }
-        let b = u.len();
         let dev = &crate::device::current();
-        Ok((Tensor::from_vec(c0, (b, 1), dev)?, Tensor::from_vec(slope, (b, 1), dev)?, active as f64 / b.max(1) as f64))
+        let columns = columns.into_iter().map(|c| Tensor::from_vec(c, (b, n), dev)).collect::<candle_core::Result<Vec<_>>>()?;
+        Ok((Tensor::from_vec(c0, (b, n), dev)?, columns, active as f64 / b.max(1) as f64))
     }
 
-    /// `clamp(c0 + slope * a, low, high)`: the filtered action as a
-    /// differentiable function of `a` with the active set held fixed.
-    fn filtered(&self, action: &Tensor, c0: &Tensor, slope: &Tensor) -> Result<Tensor> {
-        Ok((action * slope)?.add(c0)?.clamp(self.low, self.high)?)
+    /// `clamp(c0 + sum_j a_j J_j, low, high)`: the filtered action as a
+    /// differentiable function of `a` `(B, n)` with the active set held fixed.
+    fn filtered(&self, action: &Tensor, c0: &Tensor, columns: &[Tensor]) -> Result<Tensor> {
+        let mut sum = action.narrow(1, 0, 1)?.broadcast_mul(&columns[0])?;
+        for (j, column) in columns.iter().enumerate().skip(1) {
+            sum = (sum + action.narrow(1, j, 1)?.broadcast_mul(column)?)?;
+        }
+        let (low, high) = &self.bounds;
+        Ok(sum.add(c0)?.broadcast_maximum(low)?.broadcast_minimum(high)?)
     }
 }
 
@@ -138,23 +165,30 @@ impl OffPolicyAgent for SacRcbfAgent {
     fn new(cfg: SacRcbfConfig, env: &dyn Env, rng: &mut SeedRng) -> Result<Self> {
         cfg.validate()?;
         let spec = env.spec();
-        let (low, high) = match (spec.action_low.as_slice(), spec.action_high.as_slice()) {
-            ([l], [h]) => (*l, *h),
-            _ => return Err(NlbacError::InvalidArgument(format!("env `{}`: SAC-RCBF's QP has one action", spec.name))),
-        };
-        let model = crate::task::lookup(spec.name)?.robust_cbf(&cfg.safety.qp)?;
-        if model.state_dim() != spec.state_dim {
-            return Err(NlbacError::shape(format!("task `{}`: SAC-RCBF model state", spec.name), spec.state_dim, model.state_dim()));
+        let (low, high) = (spec.action_low.clone(), spec.action_high.clone());
+        let task = crate::task::lookup(spec.name)?;
+        let model = task.robust_cbf(&cfg.safety.qp)?;
+        if model.state_dim() != spec.state_dim || model.action_dim() != spec.act_dim {
+            return Err(NlbacError::InvalidArgument(format!(
+                "task `{}`: SAC-RCBF's model reads states of {} and actions of {} entries, the env has {} and {}",
+                spec.name,
+                model.state_dim(),
+                model.action_dim(),
+                spec.state_dim,
+                spec.act_dim
+            )));
         }
         let init = Init::XavierUniform { gain: cfg.init_gain };
         let critic = SacCritic::new(spec.obs_dim, spec.act_dim, cfg.hidden, init, cfg.lr, rng)?;
-        let policy = TanhGaussianPolicy::new(spec.obs_dim, spec.act_dim, cfg.hidden, low, high, init, rng)?;
+        let policy = TanhGaussianPolicy::with_box(spec.obs_dim, spec.act_dim, cfg.hidden, &low, &high, init, rng)?;
         let actor =
             SacActor::new(policy, "policy", SacActorConfig { policy_lr: cfg.lr, alpha_lr: cfg.lr, log_alpha_init: 0.0, initial_alpha: cfg.initial_alpha })?;
+        let row = |v: &[f64]| Tensor::from_vec(v.iter().map(|&x| x as f32).collect::<Vec<f32>>(), (1, v.len()), &crate::device::current());
         Ok(Self {
-            safety: SafetyLayer::new(cfg.safety.clone(), model, low, high)?,
-            obs_scale: env.obs_to_state(&vec![1.0; spec.obs_dim]),
+            safety: SafetyLayer::new(cfg.safety.clone(), model, &low, &high)?,
+            states_of: task.make_env()?,
             act_dim: spec.act_dim,
+            bounds: (row(&low)?, row(&high)?),
             low,
             high,
             dt: spec.dt,
@@ -192,8 +226,8 @@ impl OffPolicyAgent for SacRcbfAgent {
 
         let next = self.actor.policy.sample(&b.next_obs, &eps_next)?;
         let next_action = if diff {
-            let (c0, slope, _) = self.qp_affine(&b.next_obs, &next.action)?;
-            self.filtered(&next.action, &c0, &slope)?.detach()
+            let (c0, columns, _) = self.qp_affine(&b.next_obs, &next.action)?;
+            self.filtered(&next.action, &c0, &columns)?.detach()
         } else {
             next.action.clone()
         };
@@ -202,8 +236,8 @@ impl OffPolicyAgent for SacRcbfAgent {
 
         let pi = self.actor.policy.sample(&b.obs, &eps_now)?;
         let (acted, active_fraction) = if diff {
-            let (c0, slope, fraction) = self.qp_affine(&b.obs, &pi.action)?;
-            (self.filtered(&pi.action, &c0, &slope)?, fraction)
+            let (c0, columns, fraction) = self.qp_affine(&b.obs, &pi.action)?;
+            (self.filtered(&pi.action, &c0, &columns)?, fraction)
         } else {
             (pi.action.clone(), f64::NAN)
         };
@@ -217,21 +251,21 @@ impl OffPolicyAgent for SacRcbfAgent {
     }
 
     fn act(&mut self, ctx: &ActContext, rng: &mut SeedRng) -> Result<StepAction> {
-        let u_nom = if ctx.total_steps < self.cfg.start_steps {
-            rng.random_range(self.low..self.high)
+        let u_nom: Vec<f64> = if ctx.total_steps < self.cfg.start_steps {
+            self.low.iter().zip(&self.high).map(|(&l, &h)| rng.random_range(l..h)).collect()
         } else {
             let obs = Tensor::from_vec(ctx.obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, ctx.obs.len()), &crate::device::current())?;
             let eps = self.noise(rng, 1)?;
-            self.actor.policy.sample(&obs, &eps)?.action.flatten_all()?.to_vec1::<f32>()?[0] as f64
+            self.actor.policy.sample(&obs, &eps)?.action.flatten_all()?.to_vec1::<f32>()?.into_iter().map(f64::from).collect()
         };
-        let (u, sol) = self.safety.filter(ctx.state, u_nom)?;
+        let (u, sol) = self.safety.filter(ctx.state, &u_nom)?;
         self.interventions += (sol.active != 0) as u64;
-        Ok(StepAction { stored: vec![u as f32], env: vec![u] })
+        Ok(StepAction { stored: u.iter().map(|&v| v as f32).collect(), env: u })
     }
 
     fn observe(&mut self, ctx: &ActContext, action: &StepAction, step: &Step) -> Result<()> {
         if self.safety.label_due(self.episode, ctx.total_steps) {
-            self.safety.add_label(ctx.state, action.env[0], &step.state, ctx.t, self.dt)?;
+            self.safety.add_label(ctx.state, &action.env, &step.state, ctx.t, self.dt)?;
         }
         Ok(())
     }
@@ -298,7 +332,7 @@ impl OffPolicyAgent for SacRcbfAgent {
     }
 
     fn into_controller(self) -> Result<Box<dyn Controller>> {
-        let filter: Box<dyn ActionFilter> = Box::new(self.safety);
-        Ok(Box::new(PolicyController::new(self.actor.policy, vec![self.low], vec![self.high], self.low, self.high, Some((filter, self.obs_scale)))?))
+        let filter: Box<dyn ActionFilter> = Box::new(ObservedSafetyLayer { layer: self.safety, states_of: self.states_of });
+        Ok(Box::new(PolicyController::new(self.actor.policy, self.low.clone(), self.high.clone(), self.low, self.high, Some(filter))?))
     }
 }

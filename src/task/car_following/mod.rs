@@ -206,7 +206,7 @@ impl Task for CarFollowingTask {
     }
 
     fn robust_cbf(&self, params: &Value) -> Result<Arc<dyn RobustCbfModel>> {
-        let qp: rcbf::CbfQpConfig = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("sac-rcbf config `safety.qp` (car-following)", e))?;
+        let qp: rcbf::CbfQpConfig = crate::task::robust_cbf_params(NAME, params)?;
         qp.validate()?;
         Ok(Arc::new(rcbf::CarFollowingRcbf { qp }))
     }

@@ -18,15 +18,17 @@
 //! (`h2` likewise with car 5), enforced as the exponential CBF with a double
 //! pole at `-gamma_b`: `Lf2h - R + 2 gamma_b dh + gamma_b^2 h + LgLfh (u_nom + u_c) + c_eps eps >= 0`.
 //! With the actuator rows `u_min <= u_nom + u_c <= u_max` (no slack, so the
-//! QP is always feasible) this is [`crate::rcbf::qp`]'s problem; the filtered
-//! action is `clamp(u_nom + u_c, u_min, u_max)`.
+//! QP is always feasible) this is [`crate::rcbf::qp`]'s problem with `n = 1`;
+//! the filtered action is `clamp(u_nom + u_c, u_min, u_max)`
+//! ([`crate::rcbf::filter`]). The GP's mean does not enter (the original's
+//! car rows use its std only).
 
 use serde::{Deserialize, Serialize};
 
 use super::env::{drift_with_gain, INPUT_INDEX, STATE_DIM};
 use crate::error::{NlbacError, Result};
-use crate::rcbf::qp::{self, QpRow, QpSolution};
-use crate::rcbf::RobustCbfModel;
+use crate::rcbf::qp::QpRow;
+use crate::rcbf::{check_constants, GpPrediction, RobustCbfModel};
 
 /// The CBF-QP constants.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -79,18 +81,16 @@ impl CbfQpConfig {
 
     /// Check the constants; the error names the bad one.
     pub fn validate(&self) -> Result<()> {
-        for (name, v) in [
-            ("gamma_b", self.gamma_b),
-            ("radius", self.radius),
-            ("weight_action", self.weight_action),
-            ("weight_slack", self.weight_slack),
-            ("slack_coef", self.slack_coef),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(NlbacError::Config(format!("cbf_qp `{name}` = {v}: must be a positive number")));
-            }
-        }
-        Ok(())
+        check_constants(
+            &[
+                ("gamma_b", self.gamma_b),
+                ("radius", self.radius),
+                ("weight_action", self.weight_action),
+                ("weight_slack", self.weight_slack),
+                ("slack_coef", self.slack_coef),
+            ],
+            &[],
+        )
     }
 }
 
@@ -113,7 +113,7 @@ pub fn nominal(state: &[f64; STATE_DIM], t: f64) -> ([f64; STATE_DIM], [f64; STA
 }
 
 /// The disturbance label `(x' - x - dt (f(x, t) + g u)) / dt` of one
-/// transition (`t` the time before the step, seconds).
+/// transition (`t` the time before the step, seconds; `u` car 4's acceleration).
 pub fn disturbance_label(state: &[f64], u: f64, next_state: &[f64], t: f64, dt: f64) -> Result<[f64; STATE_DIM]> {
     let x = state_array(state)?;
     let xn = state_array(next_state)?;
@@ -125,10 +125,10 @@ pub fn disturbance_label(state: &[f64], u: f64, next_state: &[f64], t: f64, dt: 
     Ok(d)
 }
 
-/// The four QP rows at `state` with disturbance stds `sigma` (length 10):
-/// barrier to car 3, barrier to car 5, then `u_c <= u_max - u_nom` and
-/// `-u_c <= u_nom - u_min`.
-pub fn qp_rows(cfg: &CbfQpConfig, state: &[f64], sigma: &[f64], u_min: f64, u_max: f64) -> Result<[QpRow; 4]> {
+/// The two barrier rows at `state` with disturbance stds `sigma` (length
+/// 10): to car 3, then to car 5 (the actuator rows of the box come from
+/// [`crate::rcbf::filter`]).
+pub fn qp_rows(cfg: &CbfQpConfig, state: &[f64], sigma: &[f64]) -> Result<[QpRow; 2]> {
     let x = state_array(state)?;
     if sigma.len() != STATE_DIM {
         return Err(NlbacError::shape("disturbance std", STATE_DIM, sigma.len()));
@@ -136,27 +136,15 @@ pub fn qp_rows(cfg: &CbfQpConfig, state: &[f64], sigma: &[f64], u_min: f64, u_ma
     let (f, g) = nominal(&x, 0.0);
     let gain = g[7];
     let (p4, v4, a4) = (x[6], x[7], f[7]);
-    let barrier = |p: f64, v: f64, a: f64, sigma_other: f64| -> QpRow {
+    let barrier = |p: f64, v: f64, a: f64, sigma_other: f64| -> Result<QpRow> {
         let h = 0.5 * ((p - p4) * (p - p4) - cfg.radius * cfg.radius);
         let dh = (p4 - p) * (v4 - v);
         let lf2h = (v4 - v) * (v4 - v) + (p4 - p) * (a4 - a);
         let lglfh = (p4 - p) * gain;
         let robust = (p - p4).abs() * (sigma_other + sigma[7]);
-        QpRow { g: [-lglfh, -cfg.slack_coef], h0: lf2h - robust + 2.0 * cfg.gamma_b * dh + cfg.gamma_b * cfg.gamma_b * h, hu: lglfh }
+        QpRow::barrier(lf2h - robust + 2.0 * cfg.gamma_b * dh + cfg.gamma_b * cfg.gamma_b * h, &[lglfh], cfg.slack_coef)
     };
-    Ok([
-        barrier(x[4], x[5], f[5], sigma[5]),
-        barrier(x[8], x[9], f[9], sigma[9]),
-        QpRow { g: [1.0, 0.0], h0: u_max, hu: -1.0 },
-        QpRow { g: [-1.0, 0.0], h0: -u_min, hu: 1.0 },
-    ])
-}
-
-/// The filtered action `clamp(u_nom + u_c, u_min, u_max)` and the QP solution.
-pub fn filter(cfg: &CbfQpConfig, state: &[f64], sigma: &[f64], u_nom: f64, u_min: f64, u_max: f64) -> Result<(f64, QpSolution)> {
-    let rows = qp_rows(cfg, state, sigma, u_min, u_max)?;
-    let sol = qp::solve([cfg.weight_action, cfg.weight_slack], &rows, u_nom)?;
-    Ok(((u_nom + sol.z[0]).clamp(u_min, u_max), sol))
+    Ok([barrier(x[4], x[5], f[5], sigma[5])?, barrier(x[8], x[9], f[9], sigma[9])?])
 }
 
 /// The GP outputscale prior means of the original, per state entry
@@ -176,16 +164,27 @@ impl RobustCbfModel for CarFollowingRcbf {
         STATE_DIM
     }
 
+    fn action_dim(&self) -> usize {
+        1
+    }
+
     fn prior_std(&self) -> Vec<f64> {
         PRIOR_STD.to_vec()
     }
 
-    fn disturbance_label(&self, state: &[f64], u: f64, next_state: &[f64], t: f64, dt: f64) -> Result<Vec<f64>> {
-        Ok(disturbance_label(state, u, next_state, t, dt)?.to_vec())
+    fn disturbance_label(&self, state: &[f64], u: &[f64], next_state: &[f64], t: f64, dt: f64) -> Result<Vec<f64>> {
+        match u {
+            [u] => Ok(disturbance_label(state, *u, next_state, t, dt)?.to_vec()),
+            other => Err(NlbacError::shape("car-following action", 1, other.len())),
+        }
     }
 
-    fn filter(&self, state: &[f64], sigma: &[f64], u_nom: f64, u_min: f64, u_max: f64) -> Result<(f64, QpSolution)> {
-        filter(&self.qp, state, sigma, u_nom, u_min, u_max)
+    fn qp_weights(&self) -> Vec<f64> {
+        vec![self.qp.weight_action, self.qp.weight_slack]
+    }
+
+    fn barrier_rows(&self, state: &[f64], gp: &GpPrediction) -> Result<Vec<QpRow>> {
+        Ok(qp_rows(&self.qp, state, &gp.std)?.to_vec())
     }
 
     fn logged_noise(&self) -> Vec<(String, usize)> {

@@ -7,6 +7,9 @@
 //! - this module: [`PvtolTask`], registered as `pvtol`, with the environment
 //!   and its closed-form signals ([`crate::env::TransitionSignals`]).
 //!
+//! - [`rcbf`]: SAC-RCBF's nominal model and robust barriers (triple-pole
+//!   exponential CBFs on the hazards and the altitude, the pilot as a speed
+//!   bound) and their QP constants;
 //! - [`nlbac`]: NLBAC's task side (the nine discrete relative-degree-3 CBFs,
 //!   the discrete CLF on the 11-d observation, the state map `obs -> [x, y,
 //!   atan2, vx, vy, F, x_op]` whose first six entries the NODE predicts while
@@ -19,14 +22,18 @@
 
 pub mod env;
 pub mod nlbac;
+pub mod rcbf;
 
 pub use env::{Pvtol, NAME};
 
-use serde_json::Value;
+use std::sync::Arc;
+
+use serde_json::{json, Value};
 
 use crate::algo::nlbac::HAND_WRITTEN;
 use crate::env::{Env, EnvSpec, TransitionSignals};
 use crate::error::Result;
+use crate::rcbf::RobustCbfModel;
 use crate::task::{barrier_set_defaults, barrier_set_parts, NlbacTaskParts, Task};
 
 /// The PVTOL task.
@@ -49,6 +56,8 @@ impl Task for PvtolTask {
     fn algo_defaults(&self, algo: &str) -> Value {
         match algo {
             crate::algo::nlbac::train::ALGO => nlbac::nlbac_defaults(),
+            // SAC's target entropy -act_dim, and the task's QP constants.
+            crate::algo::sac_rcbf::SAC_RCBF => json!({ "target_entropy": -(env::ACT_DIM as f64), "safety": { "qp": rcbf::PvtolQpConfig::default() } }),
             // Cost limit 10.0: a step costs the relative depth in each hit
             // hazard plus the metres outside the pilot's 1 m band and the
             // altitude bounds, so 10 is e.g. 10 steps (0.2 s) 1 m outside the
@@ -70,5 +79,11 @@ impl Task for PvtolTask {
 
     fn nlbac_constraint_set_defaults(&self, set: &str) -> Result<Value> {
         barrier_set_defaults::<nlbac::PvtolParams>(NAME, set)
+    }
+
+    fn robust_cbf(&self, params: &Value) -> Result<Arc<dyn RobustCbfModel>> {
+        let qp: rcbf::PvtolQpConfig = crate::task::robust_cbf_params(NAME, params)?;
+        qp.validate()?;
+        Ok(Arc::new(rcbf::PvtolRcbf { qp }))
     }
 }

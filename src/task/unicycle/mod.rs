@@ -7,6 +7,8 @@
 //! - this module: the task's environment and its closed-form transition
 //!   signals (for model-based methods).
 //!
+//! - [`rcbf`]: SAC-RCBF's nominal model and robust barriers (the original's
+//!   look-ahead-point barrier on the seven hazards) and their QP constants;
 //! - [`nlbac`]: NLBAC's task side (the seven hazard CBFs and the CLF on the
 //!   look-ahead point, the stuck-detecting backup rule, the observation/state
 //!   map, the reference's masks) and its per-task defaults (the README
@@ -17,14 +19,18 @@
 
 pub mod env;
 pub mod nlbac;
+pub mod rcbf;
 
 pub use env::{Unicycle, NAME};
 
-use serde_json::Value;
+use std::sync::Arc;
+
+use serde_json::{json, Value};
 
 use crate::algo::nlbac::HAND_WRITTEN;
 use crate::env::{Env, EnvSpec, TransitionSignals};
 use crate::error::Result;
+use crate::rcbf::RobustCbfModel;
 use crate::task::{barrier_set_defaults, barrier_set_parts, NlbacTaskParts, Task};
 
 /// The Unicycle task.
@@ -47,6 +53,8 @@ impl Task for UnicycleTask {
     fn algo_defaults(&self, algo: &str) -> Value {
         match algo {
             crate::algo::nlbac::train::ALGO => nlbac::nlbac_defaults(),
+            // SAC's target entropy -act_dim, and the task's QP constants.
+            crate::algo::sac_rcbf::SAC_RCBF => json!({ "target_entropy": -(env::ACT_DIM as f64), "safety": { "qp": rcbf::UnicycleQpConfig::default() } }),
             // Cost limit 1.0: a step inside a hazard costs its relative depth
             // `(0.5 - d) / 0.5` in (0, 1], so 1.0 is e.g. 10 steps (0.2 s) at
             // a tenth of the radius per episode. It is above 0 (CPO's `r / c`
@@ -69,5 +77,11 @@ impl Task for UnicycleTask {
 
     fn nlbac_constraint_set_defaults(&self, set: &str) -> Result<Value> {
         barrier_set_defaults::<nlbac::UnicycleParams>(NAME, set)
+    }
+
+    fn robust_cbf(&self, params: &Value) -> Result<Arc<dyn RobustCbfModel>> {
+        let qp: rcbf::UnicycleQpConfig = crate::task::robust_cbf_params(NAME, params)?;
+        qp.validate()?;
+        Ok(Arc::new(rcbf::UnicycleRcbf { qp }))
     }
 }
