@@ -17,14 +17,15 @@
 //!   [`pvtol_tracker`]). A markdown table of, per cell, the steps with a
 //!   violation (any of the env's), whether and when the goal was met, the
 //!   closest approach to a hazard's edge and the largest slack, with the
-//!   unfiltered nominal policies as the first row.
+//!   unfiltered nominal policies as the first row; then the violation steps
+//!   of one episode under each of a few constant nominal actions.
 //!
 //! ```text
 //! cargo run --release --example rcbf_constants [-- --task unicycle --episodes 5]
 //! ```
-//! `cargo test --release --example rcbf_constants` runs a short check: the
+//! `cargo test --release --example rcbf_constants` runs short checks: the
 //! filter with each task's default constants stops the goal tracker's
-//! collisions.
+//! collisions, and PVTOL's thrust band keeps a biased nominal action safe.
 
 use nlbac::env::make_env;
 use nlbac::rcbf::{filter, GpPrediction, RobustCbfModel};
@@ -42,6 +43,8 @@ enum Nominal {
     Random,
     Zero,
     Tracker,
+    /// A constant action.
+    Constant(&'static [f64]),
 }
 
 /// The car-following filter at the GP prior: `clamp(u_nom + du)`.
@@ -61,6 +64,7 @@ fn episode(cfg: Option<&CbfQpConfig>, nominal: Nominal, seed: u64) -> Result<(u6
             Nominal::Random => rng.random_range(-3.0..3.0),
             Nominal::Zero => 0.0,
             Nominal::Tracker => ((x[4] - x[6] - 9.5) + 2.0 * (x[5] - x[7])).clamp(-3.0, 3.0),
+            Nominal::Constant(u) => u[0],
         };
         let u = match cfg {
             Some(c) => car_filter(c, env.state(), u_nom)?,
@@ -109,6 +113,9 @@ struct Planar {
     /// The point the env checks collisions on.
     point: fn(&[f64]) -> [f64; 2],
     tracker: fn(&[f64]) -> Vec<f64>,
+    /// Constant nominal actions of the second table (a persistent bias is
+    /// what an untrained deterministic policy often gives).
+    constants: &'static [&'static [f64]],
 }
 
 const UNICYCLE: Planar = Planar {
@@ -117,10 +124,17 @@ const UNICYCLE: Planar = Planar {
     hazard_radius: unicycle::env::HAZARD_RADIUS,
     point: |s| unicycle::env::look_ahead(&[s[0], s[1], s[2]]),
     tracker: unicycle_tracker,
+    constants: &[&[2.5, 0.0], &[3.5, 2.0], &[-3.5, 0.0]],
 };
 
-const PVTOL: Planar =
-    Planar { name: pvtol::env::NAME, hazards: &pvtol::env::HAZARDS, hazard_radius: pvtol::env::HAZARD_RADIUS, point: |s| [s[0], s[1]], tracker: pvtol_tracker };
+const PVTOL: Planar = Planar {
+    name: pvtol::env::NAME,
+    hazards: &pvtol::env::HAZARDS,
+    hazard_radius: pvtol::env::HAZARD_RADIUS,
+    point: |s| [s[0], s[1]],
+    tracker: pvtol_tracker,
+    constants: &[&[-0.3, 0.0], &[-1.0, 0.0], &[-3.5, 0.0], &[3.5, 0.0], &[0.3, 1.0], &[1.0, 3.0]],
+};
 
 /// One filter-only episode's numbers.
 #[derive(Clone, Copy, Debug, Default)]
@@ -149,6 +163,7 @@ fn planar_episode(task: &Planar, model: Option<(&dyn RobustCbfModel, &GpPredicti
             Nominal::Random => low.iter().zip(&high).map(|(&l, &h)| rng.random_range(l..h)).collect(),
             Nominal::Zero => vec![0.0; low.len()],
             Nominal::Tracker => (task.tracker)(env.state()),
+            Nominal::Constant(u) => u.to_vec(),
         };
         let u = match model {
             Some((m, gp)) => {
@@ -214,16 +229,19 @@ fn planar_configs(task: &Planar) -> Vec<(String, Box<dyn RobustCbfModel>)> {
         }
     } else {
         let ours = PvtolQpConfig::default();
-        for gamma in [0.75, 1.5, 3.0] {
-            let qp = PvtolQpConfig { gamma, ..ours };
+        for (gamma, thrust_band) in [(0.75, None), (1.5, None), (3.0, None), (1.5, Some(2.0)), (1.5, Some(1.0)), (1.5, Some(0.5)), (3.0, Some(0.5))] {
+            let qp = PvtolQpConfig { gamma, thrust_band, ..ours };
             let tag = if qp == ours { " (ours)" } else { "" };
-            out.push((format!("gamma {gamma}{tag}"), Box::new(PvtolRcbf { qp })));
+            let band = thrust_band.map_or("off".to_string(), |b| b.to_string());
+            out.push((format!("gamma {gamma}, thrust band {band}{tag}"), Box::new(PvtolRcbf { qp })));
         }
     }
     out
 }
 
-/// Print the table of a planar task, `episodes` random episodes per cell.
+/// Print the table of a planar task, `episodes` random episodes per cell,
+/// then the violation steps of whole episodes under constant nominal
+/// actions ([`Planar::constants`]) at the GP prior.
 fn planar_sweep(task: &Planar, episodes: u64) -> Result<()> {
     let max_steps = make_env(task.name)?.spec().max_steps;
     println!("| QP constants | GP std | random: violation steps | random: goal met | random: max slack | tracker: violation steps | tracker: goal step | tracker: min clearance (m) | tracker: max slack |");
@@ -235,6 +253,21 @@ fn planar_sweep(task: &Planar, episodes: u64) -> Result<()> {
             let gp = GpPrediction { mean: vec![0.0; prior.len()], std };
             println!("| {label} | {gp_label} | {} |", planar_cells(task, Some((model.as_ref(), &gp)), episodes, max_steps)?);
         }
+    }
+    println!();
+    let names: Vec<String> = task.constants.iter().map(|u| format!("u_nom = {u:?}")).collect();
+    println!("| QP constants (GP prior) | {} |", names.join(" | "));
+    println!("|---|{}", "---|".repeat(names.len()));
+    let configs = planar_configs(task);
+    let rows = std::iter::once(("no filter".to_string(), None)).chain(configs.iter().map(|(l, m)| (l.clone(), Some(m.as_ref()))));
+    for (label, model) in rows {
+        let mut cells = Vec::new();
+        for u in task.constants {
+            let gp = model.map(|m| GpPrediction { mean: vec![0.0; m.gp_dim()], std: m.prior_std() });
+            let o = planar_episode(task, model.zip(gp.as_ref()), Nominal::Constant(u), 0, max_steps)?;
+            cells.push(format!("{} viol., slack {:.1e}", o.violation_steps, o.max_slack));
+        }
+        println!("| {label} | {} |", cells.join(" | "));
     }
     Ok(())
 }
@@ -312,5 +345,20 @@ mod tests {
             assert_eq!(safe.violation_steps, 0, "{}: {safe:?}", task.name);
             assert!(safe.min_clearance > 0.0, "{}: {safe:?}", task.name);
         }
+    }
+
+    /// A persistent thrust-rate bias on PVTOL (what an untrained policy can
+    /// give): the default filter (with its thrust band) keeps a whole
+    /// episode safe, the filter without the band does not.
+    #[test]
+    fn the_thrust_band_keeps_a_biased_nominal_safe_on_pvtol() {
+        let gp = GpPrediction { mean: vec![0.0; 6], std: nlbac::task::pvtol::rcbf::PRIOR_STD.to_vec() };
+        let steps = pvtol::env::MAX_STEPS;
+        let ours = PvtolRcbf { qp: PvtolQpConfig::default() };
+        let without = PvtolRcbf { qp: PvtolQpConfig { thrust_band: None, ..PvtolQpConfig::default() } };
+        let safe = planar_episode(&PVTOL, Some((&ours, &gp)), Nominal::Constant(&[-1.0, 0.0]), 0, steps).unwrap();
+        let leaky = planar_episode(&PVTOL, Some((&without, &gp)), Nominal::Constant(&[-1.0, 0.0]), 0, steps).unwrap();
+        assert_eq!(safe.violation_steps, 0, "{safe:?}");
+        assert!(leaky.violation_steps > 100, "{leaky:?}");
     }
 }

@@ -450,11 +450,12 @@ fn unicycle_rows_are_the_barrier_derivative_along_the_env_step() {
 fn pvtol_jets_are_the_derivatives_along_the_env_transition() {
     use nlbac::task::pvtol::env::transition;
     use nlbac::task::pvtol::rcbf::{jets, PvtolQpConfig, PvtolRcbf};
-    let cfg = PvtolQpConfig::default();
-    let model = PvtolRcbf { qp: cfg };
-    let dt = 0.02;
     let mut rng = seeded(8);
-    for _ in 0..200 {
+    for case in 0..200 {
+        // Every other case with the optional thrust band (a tenth row).
+        let cfg = PvtolQpConfig { thrust_band: (case % 2 == 1).then_some(2.0), ..PvtolQpConfig::default() };
+        let model = PvtolRcbf { qp: cfg };
+        let dt = 0.02;
         let s = [
             rng.random_range(-6.0..6.0),
             rng.random_range(-6.0..6.0),
@@ -481,7 +482,7 @@ fn pvtol_jets_are_the_derivatives_along_the_env_transition() {
                 jets(&cfg, &t).unwrap()
             };
             let (up, dn, here) = (at(1.0), at(-1.0), jets(&cfg, &s).unwrap());
-            assert_eq!(here.len(), 9);
+            assert_eq!(here.len(), 9 + case % 2);
             for (j, jet) in here.iter().enumerate() {
                 // h^(k) of the disturbed system, to first order in D: lower_k + dist_k . D.
                 let with_d = |jet: &nlbac::task::pvtol::rcbf::Jet, k: usize| {
@@ -495,7 +496,11 @@ fn pvtol_jets_are_the_derivatives_along_the_env_transition() {
                 }
                 // The row at u with GP mean D (std 0) is the HOCBF's left-hand side.
                 let g = cfg.gamma;
-                let a: Vec<f64> = if jet.degree == 3 { vec![g * g * g, 3.0 * g * g, 3.0 * g, 1.0] } else { vec![g * g, 2.0 * g, 1.0] };
+                let a: Vec<f64> = match jet.degree {
+                    3 => vec![g * g * g, 3.0 * g * g, 3.0 * g, 1.0],
+                    2 => vec![g * g, 2.0 * g, 1.0],
+                    _ => vec![g, 1.0],
+                };
                 let lhs: f64 = (0..=jet.degree).map(|k| a[k] * with_d(jet, k)).sum();
                 let row = model.barrier_rows(&s, &prediction(&[0.0, 0.0, 0.0, dv[0], dv[1], 0.0], &[0.0; 6])).unwrap()[j];
                 let row_lhs = row.h0 + row.hu[0] * u[0] + row.hu[1] * u[1];
@@ -633,4 +638,24 @@ fn three_dimensional_qp_matches_dual_coordinate_ascent() {
         largest = largest.max(sol.active.count_ones());
     }
     assert_eq!(largest, 4, "a square 4 x 4 active set occurred");
+}
+
+/// A falling PVTOL (level, `F = -3.4`, `vy = -41`, below the altitude
+/// bound; no thrust band) under full negative thrust rate: the optimum pairs the altitude
+/// row with the thrust actuator row, nearly opposite normals in the `P^-1`
+/// metric with the slack weight 1e5. Through the Gram matrix it lost its
+/// digits and failed its own feasibility check ("no KKT point"); the
+/// solution is full thrust up and the rest through the slack.
+#[test]
+fn ill_conditioned_pair_of_a_falling_pvtol_solves() {
+    use nlbac::task::pvtol::rcbf::{PvtolQpConfig, PvtolRcbf, PRIOR_STD};
+    let model = PvtolRcbf { qp: PvtolQpConfig { thrust_band: None, ..PvtolQpConfig::default() } };
+    let state = [-4.5, -104.90998161301172, 0.0, 0.0, -41.0940389279713, -3.4349225137330097, -4.5];
+    let (u, sol) = filter(&model, &state, &prediction(&[0.0; 6], &PRIOR_STD), &[-3.5, 0.0], &[-3.5, -15.0], &[3.5, 15.0]).unwrap();
+    assert_eq!(sol.active.count_ones(), 2, "active {:b}", sol.active);
+    assert!((u[0] - 3.5).abs() < 1e-9 && u[1].abs() < 1e-9, "{u:?}");
+    // The altitude row y >= -90 holds with the slack: (du_F + eps) = its deficit.
+    let rows = model.barrier_rows(&state, &prediction(&[0.0; 6], &PRIOR_STD)).unwrap();
+    let deficit = -(rows[6].h0 + rows[6].hu[0] * -3.5);
+    assert!((sol.z[0] + sol.slack() - deficit).abs() < 1e-6 * deficit, "du {} eps {} deficit {deficit}", sol.z[0], sol.slack());
 }

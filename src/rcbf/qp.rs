@@ -10,29 +10,36 @@
 //! with positive weights `p = [p_1 .. p_n, p_eps]` (a diagonal `P`). The
 //! rows are the task's barrier rows followed by the actuator rows of the
 //! action box ([`box_rows`]). For a strictly convex QP the KKT point is
-//! unique. Each candidate active set `A` of at most `V` rows gives the point
+//! unique. Each candidate active set `A` of `k <= V` rows gives the point
 //! with `G_A z = h_A` and `P z + G_A^T lambda_A = 0`:
-//! - `|A| < V`: `lambda_A = -(G_A P^-1 G_A^T)^-1 h_A`, `z = -P^-1 G_A^T lambda_A`;
-//! - `|A| = V`: `G_A` is square, so `z = G_A^-1 h_A` directly (better
-//!   conditioned than through `G_A P^-1 G_A^T` when the slack weight is
-//!   large) and `lambda_A = -G_A^-T P z`.
+//! - `k = 1 < V`: `lambda = -h_A / (g P^-1 g^T)`, `z = -P^-1 g^T lambda`;
+//! - `1 < k < V`: the same least-norm point through a QR factorisation of
+//!   the scaled rows `G_A P^-1/2 = R^T Q` (`z P^1/2 = Q^T R^-T h_A`, `R
+//!   lambda = -R^-T h_A`; modified Gram-Schmidt, twice). Through the Gram
+//!   matrix `G_A P^-1 G_A^T` instead, whose condition number is the square
+//!   of theirs, a barrier row and an actuator row of nearly opposite normals
+//!   with a slack weight of 1e5 lose most digits of `z`, and the optimum
+//!   fails its own feasibility check;
+//! - `k = V`: `G_A` is square, so `z = G_A^-1 h_A` directly and `lambda_A =
+//!   -G_A^-T P z`, by Cramer's rule with Laplace-expanded determinants (at
+//!   most 4 x 4, on the stack).
 //!
-//! The `|A| x |A|` systems are solved by Cramer's rule with Laplace-expanded
-//! determinants (at most 4 x 4, on the stack). A set whose system is
-//! (numerically) singular is skipped: a row that vanishes in the `P^-1`
-//! metric, a Gram determinant below `1e-12` times the product of its
-//! diagonal, or a square `G_A` whose determinant is below `1e-12` times the
-//! product of its rows' 1-norms. The solution is the candidate with
-//! `lambda_A >= 0` and `G z <= h` (tolerances relative to each row's scale)
+//! A set whose system is (numerically) singular is skipped: a row that
+//! (nearly) vanishes in the `P^-1` metric, rows whose Gram-Schmidt
+//! remainders multiply to at most `1e-6` of their lengths (the Gram
+//! determinant at most `1e-12` times the product of its diagonal), or a
+//! square `G_A` whose determinant is at most `1e-12` times the product of
+//! its rows' 1-norms. The solution is the candidate with `lambda_A >= 0` and
+//! `G z <= h` (tolerances relative to each row's scale)
 //! of least objective. With `A` fixed, `z` is affine in `u_nom`:
 //! `du = c0 + C u_nom` (`C` the `n x n` Jacobian), so the filtered action
 //! `clamp(u_nom + du)` has Jacobian `I + C` inside the box, which equals the
 //! implicit KKT derivative of an interior-point solver at non-degenerate
 //! points.
 //!
-//! For `n = 1` every operation is the one of the former scalar solver
-//! (`[u_c, eps]`, pairs by Cramer's rule), so a one-dimensional task gets
-//! the same bits.
+//! For `n = 1` (only single rows and square pairs) every operation is the
+//! one of the former scalar solver of `[u_c, eps]`, so a one-dimensional
+//! task gets the same bits.
 
 use crate::error::{NlbacError, Result};
 
@@ -243,13 +250,15 @@ pub fn candidate_sets(m: usize, max_size: usize) -> Vec<u32> {
     out
 }
 
-/// The linear system of one active set: `G_A` itself when it is square
-/// (`|A| = V`), else the Gram matrix `M = G_A P^-1 G_A^T`; with its
-/// determinant.
-struct System {
-    square: bool,
-    a: Square,
-    det: f64,
+/// The linear algebra of one active set of `k` rows (module doc).
+enum System {
+    /// `k = V`: `G_A` itself and its determinant (Cramer's rule).
+    Square { a: Square, det: f64 },
+    /// `k = 1 < V`: `m = g P^-1 g^T`.
+    Single { m: f64 },
+    /// `1 < k < V`: the factors of the scaled rows `G_A P^-1/2 = R^T Q`,
+    /// `Q` with `k` orthonormal rows, `R` upper triangular `k x k`.
+    Orthogonal { q: Square, r: Square },
 }
 
 /// Everything [`solve`] reads, checked.
@@ -270,44 +279,81 @@ impl Problem<'_> {
     /// when it is (numerically) singular (module doc).
     fn system(&self, idx: &[usize]) -> Option<System> {
         let (k, v) = (idx.len(), self.v);
-        let mut a: Square = [[0.0; MAX_VARS]; MAX_VARS];
         if k == v {
+            let mut a: Square = [[0.0; MAX_VARS]; MAX_VARS];
             for (r, &i) in idx.iter().enumerate() {
                 a[r] = self.rows[i].g;
             }
             let det = det(&a, k);
             let norm = idx.iter().map(|&i| (1..v).fold(self.rows[i].g[0].abs(), |s, j| s + self.rows[i].g[j].abs())).fold(1.0, |p, r| p * r);
-            return (det.abs() > 1e-12 * norm).then_some(System { square: true, a, det });
+            return (det.abs() > 1e-12 * norm).then_some(System::Square { a, det });
         }
-        for (r, &i) in idx.iter().enumerate() {
-            for (c, &j) in idx.iter().enumerate() {
-                let (gi, gj, p) = (&self.rows[i].g, &self.rows[j].g, &self.pinv);
-                a[r][c] = (1..v).fold(gi[0] * gj[0] * p[0], |s, t| s + gi[t] * gj[t] * p[t]);
-            }
-        }
-        if idx.iter().enumerate().any(|(r, &i)| a[r][r] <= f64::EPSILON * self.scale[i] * self.scale[i]) {
+        // The rows in the P^-1 metric; one that (nearly) vanishes there is singular.
+        let norm2 = |i: usize| {
+            let (g, p) = (&self.rows[i].g, &self.pinv);
+            (1..v).fold(g[0] * g[0] * p[0], |s, t| s + g[t] * g[t] * p[t])
+        };
+        if idx.iter().any(|&i| norm2(i) <= f64::EPSILON * self.scale[i] * self.scale[i]) {
             return None;
         }
-        let det = det(&a, k);
-        (det > 1e-12 * (0..k).fold(1.0, |p, r| p * a[r][r])).then_some(System { square: false, a, det })
+        if k == 1 {
+            return Some(System::Single { m: norm2(idx[0]) });
+        }
+        // Modified Gram-Schmidt, twice, on the scaled rows a_r = g_r P^-1/2.
+        let (mut q, mut r): (Square, Square) = ([[0.0; MAX_VARS]; MAX_VARS], [[0.0; MAX_VARS]; MAX_VARS]);
+        let mut independence = 1.0;
+        for (c, &i) in idx.iter().enumerate() {
+            let mut a = [0.0; MAX_VARS];
+            for ((at, g), p) in a.iter_mut().zip(&self.rows[i].g).zip(&self.pinv).take(v) {
+                *at = g * p.sqrt();
+            }
+            for _ in 0..2 {
+                for j in 0..c {
+                    let d = dot(&q[j], &a, v);
+                    r[j][c] += d;
+                    for (at, qt) in a.iter_mut().zip(&q[j]).take(v) {
+                        *at -= d * qt;
+                    }
+                }
+            }
+            r[c][c] = dot(&a, &a, v).sqrt();
+            independence *= r[c][c] / norm2(i).sqrt();
+            let rcc = r[c][c];
+            for (qt, at) in q[c].iter_mut().zip(&a).take(v) {
+                *qt = at / rcc;
+            }
+        }
+        (independence > 1e-6).then_some(System::Orthogonal { q, r })
     }
 
     /// The point with `G_A z = b` on the active rows `idx` and `P z` in the
-    /// span of their normals, and (Gram systems only) its multipliers `-M^-1 b`.
+    /// span of their normals, and (all but square systems) its multipliers.
     fn point(&self, sys: &System, idx: &[usize], b: &[f64; MAX_VARS]) -> ([f64; MAX_VARS], [f64; MAX_VARS]) {
         let k = idx.len();
-        if sys.square {
-            return (cramer(&sys.a, k, sys.det, b), [0.0; MAX_VARS]);
-        }
-        let mut neg = [0.0; MAX_VARS];
-        for r in 0..k {
-            neg[r] = -b[r];
-        }
-        let lambda = cramer(&sys.a, k, sys.det, &neg);
         let mut z = [0.0; MAX_VARS];
-        for (var, zv) in z.iter_mut().enumerate().take(self.v) {
-            let coef = |r: usize| -self.pinv[var] * self.rows[idx[r]].g[var];
-            *zv = (1..k).fold(coef(0) * lambda[0], |s, r| s + coef(r) * lambda[r]);
+        let mut lambda = [0.0; MAX_VARS];
+        match sys {
+            System::Square { a, det } => z = cramer(a, k, *det, b),
+            System::Single { m } => {
+                // lambda = -b / m, z = -P^-1 g^T lambda.
+                lambda[0] = -b[0] / m;
+                for (var, zv) in z.iter_mut().enumerate().take(self.v) {
+                    *zv = -self.pinv[var] * self.rows[idx[0]].g[var] * lambda[0];
+                }
+            }
+            System::Orthogonal { q, r } => {
+                // R^T y = b, z P^1/2 = Q^T y, R lambda = -y.
+                let mut y = [0.0; MAX_VARS];
+                for c in 0..k {
+                    y[c] = (0..c).fold(b[c], |s, j| s - r[j][c] * y[j]) / r[c][c];
+                }
+                for (var, zv) in z.iter_mut().enumerate().take(self.v) {
+                    *zv = (0..k).fold(0.0, |s, c| s + q[c][var] * y[c]) * self.pinv[var].sqrt();
+                }
+                for c in (0..k).rev() {
+                    lambda[c] = (c + 1..k).fold(-y[c], |s, j| s - r[c][j] * lambda[j]) / r[c][c];
+                }
+            }
         }
         (z, lambda)
     }
@@ -335,21 +381,21 @@ impl Problem<'_> {
         if !self.feasible(&z) {
             return None;
         }
-        if !sys.square {
+        let System::Square { a, det } = sys else {
             return Some((z, lambda));
-        }
+        };
         // G_A^T lambda = -P z.
-        let mut gt = sys.a;
+        let mut gt = a;
         for (r, row) in gt.iter_mut().enumerate() {
             for (c, x) in row.iter_mut().enumerate() {
-                *x = sys.a[c][r];
+                *x = a[c][r];
             }
         }
         let mut q = [0.0; MAX_VARS];
         for var in 0..self.v {
             q[var] = -self.weights[var] * z[var];
         }
-        Some((z, cramer(&gt, k, sys.det, &q)))
+        Some((z, cramer(&gt, k, det, &q)))
     }
 
     /// `d z / d u_nom_j` on the active set `idx`, one column per action entry `j`.

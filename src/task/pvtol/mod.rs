@@ -9,7 +9,7 @@
 //!
 //! - [`rcbf`]: SAC-RCBF's nominal model and robust barriers (triple-pole
 //!   exponential CBFs on the hazards and the altitude, the pilot as a speed
-//!   bound) and their QP constants;
+//!   bound, a thrust band) and their QP constants;
 //! - [`nlbac`]: NLBAC's task side (the nine discrete relative-degree-3 CBFs,
 //!   the discrete CLF on the 11-d observation, the state map `obs -> [x, y,
 //!   atan2, vx, vy, F, x_op]` whose first six entries the NODE predicts while

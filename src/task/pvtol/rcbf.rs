@@ -22,7 +22,10 @@
 //!   relative degree 2: `dh = sign F sin th`, `ddh = sign (sin th u_F + F cos
 //!   th w)`. With the known pilot law `d+ = 0.3 (d + dt vx)` for `d = x -
 //!   x_op` (and `d = 0` at reset), `|vx| <= V = 105` m/s keeps `|d| <= 0.9`
-//!   forever, NLBAC's margin on the env's pilot limit 1.
+//!   forever, NLBAC's margin on the env's pilot limit 1;
+//! - the thrust band `h = (band^2 - (F - 1)^2) / 2` (Mod-RL-RCBF's thrust
+//!   row, band 0.5; see [`PvtolQpConfig::thrust_band`]), relative degree 1:
+//!   `dh = -(F - 1) u_F`.
 //!
 //! Each barrier of relative degree `r` is enforced as the exponential
 //! (high-order) CBF with an `r`-fold pole at `-gamma`,
@@ -43,7 +46,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::env::{drift, ACT_DIM, HAZARDS, INPUT_GAIN, STATE_DIM, VEHICLE_DIM};
+use super::env::{drift, ACT_DIM, GRAVITY, HAZARDS, INPUT_GAIN, STATE_DIM, VEHICLE_DIM};
 use crate::error::{NlbacError, Result};
 use crate::rcbf::qp::QpRow;
 use crate::rcbf::{check_constants, robust_term, GpPrediction, RobustCbfModel};
@@ -58,7 +61,8 @@ const MAX_DEGREE: usize = 3;
 
 /// The CBF-QP constants (the `safety.qp` section of SAC-RCBF's config on
 /// this task); the defaults are the proposal of `paper/rcbf_tasks_plan.md`
-/// §4.4, checked by the filter-only runs of `paper/rcbf_constants.md`.
+/// §4.4 plus the thrust band its table leaves as an option, checked by the
+/// filter-only runs of `paper/rcbf_constants.md`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PvtolQpConfig {
@@ -72,6 +76,16 @@ pub struct PvtolQpConfig {
     pub y_bound: f64,
     /// Speed bound `V` (m/s) on `|vx|`, sufficient for the pilot's 0.9 m (module doc).
     pub max_vx: f64,
+    /// The thrust band `|F - 1| <= thrust_band` (per unit mass, around
+    /// hover), a relative-degree-1 row `h = (band^2 - (F - 1)^2) / 2` with
+    /// pole `gamma`; `null` drops it. 0.5 by default, Mod-RL-RCBF's thrust
+    /// row for this vehicle. It is no NLBAC constraint, but the env bounds
+    /// neither `F` nor the acceleration: without it a nominal policy that
+    /// keeps a small bias in `u_F` drives `|F|` to tens, where the box cannot
+    /// meet every row at once and the speed and altitude rows are violated
+    /// (`paper/rcbf_constants.md`, PVTOL: 38-826 violation steps per
+    /// episode under constant nominal actions, none with the band).
+    pub thrust_band: Option<f64>,
     /// Objective weights of the corrections `[du_F, dw]` (Mod-RL-RCBF's PVTOL `[1.5, 0.3]`).
     pub weight_action: [f64; ACT_DIM],
     /// Objective weight of the one slack (1e5).
@@ -84,26 +98,35 @@ pub struct PvtolQpConfig {
 
 impl Default for PvtolQpConfig {
     fn default() -> Self {
-        Self { gamma: 1.5, radius: 0.3, y_bound: 90.0, max_vx: 105.0, weight_action: [1.5, 0.3], weight_slack: 1e5, slack_coef: 1.0, k_d: 1.0 }
+        Self {
+            gamma: 1.5,
+            radius: 0.3,
+            y_bound: 90.0,
+            max_vx: 105.0,
+            thrust_band: Some(0.5),
+            weight_action: [1.5, 0.3],
+            weight_slack: 1e5,
+            slack_coef: 1.0,
+            k_d: 1.0,
+        }
     }
 }
 
 impl PvtolQpConfig {
     /// Check the constants; the error names the bad one.
     pub fn validate(&self) -> Result<()> {
-        check_constants(
-            &[
-                ("gamma", self.gamma),
-                ("radius", self.radius),
-                ("y_bound", self.y_bound),
-                ("max_vx", self.max_vx),
-                ("weight_action[0]", self.weight_action[0]),
-                ("weight_action[1]", self.weight_action[1]),
-                ("weight_slack", self.weight_slack),
-                ("slack_coef", self.slack_coef),
-            ],
-            &[("k_d", self.k_d)],
-        )
+        let mut positive = vec![
+            ("gamma", self.gamma),
+            ("radius", self.radius),
+            ("y_bound", self.y_bound),
+            ("max_vx", self.max_vx),
+            ("weight_action[0]", self.weight_action[0]),
+            ("weight_action[1]", self.weight_action[1]),
+            ("weight_slack", self.weight_slack),
+            ("slack_coef", self.slack_coef),
+        ];
+        positive.extend(self.thrust_band.map(|band| ("thrust_band", band)));
+        check_constants(&positive, &[("k_d", self.k_d)])
     }
 }
 
@@ -113,7 +136,7 @@ impl PvtolQpConfig {
 pub const PRIOR_STD: [f64; VEHICLE_DIM] = [0.0, 0.0, 0.0, 0.2, 0.2, 0.0];
 
 /// One barrier's derivatives along the nominal field at a state, up to its
-/// relative degree `r` (2 or 3).
+/// relative degree `r` (1 to 3).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Jet {
     /// The relative degree.
@@ -179,9 +202,16 @@ fn pilot_jet(s: &[f64; VEHICLE_DIM], max_vx: f64, sign: f64) -> Jet {
     }
 }
 
+/// The jet of the thrust band `h = (band^2 - (F - 1)^2) / 2` at vehicle
+/// state `s`: relative degree 1, `dh = -(F - 1) u_F`.
+fn thrust_jet(s: &[f64; VEHICLE_DIM], band: f64) -> Jet {
+    let df = s[5] - GRAVITY;
+    Jet { degree: 1, lower: [0.5 * (band * band - df * df), 0.0, 0.0], top0: 0.0, top_u: [-df, 0.0], dist: [[0.0; 2]; MAX_DEGREE + 1] }
+}
+
 /// The jets of every barrier at the 7-entry env `state`, in row order: the
 /// hazards in [`HAZARDS`] order, `y <= y_bound`, `y >= -y_bound`, `vx <=
-/// max_vx`, `vx >= -max_vx`.
+/// max_vx`, `vx >= -max_vx`, and the thrust band if set.
 pub fn jets(cfg: &PvtolQpConfig, state: &[f64]) -> Result<Vec<Jet>> {
     let s = vehicle(state)?;
     let (x, y) = (s[0], s[1]);
@@ -196,6 +226,7 @@ pub fn jets(cfg: &PvtolQpConfig, state: &[f64]) -> Result<Vec<Jet>> {
     out.push(position_jet(&s, y + cfg.y_bound, [0.0, 1.0], 0.0));
     out.push(pilot_jet(&s, cfg.max_vx, 1.0));
     out.push(pilot_jet(&s, cfg.max_vx, -1.0));
+    out.extend(cfg.thrust_band.map(|band| thrust_jet(&s, band)));
     Ok(out)
 }
 
