@@ -659,3 +659,50 @@ fn ill_conditioned_pair_of_a_falling_pvtol_solves() {
     let deficit = -(rows[6].h0 + rows[6].hu[0] * -3.5);
     assert!((sol.z[0] + sol.slack() - deficit).abs() < 1e-6 * deficit, "du {} eps {} deficit {deficit}", sol.z[0], sol.slack());
 }
+
+/// The batch form of the filter (SAC-RCBF's `diff`-mode actor loss) on the
+/// Unicycle's two actions: its values are the filtered actions, and its
+/// gradient in the nominal actions is `I + C` of each row's QP (0 on a
+/// clamped entry), by Candle's backward pass.
+#[test]
+fn differentiable_filter_is_the_filter_with_its_jacobian() {
+    use candle_core::{Device, Tensor, Var};
+    use nlbac::rcbf::differentiable_filter;
+    use nlbac::task::unicycle::rcbf::{UnicycleQpConfig, UnicycleRcbf, PRIOR_STD};
+    let model = UnicycleRcbf { qp: UnicycleQpConfig::default() };
+    let gp = prediction(&[0.0; 3], &PRIOR_STD);
+    let (lo, hi) = ([-3.5, -12.0], [3.5, 12.0]);
+    let mut rng = seeded(33);
+    let b = 300;
+    let states: Vec<[f64; 3]> = (0..b).map(|_| [rng.random_range(-2.5..2.5), rng.random_range(-2.5..2.5), rng.random_range(-4.0..4.0)]).collect();
+    let actions: Vec<f32> = (0..b).flat_map(|_| [rng.random_range(-3.5f32..3.5), rng.random_range(-12.0f32..12.0)]).collect();
+    let mut filtered = Vec::new();
+    let mut solutions = Vec::new();
+    for (s, a) in states.iter().zip(actions.chunks(2)) {
+        let (u, sol) = filter(&model, s, &gp, &[a[0] as f64, a[1] as f64], &lo, &hi).unwrap();
+        filtered.push(u);
+        solutions.push(sol);
+    }
+    assert!(solutions.iter().filter(|s| s.active != 0).count() > 30, "the QP acts on some rows");
+    let var = Var::from_tensor(&Tensor::from_vec(actions.clone(), (b, 2), &Device::Cpu).unwrap()).unwrap();
+    let out = differentiable_filter(var.as_tensor(), &solutions, &lo, &hi).unwrap();
+    let values = out.to_vec2::<f32>().unwrap();
+    for (k, (v, u)) in values.iter().zip(&filtered).enumerate() {
+        for i in 0..2 {
+            assert!((v[i] as f64 - u[i]).abs() < 1e-4 * (1.0 + u[i].abs()), "row {k} entry {i}: {} vs {}", v[i], u[i]);
+        }
+    }
+    for i in 0..2 {
+        let grads = out.narrow(1, i, 1).unwrap().sum_all().unwrap().backward().unwrap();
+        let g = grads.get(var.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
+        for (k, sol) in solutions.iter().enumerate() {
+            let clamped = values[k][i] as f64 <= lo[i] || values[k][i] as f64 >= hi[i];
+            for (j, &gkj) in g[k].iter().enumerate() {
+                let want = if clamped { 0.0 } else { (i == j) as u8 as f64 + sol.c[i][j] };
+                assert!((gkj as f64 - want).abs() < 1e-5 * (1.0 + want.abs()), "row {k}: d u_{i} / d a_{j} = {gkj} vs {want}");
+            }
+        }
+    }
+    let err = differentiable_filter(var.as_tensor(), &solutions[1..], &lo, &hi).unwrap_err().to_string();
+    assert!(!err.contains('\n'), "{err}");
+}

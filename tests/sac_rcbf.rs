@@ -133,8 +133,8 @@ fn registry_defaults_and_named_typos() {
 const TINY_PLANAR: &str = r#"{"batch_size": 64, "hidden": 16, "start_steps": 150, "safety": {"gp_capacity": 200}}"#;
 
 /// On Unicycle and PVTOL (two-dimensional actions through the same QP):
-/// the per-task defaults, training with GP refits, resume bit for bit, and
-/// the checkpoint's filtered policy in `eval`.
+/// the per-task defaults, training with GP refits, resume bit for bit, the
+/// checkpoint's filtered policy in `eval`, and an episode in `diff` mode.
 #[test]
 fn planar_tasks_train_and_resume_bit_for_bit() {
     use nlbac::task::pvtol::rcbf::PvtolQpConfig;
@@ -170,5 +170,14 @@ fn planar_tasks_train_and_resume_bit_for_bit() {
         ck.tensor("safety.fit.noise", &[if task == "unicycle" { 3 } else { 6 }]).unwrap();
         let summary = evaluate(&path, 1, 0, false, &mut Vec::new()).unwrap();
         assert!(summary["summary"]["reward_mean"].as_f64().unwrap().is_finite(), "{task}: {summary}");
+        // `diff` mode: the QP's affine form in the actor loss and the critic target.
+        let diff = dir.file("diff.json", &TINY_PLANAR.replacen(r#""batch_size": 64"#, r#""mode": "diff", "batch_size": 32"#, 1));
+        let mut o = opts(&dir.path().join(format!("{task}_diff")), &diff, 1, 1);
+        o.env = task.into();
+        assert_eq!(run_train(&o).unwrap_or_else(|e| panic!("{task} diff: {e}")), 1);
+        let csv = dir.path().join(format!("{task}_diff/progress.csv"));
+        let active = column_f64(&csv, "qp_active_fraction");
+        assert!(active.iter().all(|f| (0.0..=1.0).contains(f)), "{task}: {active:?}");
+        assert!(column_f64(&csv, "loss_policy").iter().all(|v| v.is_finite()), "{task}");
     }
 }

@@ -11,7 +11,8 @@
 //!   disturbance label of a transition, the barriers' QP rows and weights),
 //!   through [`crate::task::Task::robust_cbf`]; [`filter`] adds the
 //!   actuator rows of the action box, solves and clamps, the same for every
-//!   task;
+//!   task, and [`differentiable_filter`] is its affine form on a batch of
+//!   tensors (the actor loss of SAC-RCBF's `diff` mode);
 //! - [`robust_term`]: the GP's part of a robust barrier row, shared by the
 //!   tasks;
 //! - [`layer`]: [`SafetyLayer`], the GP, its data and the QP together, as
@@ -23,6 +24,8 @@ pub mod qp;
 
 pub use gp::{DisturbanceGp, GpPrediction};
 pub use layer::SafetyLayer;
+
+use candle_core::Tensor;
 
 use crate::error::{NlbacError, Result};
 use qp::{QpRow, QpSolution};
@@ -90,6 +93,39 @@ pub fn filter(model: &dyn RobustCbfModel, state: &[f64], gp: &GpPrediction, u_no
     let sol = qp::solve(&model.qp_weights(), &rows, u_nom)?;
     let u = (0..n).map(|j| (u_nom[j] + sol.z[j]).clamp(low[j], high[j])).collect();
     Ok((u, sol))
+}
+
+/// The filtered actions of a batch as a differentiable function of the
+/// nominal actions `action` `(B, n)` (f32) with each row's active set held
+/// fixed: `clamp(c0 + (I + C) a, low, high)` per row, with `c0` and `C` of
+/// that row's QP solution `solutions[b]` ([`QpSolution::c0`],
+/// [`QpSolution::c`]) and the box per entry. Built column by column, `sum_j
+/// a_j J_j` with `J_j = e_j + C e_j`, so for `n = 1` it is `clamp(a (1 +
+/// c) + c0)`. The gradient to `action` is `I + C` inside the box and 0 on
+/// a clamped entry; the solutions are constants.
+pub fn differentiable_filter(action: &Tensor, solutions: &[QpSolution], low: &[f64], high: &[f64]) -> Result<Tensor> {
+    let (b, n) = action.dims2()?;
+    if solutions.len() != b || low.len() != n || high.len() != n || solutions.iter().any(|s| s.n != n) {
+        return Err(NlbacError::shape(
+            "differentiable filter (solutions, box, action entries)",
+            format!("{b} solutions of {n} entries"),
+            format!("{} solutions, box of {}", solutions.len(), low.len()),
+        ));
+    }
+    let dev = action.device();
+    let c0: Vec<f32> = solutions.iter().flat_map(|s| s.c0[..n].iter().map(|&c| c as f32)).collect();
+    let mut sum: Option<Tensor> = None;
+    for j in 0..n {
+        let column: Vec<f32> = solutions.iter().flat_map(|s| (0..n).map(move |i| ((i == j) as u8 as f64 + s.c[i][j]) as f32)).collect();
+        let term = action.narrow(1, j, 1)?.broadcast_mul(&Tensor::from_vec(column, (b, n), dev)?)?;
+        sum = Some(match sum {
+            None => term,
+            Some(s) => (s + term)?,
+        });
+    }
+    let row = |v: &[f64]| Tensor::from_vec(v.iter().map(|&x| x as f32).collect::<Vec<f32>>(), (1, n), dev);
+    let sum = sum.ok_or_else(|| NlbacError::shape("differentiable filter action entries", "at least 1", 0))?;
+    Ok(sum.add(&Tensor::from_vec(c0, (b, n), dev)?)?.broadcast_maximum(&row(low)?)?.broadcast_minimum(&row(high)?)?)
 }
 
 /// The robust part `c . mu - k_d |c| . sigma` of a barrier row whose

@@ -78,8 +78,6 @@ pub struct SacRcbfAgent {
     act_dim: usize,
     low: Vec<f64>,
     high: Vec<f64>,
-    /// `low` and `high` as `(1, act_dim)` f32 rows (the clamp of `diff` mode).
-    bounds: (Tensor, Tensor),
     dt: f64,
     updates: u64,
     episode: u64,
@@ -111,41 +109,20 @@ impl SacRcbfAgent {
         Ok(obs.to_vec2::<f32>()?.into_iter().map(|row| self.states_of.obs_to_state(&row.iter().map(|&o| o as f64).collect::<Vec<f64>>())).collect())
     }
 
-    /// The QP's affine form at every row of `obs` for the actions `action`
-    /// `(B, n)`: `c0` `(B, n)` and the columns `J_j = e_j + C e_j` of the
-    /// filtered action's Jacobian `I + C`, `J_j[b, i] = d u_i / d a_j` `(B, n)`
-    /// each, as f32 tensors (detached); and the fraction of rows where the
-    /// QP is active.
-    fn qp_affine(&self, obs: &Tensor, action: &Tensor) -> Result<(Tensor, Vec<Tensor>, f64)> {
+    /// `clamp(c0 + (I + C) a, low, high)` at every row of `obs` for the
+    /// actions `action` `(B, n)`, differentiable in `action` with each row's
+    /// QP active set held fixed ([`crate::rcbf::differentiable_filter`]), and
+    /// the fraction of rows where the QP is active.
+    fn filtered(&self, obs: &Tensor, action: &Tensor) -> Result<(Tensor, f64)> {
         let states = self.states(obs)?;
         let u = action.to_vec2::<f32>()?;
-        let (b, n) = (u.len(), self.act_dim);
-        let mut c0 = Vec::with_capacity(b * n);
-        let mut columns = vec![Vec::with_capacity(b * n); n];
-        let mut active = 0usize;
+        let mut solutions = Vec::with_capacity(u.len());
         for (s, row) in states.iter().zip(&u) {
             let un: Vec<f64> = row.iter().map(|&v| v as f64).collect();
-            let (_, sol) = self.safety.filter(s, &un)?;
-            active += (sol.active != 0) as usize;
-            c0.extend(sol.c0[..n].iter().map(|&c| c as f32));
-            for (j, column) in columns.iter_mut().enumerate() {
-                column.extend((0..n).map(|i| ((i == j) as u8 as f64 + sol.c[i][j]) as f32));
-            }
+            solutions.push(self.safety.filter(s, &un)?.1);
         }
-        let dev = &crate::device::current();
-        let columns = columns.into_iter().map(|c| Tensor::from_vec(c, (b, n), dev)).collect::<candle_core::Result<Vec<_>>>()?;
-        Ok((Tensor::from_vec(c0, (b, n), dev)?, columns, active as f64 / b.max(1) as f64))
-    }
-
-    /// `clamp(c0 + sum_j a_j J_j, low, high)`: the filtered action as a
-    /// differentiable function of `a` `(B, n)` with the active set held fixed.
-    fn filtered(&self, action: &Tensor, c0: &Tensor, columns: &[Tensor]) -> Result<Tensor> {
-        let mut sum = action.narrow(1, 0, 1)?.broadcast_mul(&columns[0])?;
-        for (j, column) in columns.iter().enumerate().skip(1) {
-            sum = (sum + action.narrow(1, j, 1)?.broadcast_mul(column)?)?;
-        }
-        let (low, high) = &self.bounds;
-        Ok(sum.add(c0)?.broadcast_maximum(low)?.broadcast_minimum(high)?)
+        let active = solutions.iter().filter(|sol| sol.active != 0).count();
+        Ok((crate::rcbf::differentiable_filter(action, &solutions, &self.low, &self.high)?, active as f64 / u.len().max(1) as f64))
     }
 }
 
@@ -183,12 +160,10 @@ impl OffPolicyAgent for SacRcbfAgent {
         let policy = TanhGaussianPolicy::with_box(spec.obs_dim, spec.act_dim, cfg.hidden, &low, &high, init, rng)?;
         let actor =
             SacActor::new(policy, "policy", SacActorConfig { policy_lr: cfg.lr, alpha_lr: cfg.lr, log_alpha_init: 0.0, initial_alpha: cfg.initial_alpha })?;
-        let row = |v: &[f64]| Tensor::from_vec(v.iter().map(|&x| x as f32).collect::<Vec<f32>>(), (1, v.len()), &crate::device::current());
         Ok(Self {
             safety: SafetyLayer::new(cfg.safety.clone(), model, &low, &high)?,
             states_of: task.make_env()?,
             act_dim: spec.act_dim,
-            bounds: (row(&low)?, row(&high)?),
             low,
             high,
             dt: spec.dt,
@@ -225,22 +200,12 @@ impl OffPolicyAgent for SacRcbfAgent {
         let diff = self.cfg.mode == RcbfMode::Diff;
 
         let next = self.actor.policy.sample(&b.next_obs, &eps_next)?;
-        let next_action = if diff {
-            let (c0, columns, _) = self.qp_affine(&b.next_obs, &next.action)?;
-            self.filtered(&next.action, &c0, &columns)?.detach()
-        } else {
-            next.action.clone()
-        };
+        let next_action = if diff { self.filtered(&b.next_obs, &next.action)?.0.detach() } else { next.action.clone() };
         let y = self.critic.soft_target(&b, self.cfg.gamma, &next_action, &next.log_prob, self.actor.alpha)?;
         let (qf1, qf2) = self.critic.step(&b.obs, &b.action, &y, k)?;
 
         let pi = self.actor.policy.sample(&b.obs, &eps_now)?;
-        let (acted, active_fraction) = if diff {
-            let (c0, columns, fraction) = self.qp_affine(&b.obs, &pi.action)?;
-            (self.filtered(&pi.action, &c0, &columns)?, fraction)
-        } else {
-            (pi.action.clone(), f64::NAN)
-        };
+        let (acted, active_fraction) = if diff { self.filtered(&b.obs, &pi.action)? } else { (pi.action.clone(), f64::NAN) };
         let policy_loss = self.critic.policy_loss(&b.obs, &acted, &pi.log_prob, self.actor.alpha)?;
         let policy_value = crate::algo::sac::finite(crate::algo::sac::scalar(&policy_loss)?, k, "policy", "loss_policy")?;
         self.actor.policy_step(&policy_loss, k, "policy")?;
