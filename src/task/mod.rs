@@ -210,6 +210,12 @@ pub fn baseline_defaults(algo: &str, budget: BaselineBudget) -> Value {
     }
 }
 
+/// The `safety.qp` section `params` of SAC-RCBF's config on task `task`,
+/// parsed as the task's QP constants `T` (unknown fields are errors).
+pub fn robust_cbf_params<T: serde::de::DeserializeOwned>(task: &str, params: &Value) -> Result<T> {
+    serde_json::from_value(params.clone()).map_err(|e| NlbacError::json(format!("sac-rcbf config `safety.qp` ({task})"), e))
+}
+
 /// What NLBAC takes from a task.
 pub struct NlbacTaskParts {
     /// Every constraint, in order; the primary keeps all, the backup those of
