@@ -26,7 +26,9 @@
 //! are car following's),
 //! `--jobs J` (parallel processes, default: the number of cores),
 //! `--shard K/N` (run only every N-th job starting at the K-th, 1-based, for
-//! job arrays), `--results DIR`, `--figure STEM`.
+//! job arrays), `--results DIR`, `--figure STEM`. A training job with an
+//! explicit `--methods` list and no `--figure` does not redraw the default
+//! figure (it would show the subset only); `--plot-only` draws it.
 //!
 //! Every (method, seed) is an independent single-threaded child process
 //! (`RAYON_NUM_THREADS=1`) writing `DIR/<method>/s<seed>/`; complete runs are
@@ -59,6 +61,10 @@ struct Args {
     reference_check: bool,
     results: PathBuf,
     figure: PathBuf,
+    /// Whether the job draws its figure: not after training an explicit
+    /// `--methods` subset into the default figure, which would replace the
+    /// task's figure of every method with one of the subset.
+    draw_figure: bool,
 }
 
 /// The command line (see the module docs; mode-dependent defaults are
@@ -132,6 +138,7 @@ impl Cli {
         };
         let n_seeds = seeds.unwrap_or(default_seeds);
         let episodes = episodes.unwrap_or(default_episodes);
+        let draw_figure = plot_only || report || methods.is_none() || figure.is_some();
         let methods = methods.unwrap_or_else(|| if reference_check { vec!["nlbac".to_string()] } else { ALGOS.iter().map(|a| a.to_string()).collect() });
         let jobs = jobs.map_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()), |j| j as usize);
         let shard = shard.unwrap_or((1, 1));
@@ -174,6 +181,7 @@ impl Cli {
             reference_check,
             results: results.unwrap_or_else(|| default_results.into()),
             figure: figure.unwrap_or_else(|| default_figure.into()),
+            draw_figure,
         })
     }
 }
@@ -407,6 +415,10 @@ fn orchestrate(args: &Args, argv: &[String]) -> Result<()> {
     let code_commit = nlbac::provenance::commit();
     if !args.plot_only {
         train_all(args)?;
+    }
+    if !args.draw_figure {
+        println!("figure not redrawn: --methods trained a subset; draw every method with `--plot-only` (or name a --figure) once the runs are in");
+        return Ok(());
     }
     let mut series: Vec<Series> =
         args.methods.iter().map(|m| load_series(args, m)).collect::<Result<Vec<_>>>()?.into_iter().filter(|s| !s.reward.is_empty()).collect();
