@@ -10,8 +10,9 @@
 //!   library's loop with that config and seed
 //!   (`experiments/loop_parity/run_theirs.py` for the authors' code).
 //!
-//! The check reruns our loop (or reads its events from an earlier trace) (its draws are a function of the seed alone
-//! while the two loops take the same decisions), compares the events with
+//! The check reruns our loop (its draws are a function of the seed alone
+//! while the two loops take the same decisions) or reads its events from an
+//! earlier trace, compares the events with
 //! [`compare_events`], and passes when no decision differs and the gaps are
 //! within the tolerances: the largest absolute action difference within
 //! `action_tol`, the largest relative difference of every loss and scalar

@@ -26,7 +26,7 @@
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
 
@@ -69,30 +69,46 @@ pub struct StepEvent<'a> {
     pub node_k: f64,
 }
 
+/// A JSON-lines file being written; errors name it.
+struct JsonLines {
+    out: BufWriter<File>,
+    path: PathBuf,
+}
+
+impl JsonLines {
+    /// Create (truncate) `path`.
+    fn create(path: &Path) -> Result<Self> {
+        let out = File::create(path).map(BufWriter::new).map_err(|e| NlbacError::io(path, e))?;
+        Ok(Self { out, path: path.to_path_buf() })
+    }
+
+    fn write(&mut self, v: &Value) -> Result<()> {
+        serde_json::to_writer(&mut self.out, v).map_err(|e| NlbacError::InvalidArgument(format!("{}: {e}", self.path.display())))?;
+        self.out.write_all(b"\n").map_err(|e| NlbacError::io(&self.path, e))
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        self.out.flush().map_err(|e| NlbacError::io(&self.path, e))
+    }
+}
+
 /// The two trace files of one run (see [the module](self)).
 pub struct LoopTrace {
-    tape: BufWriter<File>,
-    events: BufWriter<File>,
-    tape_path: String,
+    tape: JsonLines,
+    events: JsonLines,
 }
 
 impl LoopTrace {
     /// Create (truncate) `tape` and `events`.
     pub fn create(tape: &Path, events: &Path) -> Result<Self> {
-        let open = |p: &Path| File::create(p).map(BufWriter::new).map_err(|e| NlbacError::io(p, e));
-        Ok(Self { tape: open(tape)?, events: open(events)?, tape_path: tape.display().to_string() })
-    }
-
-    fn write_line(out: &mut BufWriter<File>, v: &Value, path: &str) -> Result<()> {
-        serde_json::to_writer(&mut *out, v).map_err(|e| NlbacError::InvalidArgument(format!("{path}: {e}")))?;
-        out.write_all(b"\n").map_err(|e| NlbacError::io(Path::new(path), e))
+        Ok(Self { tape: JsonLines::create(tape)?, events: JsonLines::create(events)? })
     }
 
     /// Record one draw of `role` with `shape` (row-major `values`).
     pub fn draw(&mut self, role: &str, at: LoopPosition, shape: &[usize], values: impl IntoIterator<Item = f64>) -> Result<()> {
         let values: Vec<f64> = values.into_iter().collect();
         let v = json!({"role": role, "episode": at.episode, "step": at.step, "update": at.update, "shape": shape, "values": values});
-        Self::write_line(&mut self.tape, &v, &self.tape_path)
+        self.tape.write(&v)
     }
 
     /// Record one environment step.
@@ -103,7 +119,7 @@ impl LoopTrace {
             "action": s.action, "obs": s.obs, "next_obs": s.next_obs, "reward": s.reward, "done": s.done, "mask": s.mask,
             "memory_k": s.memory_k, "node_k": s.node_k,
         });
-        Self::write_line(&mut self.events, &v, &self.tape_path)
+        self.events.write(&v)
     }
 
     /// Record one update.
@@ -118,14 +134,14 @@ impl LoopTrace {
             "primary": controller(&r.primary), "backup": controller(&r.backup),
             "alpha": r.alpha, "backup_alpha": r.backup_alpha, "penalty": r.penalty,
         });
-        Self::write_line(&mut self.events, &v, &self.tape_path)
+        self.events.write(&v)
     }
 
     /// Flush both files (at the end of every episode, so a stopped run keeps
     /// its complete episodes).
     pub fn flush(&mut self) -> Result<()> {
-        self.tape.flush().map_err(|e| NlbacError::io(Path::new(&self.tape_path), e))?;
-        self.events.flush().map_err(|e| NlbacError::io(Path::new(&self.tape_path), e))
+        self.tape.flush()?;
+        self.events.flush()
     }
 }
 

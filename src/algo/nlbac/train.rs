@@ -260,11 +260,6 @@ impl NlbacTrainer {
         self.trace = Some(trace);
     }
 
-    /// The primary memory (transitions stored while the primary acts).
-    pub fn memory(&self) -> &ReplayMemory {
-        &self.memory
-    }
-
     /// Where the loop is, for the trace.
     fn position(&self) -> LoopPosition {
         LoopPosition { episode: self.episode, step: self.episode_step, update: self.agent.updates }
