@@ -43,12 +43,17 @@ fn lagrangian_baselines_are_sized_by_the_task_episode_and_take_its_cost_limit() 
         assert_eq!(cfg["real_steps_per_epoch"], 10 * len, "mbppo-lag on {task}");
         assert_eq!(cfg["horizon"], len);
         assert_eq!(cfg["time_input"], "none");
+        assert_eq!(cfg["domain_margin"], 0.1, "imagined paths are cut outside the data");
+        assert_eq!(cfg["model"]["scale_targets"], true);
         assert_eq!(cfg["agent"]["core"]["epoch_steps"], 20 * len);
         assert_eq!(cfg["agent"]["core"]["cost_limit"], limit);
     }
     // Car following keeps its own.
     assert_eq!(resolve_config("ppo-lag", "car-following", None).unwrap()["core"]["epoch_steps"], 1200);
     assert_eq!(resolve_config("mbppo-lag", "car-following", None).unwrap()["horizon"], 300);
+    let car = resolve_config("mbppo-lag", "car-following", None).unwrap();
+    assert!(car["domain_margin"].is_null(), "car following never cuts");
+    assert_eq!(car["model"]["scale_targets"], false);
 }
 
 #[test]

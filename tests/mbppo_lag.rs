@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use nlbac::algo::mbppo_lag::imagine::{EnvPool, Imagined};
 use nlbac::algo::mbppo_lag::run::improved_count;
 use nlbac::algo::registry::{resolve_config, ALGOS};
 use nlbac::checkpoint;
@@ -119,6 +120,45 @@ fn a_single_member_fits_a_known_linear_system() {
 }
 
 #[test]
+fn scaled_targets_resolve_a_target_dimension_orders_of_magnitude_smaller() {
+    single_threaded();
+    // y0 = x0 (std ~0.58), y1 = 1e-3 x1 (std ~5.8e-4): the unscaled loss
+    // cannot see errors in y1 below the noise floor exp(min_logvar / 2) = 6.7e-3.
+    let mut rng = seeded(11);
+    let n = 3000;
+    let x: Vec<f32> = (0..n * 2).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+    let y: Vec<f32> = (0..n).flat_map(|r| [x[2 * r], 1e-3 * x[2 * r + 1]]).collect();
+    let fit = |scale_targets: bool| {
+        let cfg = EnsembleConfig { patience: 20, scale_targets, ..small(1, 1, 32, 100) };
+        let mut rng = seeded(12);
+        let mut model = Ensemble::new(&cfg, 2, 2, &mut rng).unwrap();
+        let rep = model.fit(&x, &y, &mut rng).unwrap();
+        // Mean-only error of y1 on fresh points, in target units.
+        let q: Vec<f32> = (0..200 * 2).map(|_| rng.random_range(-0.9..0.9f32)).collect();
+        let (mu, _) = model.forward_member(0, &{
+            let mut rows = q.clone();
+            rows.chunks_mut(2).for_each(|r| model.scaler().apply(r));
+            Tensor::from_vec(rows, (200, 2), &Device::Cpu).unwrap()
+        }).unwrap();
+        let mu = mu.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let ts = model.target_scaler().clone();
+        let err1 = (0..200).map(|r| ((ts.mean[1] + ts.std[1] * mu[2 * r + 1]) as f64 - 1e-3 * q[2 * r + 1] as f64).powi(2)).sum::<f64>() / 200.0;
+        let sample = model.sample(&q[..2], Members::Fixed(&[0]), &mut rng).unwrap();
+        let sample_err = [(sample[0] - q[0]).abs(), (sample[1] - 1e-3 * q[1]).abs()];
+        (rep.holdout_mse[0], err1.sqrt(), ts, sample_err)
+    };
+    let (mse_raw, err_raw, ts_raw, _) = fit(false);
+    let (mse_scaled, err_scaled, ts, sample_err) = fit(true);
+    assert_eq!(ts_raw, nlbac::model::Scaler::identity(2), "off: no target scaling");
+    assert!((ts.std[0] - 0.577).abs() < 0.03 && (ts.std[1] - 5.77e-4).abs() < 3e-5, "fitted target scales {ts:?}");
+    assert!(err_scaled < 0.2 * err_raw && err_scaled < 1e-4, "y1 rms error: scaled {err_scaled:e}, unscaled {err_raw:e}");
+    assert!(mse_scaled.is_finite() && mse_raw.is_finite() && mse_scaled < mse_raw, "holdout MSE in target units: {mse_scaled:e} vs {mse_raw:e}");
+    // Samples come back in target units: within 5 of the largest standard
+    // deviations the bounds allow (exp(0.5 / 2) target stds) of the truth.
+    assert!(sample_err[0] < 5.0 * 1.29 * 0.577 && sample_err[1] < 5.0 * 1.29 * 5.8e-4, "sample errors {sample_err:?}");
+}
+
+#[test]
 fn the_batched_forward_equals_the_per_member_forward_and_bounds_the_log_variance() {
     single_threaded();
     let mut rng = seeded(2);
@@ -204,10 +244,57 @@ fn ensemble_rejects_bad_data_by_name() {
     assert!(e.contains("weight_decay"), "{e}");
 }
 
+fn validation(returns: &[f64], cut: &[bool]) -> Imagined {
+    let n = returns.len();
+    Imagined { returns: returns.to_vec(), costs: vec![0.0; n], violations: vec![0.0; n], cut: cut.to_vec() }
+}
+
 #[test]
 fn validation_counts_strict_improvements_member_by_member() {
-    assert_eq!(improved_count(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], &[0.0, 2.0, 4.0, 3.0, 5.5, 5.0]), 3);
-    assert_eq!(improved_count(&[1.0; 6], &[1.0; 6]), 0);
+    let none = [false; 6];
+    let count = |new: &[f64], old: &[f64]| improved_count(&validation(new, &none), &validation(old, &none));
+    assert_eq!(count(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], &[0.0, 2.0, 4.0, 3.0, 5.5, 5.0]), 3);
+    assert_eq!(count(&[1.0; 6], &[1.0; 6]), 0);
+    // A cut rollout never improves; a complete one improves on a cut one,
+    // whatever the partial return.
+    let new = validation(&[5.0, 5.0, 5.0, -9.0], &[true, false, false, false]);
+    let old = validation(&[0.0, 0.0, 9.0, -1.0], &[false, false, false, true]);
+    assert_eq!(improved_count(&new, &old), 2, "members 1 (higher) and 3 (previous cut)");
+    assert_eq!(new.complete_mean(&new.returns), (5.0 + 5.0 - 9.0) / 3.0);
+    assert_eq!(new.cut_fraction(), 0.25);
+    assert!(validation(&[1.0], &[true]).complete_mean(&[1.0]).is_nan(), "no complete rollout: no mean");
+}
+
+#[test]
+fn env_pool_state_box_spans_states_and_next_states_with_the_margin() {
+    use nlbac::algo::on_policy::run::RealTransition;
+    let mut env = make_env("unicycle").unwrap();
+    let mut pool = EnvPool::new(env.spec().state_dim, env.spec().act_dim);
+    assert!(pool.state_box(0.1).is_none(), "an empty pool has no box");
+    let mut rng = seeded(1);
+    env.reset(&mut rng).unwrap();
+    let mut seen: Vec<Vec<f64>> = vec![env.state().to_vec()];
+    for k in 0..20 {
+        let state = env.state().to_vec();
+        let action = vec![1.0, if k < 10 { 0.5 } else { -0.5 }];
+        let step = env.step(&action).unwrap();
+        seen.push(step.state.clone());
+        pool.push(&RealTransition { state: &state, action: &action, time: 0.0, step: &step }).unwrap();
+    }
+    let tight = pool.state_box(0.0).unwrap();
+    let wide = pool.state_box(0.5).unwrap();
+    for j in 0..tight.low.len() {
+        let lo = seen.iter().map(|s| s[j]).fold(f64::INFINITY, f64::min);
+        let hi = seen.iter().map(|s| s[j]).fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!((tight.low[j], tight.high[j]), (lo, hi), "dimension {j}");
+        assert_eq!((wide.low[j], wide.high[j]), (lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)), "dimension {j}");
+    }
+    assert!(seen.iter().all(|s| tight.contains(s)));
+    let mut out = seen[0].clone();
+    out[0] = wide.high[0] + 1e-9;
+    assert!(!wide.contains(&out));
+    out[0] = f64::NAN;
+    assert!(!wide.contains(&out), "a non-finite state is outside");
 }
 
 // ---------------------------------------------------------------------------
@@ -289,6 +376,7 @@ fn configs_name_typos_and_bad_values() {
         (r#"{"validation_min_improved": 7}"#, "validation_min_improved"),
         (r#"{"agent": {"ppo": {"clip_ratio": 2.0}}}"#, "agent.ppo.clip_ratio"),
         (r#"{"time_input": "tau"}"#, "tau"),
+        (r#"{"domain_margin": -0.1}"#, "domain_margin"),
     ] {
         let p = dir.file("c.json", text);
         let e = resolve_config("mbppo-lag", "car-following", Some(&p)).unwrap_err().to_string();
@@ -386,6 +474,36 @@ fn checkpoint_holds_the_ensemble_and_its_scaler_and_eval_works() {
     assert!(e.contains("model.scaler.std"), "{e}");
 }
 
+#[test]
+fn a_run_with_scaled_targets_checkpoints_the_target_scaler_and_resumes_bit_for_bit() {
+    single_threaded();
+    let dir = TempDir::new("scaled");
+    let text = tiny(300).replacen(r#""model": {"#, r#""model": {"scale_targets": true, "#, 1).replacen(r#""max_megaiters""#, r#""domain_margin": 0.1, "max_megaiters""#, 1);
+    let cfg = dir.file("scaled.json", &text);
+    let whole = dir.path().join("whole");
+    assert_eq!(run_train(&opts(&whole, &cfg, 3, 100)).unwrap(), 3);
+    let ck = checkpoint::load(&whole.join("checkpoint.safetensors")).unwrap();
+    let std = ck.tensor("model.target_scaler.std", &[10]).unwrap().to_vec1::<f32>().unwrap();
+    assert!(std.iter().all(|&s| s > 0.0) && std.iter().any(|&s| s != 1.0), "a fitted target scaler: {std:?}");
+    // Interrupted after 1 episode (an outer epoch per episode), resumed to 3.
+    let split = dir.path().join("split");
+    assert_eq!(run_train(&opts(&split, &cfg, 1, 1)).unwrap(), 1);
+    let mut o = opts(&split, &cfg, 3, 1);
+    o.resume = true;
+    run_train(&o).unwrap();
+    assert_eq!(non_timing(&whole.join("progress.csv")), non_timing(&split.join("progress.csv")));
+    assert_eq!(bits(&whole.join("checkpoint.safetensors")), bits(&split.join("checkpoint.safetensors")));
+    // Without the target scaler the checkpoint is refused, naming it.
+    let path = split.join("checkpoint.safetensors");
+    let ck = checkpoint::load(&path).unwrap();
+    let kept: Vec<(String, Tensor)> = ck.names().filter(|n| *n != "model.target_scaler.mean").map(|n| (n.to_string(), ck.get(n).unwrap().clone())).collect();
+    checkpoint::save(&path, &ck.meta, &kept).unwrap();
+    let mut o = opts(&split, &cfg, 4, 1);
+    o.resume = true;
+    let e = run_train(&o).unwrap_err().to_string();
+    assert!(e.contains("model.target_scaler.mean"), "{e}");
+}
+
 // ---------------------------------------------------------------------------
 // Imagined rollouts end at terminal states
 // ---------------------------------------------------------------------------
@@ -428,7 +546,7 @@ fn imagined_paths_end_unbootstrapped_at_terminal_states_and_stop_when_all_have()
     let run = |terminal_calls: Vec<usize>, env: &mut dyn nlbac::env::Env| {
         let signals = TerminalOnCalls { inner: make_signals("unicycle").unwrap(), calls: 0.into(), terminal_calls };
         let mut imagination =
-            Imagination { env, signals: &signals, cost_signal: CostSignal::SafetyCost, time_input: nlbac::algo::mbppo_lag::TimeInput::None, horizon: 5 };
+            Imagination { env, signals: &signals, cost_signal: CostSignal::SafetyCost, time_input: nlbac::algo::mbppo_lag::TimeInput::None, horizon: 5, domain: None };
         let mut buffer = RolloutBuffer::new(spec.obs_dim, spec.act_dim);
         let sums = imagination.rollouts(&policy, &obs_norm, &model, 3, Members::RandomElite, &mut seeded(4), Some(&mut buffer)).unwrap();
         (buffer, sums, signals.calls.get())
@@ -443,4 +561,43 @@ fn imagined_paths_end_unbootstrapped_at_terminal_states_and_stop_when_all_have()
     let (buffer, _, calls) = run(vec![1, 2, 3], env.as_mut());
     assert_eq!((buffer.len(), calls), (3, 3));
     assert!(buffer.paths().iter().all(|p| !p.bootstrap));
+}
+
+#[test]
+fn imagined_paths_are_cut_before_they_leave_the_model_domain() {
+    use nlbac::algo::mbppo_lag::imagine::{Imagination, StateBox};
+    use nlbac::algo::on_policy::buffer::RolloutBuffer;
+    use nlbac::algo::on_policy::CostSignal;
+    use nlbac::nn::gaussian::DiagGaussianPolicy;
+    use nlbac::nn::init::Init;
+    use nlbac::nn::normalize::ObsNormalizer;
+    single_threaded();
+    let mut env = make_env("unicycle").unwrap();
+    let spec = env.spec().clone();
+    let mut rng = seeded(3);
+    let policy = DiagGaussianPolicy::new(spec.obs_dim, spec.act_dim, &[8], -0.5, Init::XavierUniform { gain: 1.0 }, &mut rng).unwrap();
+    let obs_norm = ObsNormalizer::new(spec.obs_dim, false, 5.0).unwrap();
+    let model = Ensemble::new(&small(2, 1, 8, 1), spec.state_dim + spec.act_dim, spec.state_dim, &mut rng).unwrap();
+    let signals = make_signals("unicycle").unwrap();
+    let run = |domain: Option<StateBox>, env: &mut dyn nlbac::env::Env| {
+        let mut imagination = Imagination { env, signals: signals.as_ref(), cost_signal: CostSignal::SafetyCost, time_input: nlbac::algo::mbppo_lag::TimeInput::None, horizon: 5, domain };
+        let mut buffer = RolloutBuffer::new(spec.obs_dim, spec.act_dim);
+        let sums = imagination.rollouts(&policy, &obs_norm, &model, 3, Members::RandomElite, &mut seeded(4), Some(&mut buffer)).unwrap();
+        (buffer, sums)
+    };
+    let (free, free_sums) = run(None, env.as_mut());
+    assert_eq!(free.len(), 15);
+    assert!(free_sums.cut.iter().all(|c| !c));
+    // A box that holds every state changes nothing.
+    let all = StateBox { low: vec![-1e9; spec.state_dim], high: vec![1e9; spec.state_dim] };
+    let (same, same_sums) = run(Some(all), env.as_mut());
+    assert_eq!((same.rewards(), same_sums.returns.clone()), (free.rewards(), free_sums.returns.clone()));
+    // The box of the reset state alone: every first prediction leaves it, so
+    // every rollout is cut before any step is stored.
+    env.reset(&mut seeded(0)).unwrap();
+    let s0 = env.state().to_vec();
+    let (none, none_sums) = run(Some(StateBox { low: s0.clone(), high: s0 }), env.as_mut());
+    assert_eq!((none.len(), none.paths().len()), (0, 0));
+    assert!(none_sums.cut.iter().all(|&c| c));
+    assert_eq!(none_sums.returns, vec![0.0; 3], "a cut step adds nothing");
 }

@@ -12,7 +12,11 @@
 //! The bounds are soft: `lv` lies in `[min_lv, max_lv + log(1 + e^-(max_lv -
 //! min_lv))]`, the upper end 2.8e-5 above 0.5 with the defaults.
 //! Inputs are standardised by a [`Scaler`] fit on the training split of each
-//! fit; targets (for dynamics: state deltas `s' - s`) are not scaled.
+//! fit; targets (for dynamics: state deltas `s' - s`) are not scaled (the
+//! original), or, with `scale_targets`, standardised by a second scaler
+//! fit on the same split: `mu` and `lv` are then in standardised target
+//! units (so are the log-variance bounds), and predictions and the holdout
+//! MSE are mapped back to target units.
 //!
 //! Training ([`Ensemble::fit`]): a random holdout split (`holdout_ratio`),
 //! then epochs of minibatch Adam in which every member sees all training rows
@@ -84,6 +88,14 @@ pub struct EnsembleConfig {
     /// Most epochs (passes over the training split) per fit; 0 = no cap (the
     /// original has none). A compute guard, see the MBPPO-Lag config.
     pub max_epochs_per_fit: usize,
+    /// Standardise the targets per dimension (see the module docs).
+    /// **\[ours\]**, off by default (the original). A task whose target
+    /// dimensions differ in scale by orders of magnitude needs it: on
+    /// Unicycle the per-step `dy` has std 8e-4 against 1.4e-2 for `dx` and
+    /// `dtheta`, below both the unscaled fit's error and the noise floor
+    /// `exp(min_logvar / 2)` = 6.7e-3 of the log-variance bound, so imagined
+    /// paths random-walk out of the data in `y`.
+    pub scale_targets: bool,
 }
 
 impl Default for EnsembleConfig {
@@ -101,6 +113,7 @@ impl Default for EnsembleConfig {
             patience: 5,
             min_improvement: 0.01,
             max_epochs_per_fit: 0,
+            scale_targets: false,
         }
     }
 }
@@ -286,6 +299,8 @@ pub struct Ensemble {
     layers: Vec<Layer>,
     opt: Adam,
     scaler: Scaler,
+    /// Identity unless `scale_targets`.
+    target_scaler: Scaler,
     elites: Vec<usize>,
     fits: u64,
 }
@@ -321,7 +336,11 @@ impl Ensemble {
             layers.push(Layer { weight, bias });
         }
         let opt = Adam::new(params, AdamConfig::with_lr(cfg.lr));
-        Ok(Self { cfg: cfg.clone(), in_dim, out_dim, layers, opt, scaler: Scaler::identity(in_dim), elites: (0..cfg.elites).collect(), fits: 0 })
+        Ok(Self { cfg: cfg.clone(), in_dim, out_dim, layers, opt, scaler: Scaler::identity(in_dim),
+            target_scaler: Scaler::identity(out_dim),
+            elites: (0..cfg.elites).collect(),
+            fits: 0,
+        })
     }
 
     /// The config.
@@ -347,6 +366,11 @@ impl Ensemble {
     /// The input scaler of the last fit.
     pub fn scaler(&self) -> &Scaler {
         &self.scaler
+    }
+
+    /// The target scaler of the last fit (the identity unless `scale_targets`).
+    pub fn target_scaler(&self) -> &Scaler {
+        &self.target_scaler
     }
 
     /// Fits done so far.
@@ -422,12 +446,18 @@ impl Ensemble {
         Ok(Tensor::from_vec(out, (e, b, self.in_dim), self.device())?)
     }
 
+    /// `(E, rows, d)` targets (standardised with `scale_targets`): member
+    /// `e` gets rows `idx[e]`.
     fn gather_targets(&self, y: &[f32], idx: &[&[usize]]) -> Result<Tensor> {
         let (e, b, d) = (idx.len(), idx.first().map_or(0, |i| i.len()), self.out_dim);
         let mut out = Vec::with_capacity(e * b * d);
         for rows in idx {
             for &r in rows.iter() {
+                let start = out.len();
                 out.extend_from_slice(&y[r * d..(r + 1) * d]);
+                if self.cfg.scale_targets {
+                    self.target_scaler.apply(&mut out[start..]);
+                }
             }
         }
         Ok(Tensor::from_vec(out, (e, b, d), self.device())?)
@@ -452,17 +482,23 @@ impl Ensemble {
 
     /// Holdout MSE per member on rows `idx` of raw inputs `x (N, in)` and
     /// targets `y (N, d)`, both row-major: mean over rows and dims of
-    /// `(mu - y)^2` (every member sees the same rows; chunks of 2048).
+    /// `(mu - y)^2` in target units (every member sees the same rows;
+    /// chunks of 2048).
     pub fn mse(&self, x: &[f32], y: &[f32], idx: &[usize]) -> Result<Vec<f64>> {
         self.check_data(x, y)?;
         let e = self.cfg.members;
+        let target_std = Tensor::from_vec(self.target_scaler.std.clone(), self.out_dim, self.device())?;
         let mut sums = vec![0.0f64; e];
         for chunk in idx.chunks(2048) {
             let rows: Vec<&[usize]> = vec![chunk; e];
             let xs = self.gather(x, &rows)?;
             let ys = self.gather_targets(y, &rows)?;
             let (mu, _) = self.forward(&xs)?;
-            let sq = (mu - ys)?.sqr()?.sum(2)?.sum(1)?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            let mut err = (mu - ys)?;
+            if self.cfg.scale_targets {
+                err = err.broadcast_mul(&target_std)?;
+            }
+            let sq = err.sqr()?.sum(2)?.sum(1)?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
             for (s, v) in sums.iter_mut().zip(sq) {
                 *s += v;
             }
@@ -500,6 +536,9 @@ impl Ensemble {
         let (hold, train) = perm.split_at(holdout);
         let (hold, train) = (hold.to_vec(), train.to_vec());
         self.scaler = Scaler::fit(x, self.in_dim, &train);
+        if self.cfg.scale_targets {
+            self.target_scaler = Scaler::fit(y, self.out_dim, &train);
+        }
         let e = self.cfg.members;
         let mut stop = EarlyStopping::new(e, self.cfg.patience, self.cfg.min_improvement);
         let (mut epochs, mut stopped_early) = (0usize, false);
@@ -555,7 +594,8 @@ impl Ensemble {
     /// Sample next-step targets for raw inputs `x (B, in)` (row-major):
     /// row `r` uses member `members.member(r)` (an elite drawn uniformly from
     /// `rng`, or a fixed member), then `mu + exp(lv / 2) eps` with
-    /// `eps ~ N(0, I)` from `rng`. Returns `(B, d)` row-major. All members are
+    /// `eps ~ N(0, I)` from `rng` (then mapped back to target units with
+    /// `scale_targets`). Returns `(B, d)` row-major. All members are
     /// evaluated in one batched forward; each row keeps its member's output.
     pub fn sample(&self, x: &[f32], members: Members, rng: &mut SeedRng) -> Result<Vec<f32>> {
         if !x.len().is_multiple_of(self.in_dim) {
@@ -582,7 +622,8 @@ impl Ensemble {
             let eps = standard_normal_f32(rng, d);
             let base = (k * b + r) * d;
             for j in 0..d {
-                out.push(mu[base + j] + (0.5 * lv[base + j]).exp() * eps[j]);
+                let z = mu[base + j] + (0.5 * lv[base + j]).exp() * eps[j];
+                out.push(if self.cfg.scale_targets { self.target_scaler.mean[j] + self.target_scaler.std[j] * z } else { z });
             }
         }
         if let Some(i) = out.iter().position(|v| !v.is_finite()) {
@@ -592,7 +633,8 @@ impl Ensemble {
     }
 
     /// Weights (`prefix.layer{l}.weight (E, in, out)`, `.bias (E, 1, out)`),
-    /// the scaler (`prefix.scaler.mean|std (in)`) and the Adam state
+    /// the scaler (`prefix.scaler.mean|std (in)`), with `scale_targets` the
+    /// target scaler (`prefix.target_scaler.mean|std (d)`), and the Adam state
     /// (`prefix_optim.*`) as checkpoint tensors.
     pub fn export(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
         let mut out = Vec::new();
@@ -603,6 +645,10 @@ impl Ensemble {
         let dev = Device::Cpu;
         out.push((format!("{prefix}.scaler.mean"), Tensor::from_vec(self.scaler.mean.clone(), self.in_dim, &dev)?));
         out.push((format!("{prefix}.scaler.std"), Tensor::from_vec(self.scaler.std.clone(), self.in_dim, &dev)?));
+        if self.cfg.scale_targets {
+            out.push((format!("{prefix}.target_scaler.mean"), Tensor::from_vec(self.target_scaler.mean.clone(), self.out_dim, &dev)?));
+            out.push((format!("{prefix}.target_scaler.std"), Tensor::from_vec(self.target_scaler.std.clone(), self.out_dim, &dev)?));
+        }
         out.extend(self.opt.export(&format!("{prefix}_optim"))?);
         Ok(out)
     }
@@ -621,11 +667,16 @@ impl Ensemble {
             let b = ck.tensor(&format!("{prefix}.layer{l}.bias"), layer.bias.dims())?;
             values.push((w.to_dtype(DType::F32)?, b.to_dtype(DType::F32)?));
         }
-        let mean = ck.tensor(&format!("{prefix}.scaler.mean"), &[self.in_dim])?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
-        let std = ck.tensor(&format!("{prefix}.scaler.std"), &[self.in_dim])?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
-        if let Some(i) = std.iter().position(|s| !(*s > 0.0 && s.is_finite())) {
-            return Err(NlbacError::checkpoint(&ck.path, format!("`{prefix}.scaler.std[{i}]` is {}, not a positive scale", std[i])));
-        }
+        let read_scaler = |name: &str, dim: usize| -> Result<Scaler> {
+            let mean = ck.tensor(&format!("{prefix}.{name}.mean"), &[dim])?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+            let std = ck.tensor(&format!("{prefix}.{name}.std"), &[dim])?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+            if let Some(i) = std.iter().position(|s| !(*s > 0.0 && s.is_finite())) {
+                return Err(NlbacError::checkpoint(&ck.path, format!("`{prefix}.{name}.std[{i}]` is {}, not a positive scale", std[i])));
+            }
+            Ok(Scaler { mean, std })
+        };
+        let scaler = read_scaler("scaler", self.in_dim)?;
+        let target_scaler = if self.cfg.scale_targets { read_scaler("target_scaler", self.out_dim)? } else { Scaler::identity(self.out_dim) };
         /// What [`Ensemble::state_json`] writes.
         #[derive(serde::Deserialize)]
         struct ModelState {
@@ -644,7 +695,8 @@ impl Ensemble {
             crate::nn::set_var(&layer.weight, &w)?;
             crate::nn::set_var(&layer.bias, &b)?;
         }
-        self.scaler = Scaler { mean, std };
+        self.scaler = scaler;
+        self.target_scaler = target_scaler;
         self.elites = elites;
         self.fits = fits;
         Ok(())

@@ -182,7 +182,10 @@ pub struct BaselineBudget {
 ///   more, shorter ones);
 /// - MBPPO-Lag: `real_steps_per_epoch = 10 episode_steps` (car following's
 ///   3000), `horizon = episode_steps` (imagined paths as long as a real
-///   episode; they end at the task's terminal states as real ones do),
+///   episode; they end at the task's terminal states as real ones do, and
+///   are cut where they leave the real data's state box widened by 10 % of
+///   its range, `domain_margin = 0.1`), `model.scale_targets = true` (the
+///   state deltas of these tasks differ in scale by orders of magnitude),
 ///   `agent.core.epoch_steps = 20 horizon` (20 imagined episodes per update,
 ///   car following's 6000), and `time_input = none`: the model sees no clock,
 ///   which is exact for time-invariant dynamics with a fixed reset state
@@ -202,6 +205,8 @@ pub fn baseline_defaults(algo: &str, budget: BaselineBudget) -> Value {
         MBPPO_LAG => json!({
             "real_steps_per_epoch": 10 * episode_steps,
             "horizon": episode_steps,
+            "domain_margin": 0.1,
+            "model": { "scale_targets": true },
             "time_input": "none",
             "agent": { "core": core(20 * episode_steps) },
         }),

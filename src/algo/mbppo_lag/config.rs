@@ -97,6 +97,18 @@ pub struct MbppoLagConfig {
     /// real constraint `J_c <= cost_limit`, and at H = 300 the path ends at a
     /// time-out exactly like a real episode (both bootstrap `V`, `V_c`).
     pub horizon: usize,
+    /// The model's domain, as a fraction of each state dimension's range:
+    /// an imagined path is cut (bootstrapped on its last state inside)
+    /// before its first predicted state outside the box of the real states
+    /// the model was fit on, widened by `domain_margin` times the range on
+    /// each side. A cut rollout does not count in the penalty's `J_c` nor as
+    /// an improvement at validation. **\[ours\]**; `null` (the default, and
+    /// the original: it has no cut) never cuts. Car following's 300-step
+    /// paths need none; Unicycle's and PVTOL's full-episode paths do (their
+    /// per-task default is 0.1): without it a 1200-step path of the first
+    /// fit leaves the data, the ensemble's extrapolation grows without
+    /// bound and the rollout ends in NaN (`paper/benchmark_plan.md`).
+    pub domain_margin: Option<f64>,
     /// The time feature of the model's input. **\[ours\]** `time` (t before
     /// the step, as NLBAC's NODE gets): the observation lacks t, yet car 1's
     /// target speed is `3 - 4 sin t`; rollouts start at reset, so t is known
@@ -134,6 +146,7 @@ impl Default for MbppoLagConfig {
             model,
             real_steps_per_epoch: 3000,
             horizon: 300,
+            domain_margin: None,
             time_input: TimeInput::Time,
             mix_real: true,
             max_megaiters: 6,
@@ -159,6 +172,11 @@ impl MbppoLagConfig {
                 "agent.core.epoch_steps",
                 &format!("{} imagined steps are not a multiple of the horizon {}", self.agent.core.epoch_steps, self.horizon),
             );
+        }
+        if let Some(m) = self.domain_margin {
+            if !m.is_finite() || m < 0.0 {
+                return bad("domain_margin", &format!("{m} is not a finite fraction >= 0 (null: never cut)"));
+            }
         }
         if self.max_megaiters == 0 {
             return bad("max_megaiters", "must be positive");

@@ -14,7 +14,12 @@
 //! Time advances by repeated addition of `dt`, as in the env. A path ends at
 //! the horizon with a bootstrap on `V(s_H)`, `V_c(s_H)`, or earlier, without
 //! one, at a terminal state of the task ([`crate::env::Signals::terminated`]:
-//! the goal of Unicycle and PVTOL). An ended row keeps drawing its noise with
+//! the goal of Unicycle and PVTOL). With a model domain ([`StateBox`]), a
+//! path is also **cut** before its first predicted state outside the box:
+//! that step is not stored, and the path ends bootstrapped on the values of
+//! its last state inside (the model is only trusted near the data it was fit
+//! on; a cut rollout is not a complete episode, see [`Imagined::cut`]).
+//! An ended row keeps drawing its noise with
 //! the others, so a batch's random draws do not depend on where its paths
 //! end; the batch stops once every path has ended.
 //!
@@ -93,6 +98,30 @@ impl EnvPool {
         (x, y)
     }
 
+    /// The box spanned by every stored state and next state, widened on each
+    /// side by `margin` times the dimension's range (state units). `None`
+    /// for an empty pool.
+    pub fn state_box(&self, margin: f64) -> Option<StateBox> {
+        if self.is_empty() {
+            return None;
+        }
+        let sd = self.state_dim;
+        let mut low = vec![f64::INFINITY; sd];
+        let mut high = vec![f64::NEG_INFINITY; sd];
+        for row in self.state.chunks_exact(sd).chain(self.next_state.chunks_exact(sd)) {
+            for (j, &v) in row.iter().enumerate() {
+                low[j] = low[j].min(v);
+                high[j] = high[j].max(v);
+            }
+        }
+        for (l, h) in low.iter_mut().zip(high.iter_mut()) {
+            let pad = margin * (*h - *l);
+            *l -= pad;
+            *h += pad;
+        }
+        Some(StateBox { low, high })
+    }
+
     /// Checkpoint tensors under `prefix.` (`state`, `next_state` `(N,
     /// state_dim)`, `action` `(N, act_dim)`, `time` `(N)`, all f64); empty
     /// when the pool is.
@@ -137,6 +166,24 @@ pub fn model_input(state: &[f64], action: &[f64], t: f64, time: TimeInput, row: 
     time.push(t, row);
 }
 
+/// An axis-aligned box of states (state units, `state_dim` bounds each):
+/// where the model is trusted.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StateBox {
+    /// Lower bound per state dimension.
+    pub low: Vec<f64>,
+    /// Upper bound per state dimension.
+    pub high: Vec<f64>,
+}
+
+impl StateBox {
+    /// True when every coordinate of `state` is finite and inside the box
+    /// (bounds included).
+    pub fn contains(&self, state: &[f64]) -> bool {
+        state.iter().zip(self.low.iter().zip(&self.high)).all(|(v, (l, h))| v.is_finite() && v >= l && v <= h)
+    }
+}
+
 /// Everything an imagined rollout needs besides the policy and the model.
 pub struct Imagination<'a> {
     /// A scratch copy of the environment: its `reset` draws the start
@@ -150,6 +197,8 @@ pub struct Imagination<'a> {
     pub time_input: TimeInput,
     /// Steps per rollout.
     pub horizon: usize,
+    /// Where predicted states must stay; `None`: paths are never cut.
+    pub domain: Option<StateBox>,
 }
 
 /// The per-rollout sums of one batch of imagined rollouts.
@@ -161,6 +210,27 @@ pub struct Imagined {
     pub costs: Vec<f64>,
     /// Summed violation count of each rollout.
     pub violations: Vec<f64>,
+    /// Whether each rollout was cut at the model's domain: its sums then
+    /// cover only the steps before the cut, not a whole episode.
+    pub cut: Vec<bool>,
+}
+
+impl Imagined {
+    /// The mean of `values` over the rollouts that were not cut (NaN when
+    /// every rollout was).
+    pub fn complete_mean(&self, values: &[f64]) -> f64 {
+        let (sum, n) = values.iter().zip(&self.cut).filter(|(_, &c)| !c).fold((0.0, 0usize), |(s, n), (v, _)| (s + v, n + 1));
+        if n == 0 {
+            f64::NAN
+        } else {
+            sum / n as f64
+        }
+    }
+
+    /// The fraction of rollouts that were cut.
+    pub fn cut_fraction(&self) -> f64 {
+        self.cut.iter().filter(|&&c| c).count() as f64 / self.cut.len().max(1) as f64
+    }
 }
 
 impl Imagination<'_> {
@@ -169,7 +239,8 @@ impl Imagination<'_> {
     /// acting on observations normalised by `obs_norm` (frozen: imagined
     /// observations do not move the statistics); if `buffer` is given, append
     /// each rollout to it, as the policy saw it, as one finished path
-    /// (bootstrapped unless it ended at a terminal state).
+    /// (bootstrapped unless it ended at a terminal state; a rollout cut at
+    /// its first step leaves no path).
     #[allow(clippy::too_many_arguments)]
     pub fn rollouts(
         &mut self,
@@ -194,7 +265,7 @@ impl Imagination<'_> {
         let mut act_log = vec![0.0f32; n * h * ad];
         let mut rew_log = vec![0.0f64; n * h];
         let mut cost_log = vec![0.0f64; n * h];
-        let mut out = Imagined { returns: vec![0.0; n], costs: vec![0.0; n], violations: vec![0.0; n] };
+        let mut out = Imagined { returns: vec![0.0; n], costs: vec![0.0; n], violations: vec![0.0; n], cut: vec![false; n] };
         // Steps of each path so far, and whether it is still running.
         let mut path_len = vec![0usize; n];
         let mut running = vec![true; n];
@@ -225,6 +296,11 @@ impl Imagination<'_> {
                 }
                 let s = &states[r * sd..(r + 1) * sd];
                 let next: Vec<f64> = s.iter().zip(&delta[r * sd..(r + 1) * sd]).map(|(a, d)| a + *d as f64).collect();
+                if self.domain.as_ref().is_some_and(|d| !d.contains(&next)) {
+                    running[r] = false;
+                    out.cut[r] = true;
+                    continue;
+                }
                 let sig = self.signals.signals(s, &actions[r * ad..(r + 1) * ad], &next)?;
                 let c = self.cost_signal.pick(sig.safety_cost, sig.violations);
                 let i = r * h + k;
@@ -245,13 +321,13 @@ impl Imagination<'_> {
             }
         }
         if let Some(buf) = buffer {
-            for r in 0..n {
+            for r in (0..n).filter(|&r| path_len[r] > 0) {
                 for k in 0..path_len[r] {
                     let i = r * h + k;
                     buf.push(&obs_log[i * od..(i + 1) * od], &act_log[i * ad..(i + 1) * ad], rew_log[i], cost_log[i])?;
                 }
                 let last = obs_norm.normalize(&self.env.state_to_obs(&states[r * sd..(r + 1) * sd]))?;
-                buf.finish_path(&last, running[r])?;
+                buf.finish_path(&last, running[r] || out.cut[r])?;
             }
         }
         Ok(out)

@@ -10,15 +10,18 @@
 //!    a. imagine `agent.core.epoch_steps / horizon` rollouts (random elite
 //!    per step); the PPO batch is these, plus at `k = 0` the epoch's real
 //!    episodes if `mix_real`;
-//!    b. `J_c` for the penalty = the mean cost of every imagined rollout of
-//!    this outer epoch so far (reverted megaiters included);
+//!    b. `J_c` for the penalty = the mean cost of every complete imagined
+//!    rollout of this outer epoch so far (reverted megaiters included; a
+//!    rollout cut at the model's domain is not complete, and with none
+//!    complete the epoch ends without an update);
 //!    c. the PPO-Lag update ([`PpoLag`]: penalty step, clipped surrogate)
 //!    and the value fit ([`OnPolicyNets::fit_values`]) on that batch;
 //!    d. validation: one rollout per elite with that elite alone
 //!    ([`Members::Fixed`]), the same start states and noise at every
 //!    validation of the epoch (common random numbers); at `k = 0` it sets
 //!    the baseline; later, if fewer than `validation_min_improved` elites
-//!    see a higher return than at the last validation, `pi`, `V`, `V_c` are
+//!    see a higher return than at the last validation ([`improved_count`]),
+//!    `pi`, `V`, `V_c` are
 //!    restored to their values before this megaiter (the penalty and the
 //!    Adam states are not) and the loop ends.
 //!
@@ -39,7 +42,9 @@
 //! imagined `J_c` of the last update), `model_rows`, `model_epochs`,
 //! `model_holdout_mse` (elite mean, SI units squared), `model_fit_seconds`,
 //! `megaiters`, `reverted` (0/1), `validation_improved`, `imagined_reward`,
-//! `imagined_cost` (per imagined episode, last megaiter), the last kept
+//! `imagined_cost` (per complete imagined episode, last megaiter),
+//! `imagined_cut` (the fraction of its rollouts cut at the model's domain,
+//! [`super::imagine::StateBox`]), the last kept
 //! update's `loss_pi, loss_pi_after, kl, pi_iters` and value fit
 //! ([`ValueFit::COLUMNS`]: `loss_v ... explained_vc`), `imagine_seconds`,
 //! `update_seconds`, then
@@ -54,7 +59,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::config::MbppoLagConfig;
-use super::imagine::{EnvPool, Imagination};
+use super::imagine::{EnvPool, Imagination, Imagined};
 use super::MBPPO_LAG;
 use crate::algo::on_policy::buffer::RolloutBuffer;
 use crate::algo::on_policy::nets::{OnPolicyNets, ValueFit};
@@ -83,6 +88,7 @@ struct EpochStats {
     validation_improved: f64,
     imagined_reward: f64,
     imagined_cost: f64,
+    imagined_cut: f64,
     cost_mean: f64,
     actor: Vec<f64>,
     fit: ValueFit,
@@ -156,15 +162,15 @@ fn trainable(nets: &OnPolicyNets) -> Vec<candle_core::Var> {
     vars
 }
 
-/// How many validation returns beat the previous validation's, member by
-/// member (strictly higher; the validation rule keeps the update when this
-/// reaches `validation_min_improved`).
-pub fn improved_count(returns: &[f64], previous: &[f64]) -> usize {
-    returns.iter().zip(previous).filter(|(new, old)| new > old).count()
-}
-
-fn mean(v: &[f64]) -> f64 {
-    v.iter().sum::<f64>() / v.len().max(1) as f64
+/// How many validation rollouts beat the previous validation's, member by
+/// member: a complete rollout with a strictly higher return, or a complete
+/// one where the previous was cut at the model's domain (its return covers
+/// only part of an episode); a cut rollout never counts. The validation rule
+/// keeps the update when this reaches `validation_min_improved`.
+pub fn improved_count(new: &Imagined, previous: &Imagined) -> usize {
+    (0..new.returns.len())
+        .filter(|&i| !new.cut[i] && (previous.cut[i] || new.returns[i] > previous.returns[i]))
+        .count()
 }
 
 impl MbppoLagRun {
@@ -236,22 +242,31 @@ impl MbppoLagRun {
             cost_signal: core.cost_signal,
             time_input: self.cfg.time_input,
             horizon: self.cfg.horizon,
+            domain: self.cfg.domain_margin.and_then(|m| self.pool.state_box(m)),
         };
         let (mut cost_sum, mut cost_count) = (0.0, 0usize);
-        let mut baseline: Option<Vec<f64>> = None;
+        let mut baseline: Option<Imagined> = None;
         let mut last: Option<(f64, Vec<f64>, ValueFit)> = None;
         let (mut megaiters, mut reverted, mut improved_last) = (0usize, false, f64::NAN);
-        let (mut imagined_reward, mut imagined_cost) = (f64::NAN, f64::NAN);
+        let (mut imagined_reward, mut imagined_cost, mut imagined_cut) = (f64::NAN, f64::NAN, f64::NAN);
         let (mut imagine_seconds, mut update_seconds) = (0.0, 0.0);
         for k in 0..self.cfg.max_megaiters {
             let t0 = Instant::now();
             let mut batch_buf =
                 if k == 0 && self.cfg.mix_real { self.buffer.clone() } else { RolloutBuffer::new(self.buffer.obs_dim(), self.buffer.act_dim()) };
             let im = imagination.rollouts(&self.nets.policy, &self.nets.obs_norm, &self.model, n, Members::RandomElite, &mut self.rng, Some(&mut batch_buf))?;
-            cost_sum += im.costs.iter().sum::<f64>();
-            cost_count += n;
-            imagined_reward = mean(&im.returns);
-            imagined_cost = mean(&im.costs);
+            let complete = im.cut.iter().filter(|&&c| !c).count();
+            cost_sum += im.costs.iter().zip(&im.cut).filter(|(_, &c)| !c).map(|(v, _)| v).sum::<f64>();
+            cost_count += complete;
+            imagined_reward = im.complete_mean(&im.returns);
+            imagined_cost = im.complete_mean(&im.costs);
+            imagined_cut = im.cut_fraction();
+            if cost_count == 0 {
+                // Every path so far left the model's domain: no estimate of
+                // J_c, so no update this outer epoch.
+                imagine_seconds += t0.elapsed().as_secs_f64();
+                break;
+            }
             let mut batch = self.nets.prepare_batch(&batch_buf, &core)?;
             batch.ep_cost_mean = cost_sum / cost_count as f64;
             let t1 = Instant::now();
@@ -274,7 +289,7 @@ impl MbppoLagRun {
             )?;
             imagine_seconds += t2.elapsed().as_secs_f64();
             if let Some(base) = &baseline {
-                let improved = improved_count(&val.returns, base);
+                let improved = improved_count(&val, base);
                 improved_last = improved as f64;
                 if improved < self.cfg.validation_min_improved {
                     restore(&self.nets, &saved)?;
@@ -282,7 +297,7 @@ impl MbppoLagRun {
                     break;
                 }
             }
-            baseline = Some(val.returns);
+            baseline = Some(val);
             last = Some((batch.ep_cost_mean, stats, vfit));
         }
         let nan = f64::NAN;
@@ -300,6 +315,7 @@ impl MbppoLagRun {
             validation_improved: improved_last,
             imagined_reward,
             imagined_cost,
+            imagined_cut,
             cost_mean,
             actor,
             fit: fitv,
@@ -352,7 +368,8 @@ impl MbppoLagRun {
             .push("reverted", f(&|s| s.reverted as u8 as f64))
             .push("validation_improved", f(&|s| s.validation_improved))
             .push("imagined_reward", f(&|s| s.imagined_reward))
-            .push("imagined_cost", f(&|s| s.imagined_cost));
+            .push("imagined_cost", f(&|s| s.imagined_cost))
+            .push("imagined_cut", f(&|s| s.imagined_cut));
         for (i, name) in PpoLag::UPDATE_COLUMNS.iter().enumerate() {
             row.push(*name, f(&|s| s.actor[i]));
         }
