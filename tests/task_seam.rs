@@ -227,9 +227,11 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
     // reset to a fixed state, so a deterministic episode is the README's 10-episode mean.
     let other_tasks = [
         ("cpo", "unicycle", -372.0278656352035, 0.0),
+        ("lac", "pvtol", 1487.5528335607507, 0.0),
         ("lac", "unicycle", -761.789264515541, 0.0),
         ("ppo-lag", "pvtol", -550.660356995989, 950.0),
         ("ppo-lag", "unicycle", 658.3676990774801, 0.0),
+        ("trpo-lag", "pvtol", -775.0430822875004, 1064.0),
         ("trpo-lag", "unicycle", 528.4208766564227, 0.0),
     ];
     let mut listed: Vec<String> = expected.iter().map(|(algo, ..)| format!("{algo}__car-following__s0.safetensors")).collect();
