@@ -226,6 +226,7 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
     // The benchmark's seed-0 checkpoints on the other tasks (checkpoints/README.md): both tasks
     // reset to a fixed state, so a deterministic episode is the README's 10-episode mean.
     let other_tasks = [
+        ("cpo", "pvtol", -373.69649343474174, 866.0),
         ("cpo", "unicycle", -372.0278656352035, 0.0),
         ("lac", "pvtol", 1487.5528335607507, 0.0),
         ("lac", "unicycle", -761.789264515541, 0.0),
