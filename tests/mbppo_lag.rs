@@ -135,11 +135,13 @@ fn scaled_targets_resolve_a_target_dimension_orders_of_magnitude_smaller() {
         let rep = model.fit(&x, &y, &mut rng).unwrap();
         // Mean-only error of y1 on fresh points, in target units.
         let q: Vec<f32> = (0..200 * 2).map(|_| rng.random_range(-0.9..0.9f32)).collect();
-        let (mu, _) = model.forward_member(0, &{
-            let mut rows = q.clone();
-            rows.chunks_mut(2).for_each(|r| model.scaler().apply(r));
-            Tensor::from_vec(rows, (200, 2), &Device::Cpu).unwrap()
-        }).unwrap();
+        let (mu, _) = model
+            .forward_member(0, &{
+                let mut rows = q.clone();
+                rows.chunks_mut(2).for_each(|r| model.scaler().apply(r));
+                Tensor::from_vec(rows, (200, 2), &Device::Cpu).unwrap()
+            })
+            .unwrap();
         let mu = mu.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let ts = model.target_scaler().clone();
         let err1 = (0..200).map(|r| ((ts.mean[1] + ts.std[1] * mu[2 * r + 1]) as f64 - 1e-3 * q[2 * r + 1] as f64).powi(2)).sum::<f64>() / 200.0;
@@ -478,7 +480,11 @@ fn checkpoint_holds_the_ensemble_and_its_scaler_and_eval_works() {
 fn a_run_with_scaled_targets_checkpoints_the_target_scaler_and_resumes_bit_for_bit() {
     single_threaded();
     let dir = TempDir::new("scaled");
-    let text = tiny(300).replacen(r#""model": {"#, r#""model": {"scale_targets": true, "#, 1).replacen(r#""max_megaiters""#, r#""domain_margin": 0.1, "max_megaiters""#, 1);
+    let text = tiny(300).replacen(r#""model": {"#, r#""model": {"scale_targets": true, "#, 1).replacen(
+        r#""max_megaiters""#,
+        r#""domain_margin": 0.1, "max_megaiters""#,
+        1,
+    );
     let cfg = dir.file("scaled.json", &text);
     let whole = dir.path().join("whole");
     assert_eq!(run_train(&opts(&whole, &cfg, 3, 100)).unwrap(), 3);
@@ -545,8 +551,14 @@ fn imagined_paths_end_unbootstrapped_at_terminal_states_and_stop_when_all_have()
     // (call 5: steps 1 asks rows 0 and 2 only), row 0 runs to the horizon.
     let run = |terminal_calls: Vec<usize>, env: &mut dyn nlbac::env::Env| {
         let signals = TerminalOnCalls { inner: make_signals("unicycle").unwrap(), calls: 0.into(), terminal_calls };
-        let mut imagination =
-            Imagination { env, signals: &signals, cost_signal: CostSignal::SafetyCost, time_input: nlbac::algo::mbppo_lag::TimeInput::None, horizon: 5, domain: None };
+        let mut imagination = Imagination {
+            env,
+            signals: &signals,
+            cost_signal: CostSignal::SafetyCost,
+            time_input: nlbac::algo::mbppo_lag::TimeInput::None,
+            horizon: 5,
+            domain: None,
+        };
         let mut buffer = RolloutBuffer::new(spec.obs_dim, spec.act_dim);
         let sums = imagination.rollouts(&policy, &obs_norm, &model, 3, Members::RandomElite, &mut seeded(4), Some(&mut buffer)).unwrap();
         (buffer, sums, signals.calls.get())
@@ -580,7 +592,14 @@ fn imagined_paths_are_cut_before_they_leave_the_model_domain() {
     let model = Ensemble::new(&small(2, 1, 8, 1), spec.state_dim + spec.act_dim, spec.state_dim, &mut rng).unwrap();
     let signals = make_signals("unicycle").unwrap();
     let run = |domain: Option<StateBox>, env: &mut dyn nlbac::env::Env| {
-        let mut imagination = Imagination { env, signals: signals.as_ref(), cost_signal: CostSignal::SafetyCost, time_input: nlbac::algo::mbppo_lag::TimeInput::None, horizon: 5, domain };
+        let mut imagination = Imagination {
+            env,
+            signals: signals.as_ref(),
+            cost_signal: CostSignal::SafetyCost,
+            time_input: nlbac::algo::mbppo_lag::TimeInput::None,
+            horizon: 5,
+            domain,
+        };
         let mut buffer = RolloutBuffer::new(spec.obs_dim, spec.act_dim);
         let sums = imagination.rollouts(&policy, &obs_norm, &model, 3, Members::RandomElite, &mut seeded(4), Some(&mut buffer)).unwrap();
         (buffer, sums)

@@ -336,7 +336,13 @@ impl Ensemble {
             layers.push(Layer { weight, bias });
         }
         let opt = Adam::new(params, AdamConfig::with_lr(cfg.lr));
-        Ok(Self { cfg: cfg.clone(), in_dim, out_dim, layers, opt, scaler: Scaler::identity(in_dim),
+        Ok(Self {
+            cfg: cfg.clone(),
+            in_dim,
+            out_dim,
+            layers,
+            opt,
+            scaler: Scaler::identity(in_dim),
             target_scaler: Scaler::identity(out_dim),
             elites: (0..cfg.elites).collect(),
             fits: 0,

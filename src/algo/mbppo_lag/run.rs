@@ -168,9 +168,7 @@ fn trainable(nets: &OnPolicyNets) -> Vec<candle_core::Var> {
 /// only part of an episode); a cut rollout never counts. The validation rule
 /// keeps the update when this reaches `validation_min_improved`.
 pub fn improved_count(new: &Imagined, previous: &Imagined) -> usize {
-    (0..new.returns.len())
-        .filter(|&i| !new.cut[i] && (previous.cut[i] || new.returns[i] > previous.returns[i]))
-        .count()
+    (0..new.returns.len()).filter(|&i| !new.cut[i] && (previous.cut[i] || new.returns[i] > previous.returns[i])).count()
 }
 
 impl MbppoLagRun {
