@@ -31,13 +31,14 @@ export PYTHONPATH=$HERE/stubs WANDB_CAPTURE_FILE="$OUTDIR/wandb_log.jsonl"
 export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0
 : > "$WANDB_CAPTURE_FILE"
 { echo "task=$TASK seed=$SEED start=$(date -u +%FT%TZ) host_cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)";
-  echo "command=python $CODE/main.py $FLAGS --seed $SEED"; } > run_info.txt
+  echo "command=python $CODE/main.py $FLAGS --seed $SEED";
+  echo "venv=$("$REF_DIR/venv/bin/python" -c 'import torch, numpy, gym; print("torch", torch.__version__, "numpy", numpy.__version__, "gym", gym.__version__)')"; } > run_info.txt
 "$REF_DIR/venv/bin/python" "$REF_DIR/$CODE/main.py" $FLAGS --seed "$SEED" &
 PID=$!
 trap 'kill $PID 2>/dev/null' EXIT
 while kill -0 $PID 2>/dev/null; do
   if [ -n "${STOP_AFTER:-}" ] && [ "$(wc -l < "$WANDB_CAPTURE_FILE")" -ge "$STOP_AFTER" ]; then
-    kill $PID; wait $PID 2>/dev/null; echo "stopped after $STOP_AFTER episodes at $(date -u +%FT%TZ)" >> run_info.txt; exit 0
+    kill $PID; wait $PID 2>/dev/null || true; echo "stopped after $STOP_AFTER episodes at $(date -u +%FT%TZ)" >> run_info.txt; exit 0
   fi
   sleep 5
 done
