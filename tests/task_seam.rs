@@ -230,6 +230,7 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
         ("cpo", "unicycle", -372.0278656352035, 0.0),
         ("lac", "pvtol", 1487.5528335607507, 0.0),
         ("lac", "unicycle", -761.789264515541, 0.0),
+        ("mbppo-lag", "unicycle", -57.42903660414173, 0.0),
         ("ppo-lag", "pvtol", -550.660356995989, 950.0),
         ("ppo-lag", "unicycle", 658.3676990774801, 0.0),
         ("sac-rcbf", "unicycle", -676.6597542631246, 0.0),
