@@ -532,90 +532,96 @@ impl nlbac::env::TransitionSignals for TerminalOnCalls {
     }
 }
 
-#[test]
-fn imagined_paths_end_unbootstrapped_at_terminal_states_and_stop_when_all_have() {
-    use nlbac::algo::mbppo_lag::imagine::Imagination;
-    use nlbac::algo::on_policy::buffer::RolloutBuffer;
-    use nlbac::algo::on_policy::CostSignal;
-    use nlbac::nn::gaussian::DiagGaussianPolicy;
-    use nlbac::nn::init::Init;
-    use nlbac::nn::normalize::ObsNormalizer;
-    single_threaded();
-    let mut env = make_env("unicycle").unwrap();
-    let spec = env.spec().clone();
-    let mut rng = seeded(3);
-    let policy = DiagGaussianPolicy::new(spec.obs_dim, spec.act_dim, &[8], -0.5, Init::XavierUniform { gain: 1.0 }, &mut rng).unwrap();
-    let obs_norm = ObsNormalizer::new(spec.obs_dim, false, 5.0).unwrap();
-    let model = Ensemble::new(&small(2, 1, 8, 1), spec.state_dim + spec.act_dim, spec.state_dim, &mut rng).unwrap();
-    // Three rows, horizon 5: row 1 ends at step 0 (call 2), row 2 at step 1
-    // (call 5: steps 1 asks rows 0 and 2 only), row 0 runs to the horizon.
-    let run = |terminal_calls: Vec<usize>, env: &mut dyn nlbac::env::Env| {
-        let signals = TerminalOnCalls { inner: make_signals("unicycle").unwrap(), calls: 0.into(), terminal_calls };
+/// Three imagined rollouts of horizon 5 on Unicycle: an untrained 8-wide
+/// policy (raw observations) in an untrained 2-member ensemble, the
+/// rollouts' own noise from seed 4.
+struct ImaginedUnicycle {
+    env: Box<dyn nlbac::env::Env>,
+    spec: nlbac::env::EnvSpec,
+    policy: nlbac::nn::gaussian::DiagGaussianPolicy,
+    obs_norm: nlbac::nn::normalize::ObsNormalizer,
+    model: Ensemble,
+}
+
+impl ImaginedUnicycle {
+    fn new() -> Self {
+        use nlbac::nn::gaussian::DiagGaussianPolicy;
+        use nlbac::nn::init::Init;
+        use nlbac::nn::normalize::ObsNormalizer;
+        single_threaded();
+        let env = make_env("unicycle").unwrap();
+        let spec = env.spec().clone();
+        let mut rng = seeded(3);
+        let policy = DiagGaussianPolicy::new(spec.obs_dim, spec.act_dim, &[8], -0.5, Init::XavierUniform { gain: 1.0 }, &mut rng).unwrap();
+        let obs_norm = ObsNormalizer::new(spec.obs_dim, false, 5.0).unwrap();
+        let model = Ensemble::new(&small(2, 1, 8, 1), spec.state_dim + spec.act_dim, spec.state_dim, &mut rng).unwrap();
+        Self { env, spec, policy, obs_norm, model }
+    }
+
+    /// The rollouts with `signals` and model domain `domain`: the buffer
+    /// they filled and their sums.
+    fn run(
+        &mut self,
+        signals: &dyn nlbac::env::TransitionSignals,
+        domain: Option<nlbac::algo::mbppo_lag::imagine::StateBox>,
+    ) -> (nlbac::algo::on_policy::buffer::RolloutBuffer, Imagined) {
+        use nlbac::algo::mbppo_lag::imagine::Imagination;
+        use nlbac::algo::on_policy::buffer::RolloutBuffer;
+        use nlbac::algo::on_policy::CostSignal;
         let mut imagination = Imagination {
-            env,
-            signals: &signals,
+            env: self.env.as_mut(),
+            signals,
             cost_signal: CostSignal::SafetyCost,
             time_input: nlbac::algo::mbppo_lag::TimeInput::None,
             horizon: 5,
-            domain: None,
+            domain,
         };
-        let mut buffer = RolloutBuffer::new(spec.obs_dim, spec.act_dim);
-        let sums = imagination.rollouts(&policy, &obs_norm, &model, 3, Members::RandomElite, &mut seeded(4), Some(&mut buffer)).unwrap();
+        let mut buffer = RolloutBuffer::new(self.spec.obs_dim, self.spec.act_dim);
+        let sums = imagination.rollouts(&self.policy, &self.obs_norm, &self.model, 3, Members::RandomElite, &mut seeded(4), Some(&mut buffer)).unwrap();
+        (buffer, sums)
+    }
+}
+
+#[test]
+fn imagined_paths_end_unbootstrapped_at_terminal_states_and_stop_when_all_have() {
+    let mut fixture = ImaginedUnicycle::new();
+    // Three rows, horizon 5: row 1 ends at step 0 (call 2), row 2 at step 1
+    // (call 5: steps 1 asks rows 0 and 2 only), row 0 runs to the horizon.
+    let mut run = |terminal_calls: Vec<usize>| {
+        let signals = TerminalOnCalls { inner: make_signals("unicycle").unwrap(), calls: 0.into(), terminal_calls };
+        let (buffer, sums) = fixture.run(&signals, None);
         (buffer, sums, signals.calls.get())
     };
-    let (buffer, sums, calls) = run(vec![2, 5], env.as_mut());
+    let (buffer, sums, calls) = run(vec![2, 5]);
     let ends: Vec<(usize, bool)> = buffer.paths().iter().map(|p| (p.end, p.bootstrap)).collect();
     assert_eq!(ends, vec![(5, true), (6, false), (8, false)], "path ends (cumulative) and bootstraps");
     assert_eq!(calls, 3 + 2 + 1 + 1 + 1, "ended rows ask for no more signals");
     let returns: Vec<f64> = buffer.path_ranges().iter().map(|&(a, b)| buffer.rewards()[a..b].iter().sum()).collect();
     assert_eq!(returns, sums.returns, "each row's summed reward covers its own path only");
     // Every row ends at step 0: the batch stops after one step.
-    let (buffer, _, calls) = run(vec![1, 2, 3], env.as_mut());
+    let (buffer, _, calls) = run(vec![1, 2, 3]);
     assert_eq!((buffer.len(), calls), (3, 3));
     assert!(buffer.paths().iter().all(|p| !p.bootstrap));
 }
 
 #[test]
 fn imagined_paths_are_cut_before_they_leave_the_model_domain() {
-    use nlbac::algo::mbppo_lag::imagine::{Imagination, StateBox};
-    use nlbac::algo::on_policy::buffer::RolloutBuffer;
-    use nlbac::algo::on_policy::CostSignal;
-    use nlbac::nn::gaussian::DiagGaussianPolicy;
-    use nlbac::nn::init::Init;
-    use nlbac::nn::normalize::ObsNormalizer;
-    single_threaded();
-    let mut env = make_env("unicycle").unwrap();
-    let spec = env.spec().clone();
-    let mut rng = seeded(3);
-    let policy = DiagGaussianPolicy::new(spec.obs_dim, spec.act_dim, &[8], -0.5, Init::XavierUniform { gain: 1.0 }, &mut rng).unwrap();
-    let obs_norm = ObsNormalizer::new(spec.obs_dim, false, 5.0).unwrap();
-    let model = Ensemble::new(&small(2, 1, 8, 1), spec.state_dim + spec.act_dim, spec.state_dim, &mut rng).unwrap();
+    use nlbac::algo::mbppo_lag::imagine::StateBox;
+    let mut fixture = ImaginedUnicycle::new();
     let signals = make_signals("unicycle").unwrap();
-    let run = |domain: Option<StateBox>, env: &mut dyn nlbac::env::Env| {
-        let mut imagination = Imagination {
-            env,
-            signals: signals.as_ref(),
-            cost_signal: CostSignal::SafetyCost,
-            time_input: nlbac::algo::mbppo_lag::TimeInput::None,
-            horizon: 5,
-            domain,
-        };
-        let mut buffer = RolloutBuffer::new(spec.obs_dim, spec.act_dim);
-        let sums = imagination.rollouts(&policy, &obs_norm, &model, 3, Members::RandomElite, &mut seeded(4), Some(&mut buffer)).unwrap();
-        (buffer, sums)
-    };
-    let (free, free_sums) = run(None, env.as_mut());
+    let state_dim = fixture.spec.state_dim;
+    let (free, free_sums) = fixture.run(signals.as_ref(), None);
     assert_eq!(free.len(), 15);
     assert!(free_sums.cut.iter().all(|c| !c));
     // A box that holds every state changes nothing.
-    let all = StateBox { low: vec![-1e9; spec.state_dim], high: vec![1e9; spec.state_dim] };
-    let (same, same_sums) = run(Some(all), env.as_mut());
+    let all = StateBox { low: vec![-1e9; state_dim], high: vec![1e9; state_dim] };
+    let (same, same_sums) = fixture.run(signals.as_ref(), Some(all));
     assert_eq!((same.rewards(), same_sums.returns.clone()), (free.rewards(), free_sums.returns.clone()));
     // The box of the reset state alone: every first prediction leaves it, so
     // every rollout is cut before any step is stored.
-    env.reset(&mut seeded(0)).unwrap();
-    let s0 = env.state().to_vec();
-    let (none, none_sums) = run(Some(StateBox { low: s0.clone(), high: s0 }), env.as_mut());
+    fixture.env.reset(&mut seeded(0)).unwrap();
+    let s0 = fixture.env.state().to_vec();
+    let (none, none_sums) = fixture.run(signals.as_ref(), Some(StateBox { low: s0.clone(), high: s0 }));
     assert_eq!((none.len(), none.paths().len()), (0, 0));
     assert!(none_sums.cut.iter().all(|&c| c));
     assert_eq!(none_sums.returns, vec![0.0; 3], "a cut step adds nothing");

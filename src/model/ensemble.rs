@@ -299,7 +299,8 @@ pub struct Ensemble {
     layers: Vec<Layer>,
     opt: Adam,
     scaler: Scaler,
-    /// Identity unless `scale_targets`.
+    /// Identity unless `scale_targets`; the identity changes no value where
+    /// it is applied (`(y - 0) / 1 = y` on targets, `0 + 1 z = z` on samples).
     target_scaler: Scaler,
     elites: Vec<usize>,
     fits: u64,
@@ -452,8 +453,8 @@ impl Ensemble {
         Ok(Tensor::from_vec(out, (e, b, self.in_dim), self.device())?)
     }
 
-    /// `(E, rows, d)` targets (standardised with `scale_targets`): member
-    /// `e` gets rows `idx[e]`.
+    /// `(E, rows, d)` targets standardised by the target scaler: member `e`
+    /// gets rows `idx[e]`.
     fn gather_targets(&self, y: &[f32], idx: &[&[usize]]) -> Result<Tensor> {
         let (e, b, d) = (idx.len(), idx.first().map_or(0, |i| i.len()), self.out_dim);
         let mut out = Vec::with_capacity(e * b * d);
@@ -461,9 +462,7 @@ impl Ensemble {
             for &r in rows.iter() {
                 let start = out.len();
                 out.extend_from_slice(&y[r * d..(r + 1) * d]);
-                if self.cfg.scale_targets {
-                    self.target_scaler.apply(&mut out[start..]);
-                }
+                self.target_scaler.apply(&mut out[start..]);
             }
         }
         Ok(Tensor::from_vec(out, (e, b, d), self.device())?)
@@ -500,11 +499,7 @@ impl Ensemble {
             let xs = self.gather(x, &rows)?;
             let ys = self.gather_targets(y, &rows)?;
             let (mu, _) = self.forward(&xs)?;
-            let mut err = (mu - ys)?;
-            if self.cfg.scale_targets {
-                err = err.broadcast_mul(&target_std)?;
-            }
-            let sq = err.sqr()?.sum(2)?.sum(1)?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            let sq = (mu - ys)?.broadcast_mul(&target_std)?.sqr()?.sum(2)?.sum(1)?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
             for (s, v) in sums.iter_mut().zip(sq) {
                 *s += v;
             }
@@ -629,7 +624,7 @@ impl Ensemble {
             let base = (k * b + r) * d;
             for j in 0..d {
                 let z = mu[base + j] + (0.5 * lv[base + j]).exp() * eps[j];
-                out.push(if self.cfg.scale_targets { self.target_scaler.mean[j] + self.target_scaler.std[j] * z } else { z });
+                out.push(self.target_scaler.mean[j] + self.target_scaler.std[j] * z);
             }
         }
         if let Some(i) = out.iter().position(|v| !v.is_finite()) {

@@ -216,10 +216,16 @@ pub struct Imagined {
 }
 
 impl Imagined {
+    /// The sum of `values` (one per rollout) over the rollouts that were not
+    /// cut, and how many those are.
+    pub fn complete_sum(&self, values: &[f64]) -> (f64, usize) {
+        values.iter().zip(&self.cut).filter(|(_, &c)| !c).fold((0.0, 0), |(s, n), (v, _)| (s + v, n + 1))
+    }
+
     /// The mean of `values` over the rollouts that were not cut (NaN when
     /// every rollout was).
     pub fn complete_mean(&self, values: &[f64]) -> f64 {
-        let (sum, n) = values.iter().zip(&self.cut).filter(|(_, &c)| !c).fold((0.0, 0usize), |(s, n), (v, _)| (s + v, n + 1));
+        let (sum, n) = self.complete_sum(values);
         if n == 0 {
             f64::NAN
         } else {

@@ -253,8 +253,8 @@ impl MbppoLagRun {
             let mut batch_buf =
                 if k == 0 && self.cfg.mix_real { self.buffer.clone() } else { RolloutBuffer::new(self.buffer.obs_dim(), self.buffer.act_dim()) };
             let im = imagination.rollouts(&self.nets.policy, &self.nets.obs_norm, &self.model, n, Members::RandomElite, &mut self.rng, Some(&mut batch_buf))?;
-            let complete = im.cut.iter().filter(|&&c| !c).count();
-            cost_sum += im.costs.iter().zip(&im.cut).filter(|(_, &c)| !c).map(|(v, _)| v).sum::<f64>();
+            let (complete_cost, complete) = im.complete_sum(&im.costs);
+            cost_sum += complete_cost;
             cost_count += complete;
             imagined_reward = im.complete_mean(&im.returns);
             imagined_cost = im.complete_mean(&im.costs);
