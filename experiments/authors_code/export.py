@@ -1,6 +1,7 @@
 """Turns the wandb.log() calls captured from a run of the authors' code into a per-episode CSV.
 
 Usage: python export.py TASK RUN_DIR OUT_CSV
+  TASK as run_authors.sh takes it (a -learned-barrier variant logs the same keys as its task).
   RUN_DIR holds wandb_log.jsonl and run_info.txt (written by run_authors.sh).
 Columns: episode, steps, reward, violations, safety_cost, reached, wall_seconds
   - reward, violations, safety_cost: the logged 'Episode Reward', 'Episode Number of Safety
@@ -24,6 +25,7 @@ def main(task, run_dir, out_csv):
         started = re.search(r"start=(\S+)", f.readline()).group(1)
     start = datetime.datetime.strptime(started, "%Y-%m-%dT%H:%M:%SZ").replace(
         tzinfo=datetime.timezone.utc).timestamp()
+    task = task.removesuffix("-learned-barrier")
     rows, last = [], start
     with open(f"{run_dir}/wandb_log.jsonl") as f:
         for line in f:

@@ -3,10 +3,14 @@
 # one thread, with the README command of a task (minus --cuda), and captures every wandb.log() call.
 #
 # Usage: run_authors.sh TASK SEED [OUTDIR]     TASK: car-following | unicycle | pvtol
+#                                              | unicycle-learned-barrier | pvtol-learned-barrier
+#        (the last two: their learned barrier certificate variant, neural_barrier_certificate/ in their
+#        repository, with its README command)
 #        STOP_AFTER=N run_authors.sh ...        stop once N episodes are logged
 # Needs REF_DIR holding (see ../../README.md, "Against the authors' code"):
 #   - the repository's task folders (NLBAC_SimulatedCarsFollowing_RL_training/, NLBAC_Unicycle_RL_training/,
-#     NLBAC_pvtol_RL_training/), each task's sac_cbf_clf/model.py patched from device("cuda") to device("cpu");
+#     NLBAC_pvtol_RL_training/, neural_barrier_certificate/), each task's sac_cbf_clf/model.py patched from
+#     device("cuda") to device("cpu");
 #   - venv/: torch, numpy 1.26.4, torchdiffeq 0.2.5, gym 0.15.7, joblib, psutil, tqdm, cloudpickle 1.2.2.
 # The stand-ins for wandb, mpi4py and tensorflow come from ./stubs (next to this script).
 # The episode count is the README's (200 / 200 / 400) so that the run is the authors' run; stop it
@@ -21,7 +25,13 @@ case "$TASK" in
     FLAGS="--env Unicycle --gamma_b 50 --max_episodes 200 --updates_per_step 2 --batch_size 128 --start_steps 1000";;
   pvtol) CODE=NLBAC_pvtol_RL_training/Pvtol_RL_training
     FLAGS="--env Pvtol --gamma_b 0.8 --max_episodes 400 --updates_per_step 1 --batch_size 256 --start_steps 1000";;
-  *) echo "run_authors.sh: unknown task '$TASK' (car-following, unicycle, pvtol)" >&2; exit 2;;
+  unicycle-learned-barrier)
+    CODE=neural_barrier_certificate/neural_barrier_certificate_NLBAC_Unicycle_RL_training/Unicycle_RL_training
+    FLAGS="--env Unicycle --gamma_b 5 --max_episodes 200 --updates_per_step 2 --batch_size 128 --start_steps 1000";;
+  pvtol-learned-barrier)
+    CODE=neural_barrier_certificate/neural_barrier_certificate_NLBAC_pvtol_RL_training/Pvtol_RL_training
+    FLAGS="--env Pvtol --gamma_b 1 --max_episodes 210 --updates_per_step 1 --batch_size 256 --start_steps 1000";;
+  *) echo "run_authors.sh: unknown task '$TASK' (car-following, unicycle, pvtol, unicycle-learned-barrier, pvtol-learned-barrier)" >&2; exit 2;;
 esac
 grep -q 'device("cpu")' "$REF_DIR/$CODE/sac_cbf_clf/model.py" \
   || { echo "run_authors.sh: $REF_DIR/$CODE/sac_cbf_clf/model.py still uses cuda; patch it to cpu" >&2; exit 2; }
