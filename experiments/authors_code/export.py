@@ -13,9 +13,11 @@ Columns: episode, steps, reward, violations, safety_cost, reached, wall_seconds
     as not reached);
   - wall_seconds: time between this log call and the previous one (the first: since the start
     time in run_info.txt), i.e. the episode's wall time including its updates.
+  - alpha_mean: only where their logger's progress.txt (under RUN_DIR/*/*/) has 'Averagealpha' (the
+    Unicycle codes log it): the entropy temperature averaged over the episode's updates.
 Safe to run while training is still going: a partially written last line is skipped.
 """
-import datetime, json, re, sys
+import datetime, glob, json, re, sys
 
 MAX_STEPS = {"unicycle": 1200, "pvtol": 2000}
 
@@ -40,11 +42,30 @@ def main(task, run_dir, out_csv):
                          d["Episode Number of Safety Violations"], repr(float(d["Episode Safety Cost"])),
                          reached, "%.3f" % (d["_time"] - last)])
             last = d["_time"]
+    header = "episode,steps,reward,violations,safety_cost,reached,wall_seconds"
+    alphas = logged_alpha(run_dir)
+    if alphas is not None:
+        header += ",alpha_mean"
+        rows = [r + [alphas[i] if i < len(alphas) else ""] for i, r in enumerate(rows)]
     with open(out_csv, "w") as f:
-        f.write("episode,steps,reward,violations,safety_cost,reached,wall_seconds\n")
+        f.write(header + "\n")
         for r in rows:
             f.write(",".join(str(v) for v in r) + "\n")
     print(f"{run_dir}: {len(rows)} episodes -> {out_csv}")
+
+
+def logged_alpha(run_dir):
+    """Per-episode 'Averagealpha' of their EpochLogger's progress.txt, or None where it is not logged."""
+    paths = glob.glob(f"{run_dir}/*/*/progress.txt")
+    if len(paths) != 1:
+        return None
+    with open(paths[0]) as f:
+        lines = [l for l in f if l.endswith("\n")]
+    header = lines[0].rstrip("\n").split("\t")
+    if "Averagealpha" not in header:
+        return None
+    column = header.index("Averagealpha")
+    return [l.rstrip("\n").split("\t")[column] for l in lines[1:]]
 
 
 if __name__ == "__main__":
