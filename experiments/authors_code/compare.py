@@ -1,12 +1,17 @@
 """Window-by-window comparison of NLBAC here and the authors' code on one task.
 
 Usage: python compare.py TASK OURS_DIR CURVES_DIR [WINDOW=10]
-  OURS_DIR:   results folder of reproduce_fig1 (OURS_DIR/nlbac/s{seed}/progress.csv)
+  TASK:       as run_authors.sh takes it; a TASK-learned-barrier variant is compared with our
+              nlbac+learned_barrier runs
+  OURS_DIR:   results folder of reproduce_fig1 (OURS_DIR/nlbac/s{seed}/progress.csv, or
+              OURS_DIR/nlbac+learned_barrier/... for the variant)
   CURVES_DIR: the authors' per-episode CSVs (TASK_s{seed}.csv, from export.py)
 Prints a markdown table: per window of WINDOW episodes, over the episodes both sides have, each
 side's seeds as "mean [min, max]" of the per-seed window means: reward, violations per episode,
-goal rate, steps per episode, and wall seconds per episode (each side's own machine load; see
-the README for what ran beside them).
+goal rate, steps per episode, wall seconds per episode (each side's own machine load; see
+the README for what ran beside them) and, where the authors' CSV has alpha_mean, the entropy
+temperature (ours: its value after the episode's last update; theirs: the mean over the episode's
+updates).
 """
 import csv, glob, os, re, sys
 
@@ -35,11 +40,14 @@ def cell(values):
 
 
 def main(task, ours_dir, curves_dir, window=10):
-    ours = seeds_of(os.path.join(ours_dir, "nlbac", "s*", "progress.csv"))
+    method = "nlbac+learned_barrier" if task.endswith("-learned-barrier") else "nlbac"
+    ours = seeds_of(os.path.join(ours_dir, method, "s*", "progress.csv"))
     theirs = seeds_of(os.path.join(curves_dir, f"{task}_s*.csv"))
     n = min(max(len(r) for r in ours.values()), max(len(r) for r in theirs.values()))
     cols = [("reward", "reward"), ("violations", "violations"), ("reached", "goal rate"), ("steps", "steps"),
             ("wall_seconds", "wall s")]
+    if all("alpha_mean" in rows[0] for rows in theirs.values()):
+        cols.append(("alpha", "alpha"))
     print(f"{task}: ours seeds {sorted(ours)}, the authors' seeds {sorted(theirs)} "
           f"(episodes each: ours {[len(r) for r in ours.values()]}, theirs {[len(r) for r in theirs.values()]})\n")
     print("| episodes | " + " | ".join(f"{name} ours | {name} authors" for _, name in cols) + " |")
@@ -58,7 +66,8 @@ def main(task, ours_dir, curves_dir, window=10):
                             prev = float(rows[a - 1][key]) if a > 0 else 0.0
                             vals.append((float(w[-1][key]) - prev) / len(w))
                         else:
-                            vals.append(sum(float(r[key]) for r in w) / len(w))
+                            column = "alpha_mean" if key == "alpha" and side is theirs else key
+                            vals.append(sum(float(r[column]) for r in w) / len(w))
                 row.append(cell(vals))
         print("| " + " | ".join(row) + " |")
 
