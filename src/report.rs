@@ -165,7 +165,7 @@ pub fn method_color(method: &str) -> RGBColor {
         "cpo" => RGBColor(148, 103, 189),
         "ppo-lag" => RGBColor(140, 86, 75),
         "trpo-lag" => RGBColor(227, 119, 194),
-        "nlbac+learned_barrier" => RGBColor(23, 190, 207),
+        "nlbac+learned_barrier" => RGBColor(188, 189, 34),
         _ => RGBColor(127, 127, 127),
     }
 }
