@@ -7,6 +7,7 @@
 #        (the last two: their learned barrier certificate variant, neural_barrier_certificate/ in their
 #        repository, with its README command)
 #        STOP_AFTER=N run_authors.sh ...        stop once N episodes are logged
+#        touch OUTDIR/STOP                      stop a running one early (after the episodes logged so far)
 # Needs REF_DIR holding (see ../../README.md, "Against the authors' code"):
 #   - the repository's task folders (NLBAC_SimulatedCarsFollowing_RL_training/, NLBAC_Unicycle_RL_training/,
 #     NLBAC_pvtol_RL_training/, neural_barrier_certificate/), each task's sac_cbf_clf/model.py patched from
@@ -45,10 +46,14 @@ export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0
   echo "venv=$("$REF_DIR/venv/bin/python" -c 'import torch, numpy, gym; print("torch", torch.__version__, "numpy", numpy.__version__, "gym", gym.__version__)')"; } > run_info.txt
 "$REF_DIR/venv/bin/python" "$REF_DIR/$CODE/main.py" $FLAGS --seed "$SEED" &
 PID=$!
-trap 'kill $PID 2>/dev/null' EXIT
+trap 'kill $PID 2>/dev/null || true' EXIT
+rm -f STOP
 while kill -0 $PID 2>/dev/null; do
-  if [ -n "${STOP_AFTER:-}" ] && [ "$(wc -l < "$WANDB_CAPTURE_FILE")" -ge "$STOP_AFTER" ]; then
-    kill $PID; wait $PID 2>/dev/null || true; echo "stopped after $STOP_AFTER episodes at $(date -u +%FT%TZ)" >> run_info.txt; exit 0
+  LOGGED=$(wc -l < "$WANDB_CAPTURE_FILE")
+  if { [ -n "${STOP_AFTER:-}" ] && [ "$LOGGED" -ge "$STOP_AFTER" ]; } || [ -e STOP ]; then
+    kill $PID; wait $PID 2>/dev/null || true
+    echo "stopped after $LOGGED episodes at $(date -u +%FT%TZ) ($([ -e STOP ] && echo "OUTDIR/STOP" || echo "STOP_AFTER=$STOP_AFTER"))" >> run_info.txt
+    exit 0
   fi
   sleep 5
 done
