@@ -19,7 +19,7 @@ ROOT=$(cd "$HERE/../.." && pwd)
 [ -x "$ROOT/target/release/nlbac" ] || { echo "side_by_side.sh: build first (cargo build --release)" >&2; exit 2; }
 : "${REF_DIR:?side_by_side.sh: set REF_DIR (experiments/authors_code/README.md)}"
 [ -e "$OUT" ] && { echo "side_by_side.sh: $OUT exists; choose a new directory" >&2; exit 2; }
-mkdir -p "$OUT"
+mkdir -p "$OUT" && OUT=$(cd "$OUT" && pwd)   # absolute: run_authors.sh changes directory
 COMMIT=$(git -C "$ROOT" rev-parse --short HEAD)
 git -C "$ROOT" diff --quiet HEAD || COMMIT="$COMMIT-dirty"
 STARTED=$(date -u +%FT%TZ)
