@@ -18,7 +18,7 @@ use nlbac::nn::{Init, Mlp};
 use nlbac::rng::seeded;
 use nlbac::task::pvtol::env::{observation, state_of_observation, HAZARDS};
 use nlbac::task::pvtol::nlbac::{PvtolParams, PvtolStateMap, PvtolSwitch, PvtolSwitchConfig};
-use nlbac::task::StateMap;
+use nlbac::task::{BarrierSetParams, StateMap};
 
 fn rows(t: &Tensor) -> Vec<Vec<f32>> {
     t.to_vec2::<f32>().unwrap()

@@ -12,7 +12,7 @@ use nlbac::nn::{Init, Mlp};
 use nlbac::rng::seeded;
 use nlbac::task::unicycle::env::{look_ahead, observation, HAZARDS};
 use nlbac::task::unicycle::nlbac::{StuckSwitch, StuckSwitchConfig, UnicycleParams, UnicycleStateMap};
-use nlbac::task::StateMap;
+use nlbac::task::{BarrierSetParams, StateMap};
 
 fn rows(t: &Tensor) -> Vec<Vec<f32>> {
     t.to_vec2::<f32>().unwrap()

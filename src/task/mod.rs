@@ -38,12 +38,13 @@ pub mod unicycle;
 use std::sync::{Arc, LazyLock, RwLock};
 
 use candle_core::Tensor;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::algo::nlbac::switch::BackupSwitch;
 use crate::algo::nlbac::HAND_WRITTEN;
-use crate::constraint::Constraint;
+use crate::constraint::{Constraint, LearnedBarrier};
 use crate::env::{Env, EnvSpec, Step, TransitionSignals};
 use crate::error::{NlbacError, Result};
 use crate::rcbf::RobustCbfModel;
@@ -119,16 +120,42 @@ pub const LEARNED_BARRIER: &str = "learned_barrier";
 /// task's [`Task::nlbac_parts`], [`Task::nlbac_constraint_set`] and
 /// [`Task::nlbac_constraint_set_defaults`] are [`barrier_set_parts`] and
 /// [`barrier_set_defaults`] over it.
-pub trait BarrierSetParams: Sized {
-    /// The parameters of a resolved `task` section, validated.
-    fn parse(params: &Value) -> Result<Self>;
-    /// The `hand_written` set's parts: the constraints, the rule, the state map, the masks.
-    fn parts(&self) -> NlbacTaskParts;
-    /// The `learned_barrier` set's parts.
-    fn learned_barrier_parts(&self) -> NlbacTaskParts;
+pub trait BarrierSetParams: Sized + DeserializeOwned {
+    /// The task's name, as errors about its `task` section give it.
+    const TASK: &'static str;
+    /// Reject values that cannot work, naming the field.
+    fn validate(&self) -> Result<()>;
+    /// The `hand_written` set's constraints: the task's CBFs, then its CLF.
+    fn constraints(&self) -> Vec<Box<dyn Constraint>>;
+    /// The CLF, which both sets keep.
+    fn clf(&self) -> Box<dyn Constraint>;
+    /// The `learned_barrier` set's barrier: its gain `gamma_b` and its
+    /// network sizes (the defaults where the config names none).
+    fn learned_barrier(&self) -> LearnedBarrier;
+    /// A set's parts around its constraints: the task's switching rule,
+    /// state map and masks, the same for both sets.
+    fn parts_with(&self, constraints: Vec<Box<dyn Constraint>>) -> NlbacTaskParts;
     /// The settings that come with the `learned_barrier` set (laid over the
     /// task's NLBAC defaults).
     fn learned_barrier_defaults() -> Value;
+
+    /// The parameters of a resolved `task` section, validated.
+    fn parse(params: &Value) -> Result<Self> {
+        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json(format!("nlbac config `task` ({})", Self::TASK), e))?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    /// The `hand_written` set's parts: the constraints, the rule, the state map, the masks.
+    fn parts(&self) -> NlbacTaskParts {
+        self.parts_with(self.constraints())
+    }
+
+    /// The `learned_barrier` set's parts: the learned barrier and the CLF,
+    /// with the same rule, state map and masks.
+    fn learned_barrier_parts(&self) -> NlbacTaskParts {
+        self.parts_with(vec![Box::new(self.learned_barrier()), self.clf()])
+    }
 }
 
 /// The parts of constraint set `set` of task `task`, whose parameters are `P`.

@@ -76,9 +76,11 @@ impl Default for PvtolParams {
     }
 }
 
-impl PvtolParams {
+impl BarrierSetParams for PvtolParams {
+    const TASK: &'static str = "pvtol";
+
     /// Reject values that cannot work, naming the field.
-    pub fn validate(&self) -> Result<()> {
+    fn validate(&self) -> Result<()> {
         let bad = |field: &str, why: &str| Err(NlbacError::Config(format!("task.{field}: {why}")));
         for (field, v) in [
             ("gamma_b", self.gamma_b),
@@ -106,7 +108,7 @@ impl PvtolParams {
     /// (`cbf_hazard_0..4`, `cbf_operator_0` (`x - x_op + d`),
     /// `cbf_operator_1` (`x_op - x + d`), `cbf_y_max`, `cbf_y_min`), and the
     /// CLF on the observation.
-    pub fn constraints(&self) -> Vec<Box<dyn Constraint>> {
+    fn constraints(&self) -> Vec<Box<dyn Constraint>> {
         let r_c = self.cbf_radius_factor * HAZARD_RADIUS;
         let d = self.operator_dist_factor * OPERATOR_DIST;
         let (y_hi, y_lo) = (Y_MAX - self.y_margin, Y_MIN + self.y_margin);
@@ -142,24 +144,9 @@ impl PvtolParams {
         let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(PvtolSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
         NlbacTaskParts { constraints, switch, state_map: Box::new(PvtolStateMap), masks: MaskConvention::Reference }
     }
-}
 
-impl BarrierSetParams for PvtolParams {
-    fn parse(params: &Value) -> Result<Self> {
-        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (pvtol)", e))?;
-        p.validate()?;
-        Ok(p)
-    }
-
-    fn parts(&self) -> NlbacTaskParts {
-        self.parts_with(self.constraints())
-    }
-
-    /// The learned barrier (`learned_barrier`, gain `gamma_b`) and the CLF,
-    /// with the same rule, state map and masks.
-    fn learned_barrier_parts(&self) -> NlbacTaskParts {
-        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
-        self.parts_with(vec![Box::new(barrier), self.clf()])
+    fn learned_barrier(&self) -> LearnedBarrier {
+        LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default())
     }
 
     /// The settings of the `learned_barrier` set on PVTOL (its README command

@@ -60,9 +60,11 @@ impl Default for UnicycleParams {
     }
 }
 
-impl UnicycleParams {
+impl BarrierSetParams for UnicycleParams {
+    const TASK: &'static str = "unicycle";
+
     /// Reject values that cannot work, naming the field.
-    pub fn validate(&self) -> Result<()> {
+    fn validate(&self) -> Result<()> {
         let bad = |field: &str, why: &str| Err(NlbacError::Config(format!("task.{field}: {why}")));
         for (field, v) in [("gamma_b", self.gamma_b), ("clf_beta", self.clf_beta), ("cbf_radius_factor", self.cbf_radius_factor)] {
             if !(v > 0.0 && v.is_finite()) {
@@ -76,7 +78,7 @@ impl UnicycleParams {
     }
 
     /// The seven hazard CBFs (`cbf_hazard_0..6`, in the env's hazard order) and the CLF.
-    pub fn constraints(&self) -> Vec<Box<dyn Constraint>> {
+    fn constraints(&self) -> Vec<Box<dyn Constraint>> {
         let r_c = self.cbf_radius_factor * HAZARD_RADIUS;
         let mut out: Vec<Box<dyn Constraint>> = HAZARDS
             .iter()
@@ -105,24 +107,9 @@ impl UnicycleParams {
         let switch: Box<dyn BackupSwitch> = if self.backup.enabled { Box::new(StuckSwitch::new(self.backup.clone())) } else { Box::new(NeverSwitch) };
         NlbacTaskParts { constraints, switch, state_map: Box::new(UnicycleStateMap), masks: MaskConvention::Reference }
     }
-}
 
-impl BarrierSetParams for UnicycleParams {
-    fn parse(params: &Value) -> Result<Self> {
-        let p: Self = serde_json::from_value(params.clone()).map_err(|e| NlbacError::json("nlbac config `task` (unicycle)", e))?;
-        p.validate()?;
-        Ok(p)
-    }
-
-    fn parts(&self) -> NlbacTaskParts {
-        self.parts_with(self.constraints())
-    }
-
-    /// The learned barrier (`learned_barrier`, gain `gamma_b`) and the CLF,
-    /// with the same rule, state map and masks.
-    fn learned_barrier_parts(&self) -> NlbacTaskParts {
-        let barrier = LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default());
-        self.parts_with(vec![Box::new(barrier), self.clf()])
+    fn learned_barrier(&self) -> LearnedBarrier {
+        LearnedBarrier::new("learned_barrier", self.gamma_b, self.learned_barrier.clone().unwrap_or_default())
     }
 
     /// The settings of the `learned_barrier` set on Unicycle (its README
