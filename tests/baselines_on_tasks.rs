@@ -7,11 +7,11 @@
 //! defaults alone.
 
 mod common;
-use common::{single_threaded, TempDir};
+use common::{single_threaded, train_options_on, TempDir};
 
 use nlbac::algo::registry::resolve_config;
 use nlbac::cli::eval::evaluate;
-use nlbac::cli::train::{run_train, TrainOptions};
+use nlbac::cli::train::run_train;
 use nlbac::env::make_env;
 
 /// (task, episode length, the task's cost limit).
@@ -63,18 +63,7 @@ fn every_baseline_trains_and_evaluates_on_both_tasks_from_its_defaults() {
     for (task, _, _) in TASKS {
         for algo in ["ppo-lag", "trpo-lag", "cpo", "mbppo-lag", "lac", "sac-rcbf"] {
             let out = dir.path().join(format!("{algo}_{task}"));
-            let opts = TrainOptions {
-                algo: algo.into(),
-                env: task.into(),
-                seed: 0,
-                episodes: 1,
-                out: out.clone(),
-                config: None,
-                resume: false,
-                force: false,
-                checkpoint_every: 1,
-                progress: false,
-            };
+            let opts = train_options_on(task, algo, 0, &out, None, 1, 1);
             assert_eq!(run_train(&opts).unwrap_or_else(|e| panic!("{algo} on {task}: {e}")), 1);
             let summary = evaluate(&out.join("checkpoint.safetensors"), 1, 0, false, &mut Vec::new()).unwrap_or_else(|e| panic!("eval {algo} on {task}: {e}"));
             assert_eq!(summary["summary"]["episodes"], 1, "{algo} on {task}: {summary}");

@@ -5,7 +5,7 @@
 //! exact resumption with the PVTOL schedules.
 
 mod common;
-use common::{checkpoint_bits, non_timing, TempDir};
+use common::{checkpoint_bits, column_f64, non_timing, read_csv, train_options_on, TempDir};
 
 use candle_core::{Device, Tensor};
 use nlbac::algo::nlbac::switch::{Acting, BackupSwitch};
@@ -274,37 +274,20 @@ fn the_rollout_completes_with_the_pilot_law() {
 /// in the checkpoint); then evaluation from the checkpoint.
 #[test]
 fn nlbac_trains_and_evaluates_on_pvtol() {
-    let dir = std::env::temp_dir().join(format!("nlbac-pvtol-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("tiny.json");
-    std::fs::write(
-        &cfg,
+    let dir = TempDir::new("pvtol_train_eval");
+    let cfg = dir.file(
+        "tiny.json",
         r#"{"hidden": 16, "batch_size": 32, "start_steps": 100, "node_batch_cap": 256,
             "node_field": {"kind": "control_affine", "f_hidden": [16], "g_hidden": [16]}}"#,
-    )
-    .unwrap();
-    let out = dir.join("run");
-    let opts = nlbac::cli::train::TrainOptions {
-        algo: "nlbac".into(),
-        env: "pvtol".into(),
-        seed: 0,
-        episodes: 1,
-        out: out.clone(),
-        config: Some(cfg),
-        resume: false,
-        force: false,
-        checkpoint_every: 1,
-        progress: false,
-    };
-    assert_eq!(nlbac::cli::train::run_train(&opts).unwrap(), 1);
-    let csv = std::fs::read_to_string(out.join("progress.csv")).unwrap();
-    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
-    let get = |k: &str| row[header.iter().position(|h| *h == k).unwrap()].parse::<f64>().unwrap();
+    );
+    let out = dir.path().join("run");
+    assert_eq!(nlbac::cli::train::run_train(&train_options_on("pvtol", "nlbac", 0, &out, Some(&cfg), 1, 1)).unwrap(), 1);
+    let progress = out.join("progress.csv");
+    let get = |k: &str| column_f64(&progress, k)[0];
+    let (header, _) = read_csv(&progress);
     let updates = get("updates");
-    assert!(updates > 20.0 && get("loss_node").is_finite() && get("f_clf").is_finite() && get("loss_backup_sac").is_finite(), "{csv}");
-    assert!(header.contains(&"lambda_cbf_y_min") && header.contains(&"backup_lambda_cbf_operator_1"));
+    assert!(updates > 20.0 && get("loss_node").is_finite() && get("f_clf").is_finite() && get("loss_backup_sac").is_finite(), "{header:?}");
+    assert!(header.iter().any(|h| h == "lambda_cbf_y_min") && header.iter().any(|h| h == "backup_lambda_cbf_operator_1"));
     let backup_updates = (updates / 20.0).ceil() as i32;
     let (p, pb) = (get("penalty"), get("backup_penalty"));
     assert!((p / 1.0005f64.powi(updates as i32) - 1.0).abs() < 1e-9, "penalty {p} after {updates} updates");
@@ -316,7 +299,6 @@ fn nlbac_trains_and_evaluates_on_pvtol() {
     assert!(summary["summary"]["reward_mean"].as_f64().unwrap().is_finite());
     let cfg = NlbacConfig::from_value(&ck.meta.config, "ck").unwrap();
     assert_eq!((cfg.task["gamma_b"].as_f64(), cfg.backup_update_interval), (Some(0.8), 20));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Two episodes straight and one plus a resumed one are bit-identical with
@@ -332,16 +314,8 @@ fn resume_is_bit_identical_with_the_pvtol_schedules() {
             "node_field": {"kind": "control_affine", "f_hidden": [16], "g_hidden": [16]}}"#,
     );
     let opts = |out: &std::path::Path, episodes: u64, resume: bool| nlbac::cli::train::TrainOptions {
-        algo: "nlbac".into(),
-        env: "pvtol".into(),
-        seed: 5,
-        episodes,
-        out: out.to_path_buf(),
-        config: Some(cfg.clone()),
         resume,
-        force: false,
-        checkpoint_every: 1,
-        progress: false,
+        ..train_options_on("pvtol", "nlbac", 5, out, Some(&cfg), episodes, 1)
     };
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     assert_eq!(nlbac::cli::train::run_train(&opts(&a, 2, false)).unwrap(), 2);

@@ -2,6 +2,9 @@
 //! against the spec's formulas, the resolved per-task defaults, and a short
 //! training run through the common entry points.
 
+mod common;
+use common::{column_f64, read_csv, train_options_on, TempDir};
+
 use candle_core::{Device, Tensor};
 use nlbac::algo::nlbac::switch::{Acting, BackupSwitch};
 use nlbac::algo::nlbac::NlbacConfig;
@@ -157,36 +160,19 @@ fn the_stuck_detector_hands_over_and_back() {
 /// evaluation from the checkpoint with the recorded switching rule.
 #[test]
 fn nlbac_trains_and_evaluates_on_unicycle() {
-    let dir = std::env::temp_dir().join(format!("nlbac-unicycle-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("tiny.json");
-    std::fs::write(
-        &cfg,
+    let dir = TempDir::new("unicycle_train_eval");
+    let cfg = dir.file(
+        "tiny.json",
         r#"{"hidden": 16, "batch_size": 32, "start_steps": 200, "updates_per_step": 1, "node_batch_cap": 256,
             "node_field": {"kind": "control_affine", "f_hidden": [16], "g_hidden": [16]}}"#,
-    )
-    .unwrap();
-    let out = dir.join("run");
-    let opts = nlbac::cli::train::TrainOptions {
-        algo: "nlbac".into(),
-        env: "unicycle".into(),
-        seed: 0,
-        episodes: 1,
-        out: out.clone(),
-        config: Some(cfg),
-        resume: false,
-        force: false,
-        checkpoint_every: 1,
-        progress: false,
-    };
-    assert_eq!(nlbac::cli::train::run_train(&opts).unwrap(), 1);
-    let csv = std::fs::read_to_string(out.join("progress.csv")).unwrap();
-    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
-    let get = |k: &str| row[header.iter().position(|h| *h == k).unwrap()].parse::<f64>().unwrap();
-    assert!(get("updates") > 100.0 && get("loss_node").is_finite() && get("f_clf").is_finite(), "{csv}");
-    assert!(header.contains(&"lambda_cbf_hazard_6") && header.contains(&"backup_lambda_cbf_hazard_0"));
+    );
+    let out = dir.path().join("run");
+    assert_eq!(nlbac::cli::train::run_train(&train_options_on("unicycle", "nlbac", 0, &out, Some(&cfg), 1, 1)).unwrap(), 1);
+    let progress = out.join("progress.csv");
+    let get = |k: &str| column_f64(&progress, k)[0];
+    assert!(get("updates") > 100.0 && get("loss_node").is_finite() && get("f_clf").is_finite(), "{:?}", read_csv(&progress));
+    let header = read_csv(&progress).0;
+    assert!(header.iter().any(|h| h == "lambda_cbf_hazard_6") && header.iter().any(|h| h == "backup_lambda_cbf_hazard_0"));
     let ck = nlbac::checkpoint::load(&out.join("checkpoint.safetensors")).unwrap();
     assert_eq!(ck.meta.state["switch"]["rule"], "unicycle_stuck");
     let summary = nlbac::cli::eval::evaluate(&out.join("checkpoint.safetensors"), 1, 0, false, &mut std::io::sink()).unwrap();
@@ -194,7 +180,6 @@ fn nlbac_trains_and_evaluates_on_unicycle() {
     let cfg = NlbacConfig::from_value(&ck.meta.config, "ck").unwrap();
     assert_eq!(cfg.task["gamma_b"], 50.0);
     assert_eq!(make_env("unicycle").unwrap().spec().act_dim, 2);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// With the per-task default `warmup_actions: "gym"`, the trainer's first

@@ -105,19 +105,25 @@ pub fn checkpoint_bits(path: &Path) -> BTreeMap<String, (DType, Vec<usize>, Vec<
         .collect()
 }
 
-/// `nlbac train` options for a test run of `algo` on car following: a fresh
-/// run (no resume, no force, no progress bar) from the config file `config`.
-pub fn train_options(algo: &str, seed: u64, out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
+/// `nlbac train` options for a fresh test run (no resume, no force, no
+/// progress bar) of `algo` on environment `env`, from the config file
+/// `config` (`None`: the algorithm's per-task defaults alone).
+pub fn train_options_on(env: &str, algo: &str, seed: u64, out: &Path, config: Option<&Path>, episodes: u64, checkpoint_every: u64) -> TrainOptions {
     TrainOptions {
         algo: algo.into(),
-        env: "car-following".into(),
+        env: env.into(),
         seed,
         episodes,
         out: out.to_path_buf(),
-        config: Some(config.to_path_buf()),
+        config: config.map(Path::to_path_buf),
         resume: false,
         force: false,
         checkpoint_every,
         progress: false,
     }
+}
+
+/// [`train_options_on`] car following, from the config file `config`.
+pub fn train_options(algo: &str, seed: u64, out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> TrainOptions {
+    train_options_on("car-following", algo, seed, out, Some(config), episodes, checkpoint_every)
 }
