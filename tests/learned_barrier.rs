@@ -26,7 +26,11 @@ fn col(t: &Tensor) -> Vec<f32> {
 
 /// A barrier on 7-wide observations and 2-wide actions with an 8-wide net.
 fn barrier(gamma_b: f64) -> LearnedBarrier {
-    let mut b = LearnedBarrier::new("learned_barrier", gamma_b, LearnedBarrierConfig { hidden: 8, lr: 1e-2 });
+    scaled_barrier(gamma_b, 1.0)
+}
+
+fn scaled_barrier(gamma_b: f64, signal_scale: f64) -> LearnedBarrier {
+    let mut b = LearnedBarrier::new("learned_barrier", gamma_b, LearnedBarrierConfig { hidden: 8, lr: 1e-2, signal_scale });
     b.initialize(LearnedDims { obs: 7, act: 2 }, Init::XavierUniform { gain: 1.0 }, &mut seeded(3)).unwrap();
     b
 }
@@ -61,6 +65,11 @@ fn the_variant_settings_come_with_the_constraint_set() {
     assert!(hw["task"].get("learned_barrier").is_none());
     let e = resolve_config("nlbac", "car-following", Some(&file)).unwrap_err().to_string();
     assert!(e.contains("no constraint set \"learned_barrier\"") && e.contains("hand_written") && !e.contains('\n'), "{e}");
+    let zero = dir.file("zero.json", r#"{"constraints": "learned_barrier", "task": {"learned_barrier": {"signal_scale": 0.0}}}"#);
+    let mut o = train_options("nlbac", 0, &dir.path().join("zero"), &zero, 1, 1);
+    o.env = "unicycle".into();
+    let e = nlbac::cli::train::run_train(&o).unwrap_err().to_string();
+    assert!(e.contains("learned_barrier.signal_scale: must be positive") && !e.contains('\n'), "{e}");
     let typo = dir.file("typo.json", r#"{"constraints": "learned_barier"}"#);
     let e = resolve_config("nlbac", "unicycle", Some(&typo)).unwrap_err().to_string();
     assert!(e.contains("\"learned_barier\"") && e.contains("it has hand_written, learned_barrier"), "{e}");
@@ -113,8 +122,8 @@ fn the_constraint_is_the_discrete_barrier_condition_on_b() {
 
 /// The TD step: the returned loss is `MSE(B(o, a), b + m gamma
 /// B_target(o', a'))` before the step; repeated steps on terminal
-/// transitions (`m = 0`) fit `B` to the signal; the target moves only by
-/// `update_targets`.
+/// transitions (`m = 0`) fit `B` to the signal (to `signal_scale` times it
+/// when scaled); the target moves only by `update_targets`.
 #[test]
 fn the_td_step_fits_the_barrier_signal() {
     let mut b = barrier(1.0);
@@ -163,6 +172,13 @@ fn the_td_step_fits_the_barrier_signal() {
     assert!(fitted[0].abs() < 0.5 && (fitted[1] + 20.0).abs() < 0.5, "B(o, a) = {fitted:?}, signal [0, -20]");
     b.update_targets(0.5).unwrap();
     assert_ne!(target_w(&b), target_before, "update_targets left the target in place");
+    // `signal_scale` scales the target: the same steps fit s times the signal.
+    let mut scaled = scaled_barrier(1.0, 0.005);
+    for _ in 0..400 {
+        scaled.train_step(&tb).unwrap();
+    }
+    let fitted = col(&scaled.value(&obs, &action).unwrap());
+    assert!(fitted[0].abs() < 0.05 && (fitted[1] + 0.1).abs() < 0.05, "B(o, a) = {fitted:?}, scaled signal [0, -0.1]");
 }
 
 /// NLBAC with the learned barrier trains on both tasks through the common

@@ -100,11 +100,15 @@ pub struct LearnedBarrierConfig {
     pub hidden: usize,
     /// Adam learning rate of `B` (the reference's `critic_lyapunov_lr`).
     pub lr: f64,
+    /// Factor on the env's barrier signal in `B`'s TD target (1: the
+    /// authors'). `B`, and with it the constraint's hinge, scale with it, so
+    /// it sets how hard the constraint pushes against the policy's SAC term.
+    pub signal_scale: f64,
 }
 
 impl Default for LearnedBarrierConfig {
     fn default() -> Self {
-        Self { hidden: 256, lr: 4e-4 }
+        Self { hidden: 256, lr: 4e-4, signal_scale: 1.0 }
     }
 }
 
@@ -117,6 +121,9 @@ impl LearnedBarrierConfig {
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err(NlbacError::Config(format!("{section}.lr: must be positive and finite")));
+        }
+        if !(self.signal_scale > 0.0 && self.signal_scale.is_finite()) {
+            return Err(NlbacError::Config(format!("{section}.signal_scale: must be positive and finite")));
         }
         Ok(())
     }
@@ -207,7 +214,9 @@ impl LearnedConstraint for LearnedBarrier {
         Ok(())
     }
 
-    /// One Adam step on `MSE(B(o, a), b + m gamma B_target(o', a'))`.
+    /// One Adam step on `MSE(B(o, a), s b + m gamma B_target(o', a'))`, `s`
+    /// the config's `signal_scale` (`x * 1.0` is exact, so the default
+    /// leaves the authors' numbers unchanged).
     fn train_step(&mut self, tb: &TransitionBatch) -> Result<f32> {
         let (k, name) = (tb.update, &self.name);
         let nets =
@@ -215,7 +224,7 @@ impl LearnedConstraint for LearnedBarrier {
         let b = tb.batch;
         let next = nets.target.forward(&Tensor::cat(&[&b.next_obs, tb.next_action], 1)?)?;
         let discount = b.mask.affine(tb.gamma, 0.0)?;
-        let y = (&b.barrier_signal + (&discount * next)?)?.detach();
+        let y = (b.barrier_signal.affine(self.cfg.signal_scale, 0.0)? + (&discount * next)?)?.detach();
         let loss = mse(&nets.net.forward(&Tensor::cat(&[&b.obs, &b.action], 1)?)?, &y)?;
         let value = finite(scalar(&loss)?, k, name, "barrier_td")?;
         nets.opt.step(&loss.backward()?).map_err(|e| context(k, name, e))?;
