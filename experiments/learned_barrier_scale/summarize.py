@@ -21,6 +21,7 @@ VARIANTS = [
     ("CLF balanced", os.path.join(HERE, "unicycle_s0_balanced")),
     ("signal x0.005, CLF balanced", os.path.join(HERE, "unicycle_s0_scale_0.005_balanced")),
     ("gamma_b 0.5", os.path.join(HERE, "unicycle_s0_gamma_b_0.5")),
+    ("PVTOL's SAC settings (batch 256, 1 update per step)", os.path.join(HERE, "unicycle_s0_pvtol_sac")),
 ]
 
 
