@@ -9,7 +9,8 @@ Prints, for the run's first N episodes (all if N is not given):
 - the episodes with violations, each with its count;
 - for each column named in --columns (e.g. qp_interventions, alpha, loss_policy, lambda,
   reverted): its median, minimum and maximum with the episodes where they occur, its value in the
-  last episode, and, with --every K, its value every K episodes.
+  last episode, and, with --every K, its value every K episodes (every logged value of a column
+  logged in fewer than half the episodes).
 Cells that are empty or NaN (a column logged only on update episodes) are skipped.
 """
 import argparse
@@ -91,7 +92,9 @@ def main():
         print(f"{col}: {len(logged)} logged, median {values[len(values) // 2]:.6g}, "
               f"min {lo[1]:.6g} (episode {lo[0]}), max {hi[1]:.6g} (episode {hi[0]}), last {logged[-1][1]:.6g} (episode {logged[-1][0]})")
         if args.every:
-            print("  " + ", ".join(f"{e}: {v:.4g}" for e, v in logged if e % args.every == 0 or e == logged[-1][0]))
+            # A column logged on few episodes (once per outer epoch, say) is printed whole.
+            sparse = len(logged) < n / 2
+            print("  " + ", ".join(f"{e}: {v:.4g}" for e, v in logged if sparse or e % args.every == 0 or e == logged[-1][0]))
 
 
 if __name__ == "__main__":
