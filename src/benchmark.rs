@@ -8,7 +8,8 @@
 //! the task's episode count (of [`SEEDS`] planned), and the mean ± std over
 //! them of the per-episode reward, violations and goal rate over the last
 //! [`crate::reproduction::LAST`] episodes and over all, and the wall time per
-//! seed. [`update_benchmark`] rewrites the block (`reproduce_fig1 --
+//! seed, then Fig. 1's four claims judged on that task's rows
+//! ([`crate::reproduction::claims_over`]). [`update_benchmark`] rewrites the block (`reproduce_fig1 --
 //! --benchmark`); [`check_benchmark`] recomputes it and fails when the file
 //! disagrees with the CSVs (a test runs it in CI). The conventions are
 //! [`crate::reproduction`]'s.
@@ -16,7 +17,7 @@
 use std::path::Path;
 
 use crate::error::Result;
-use crate::reproduction::{check_block, summarize_runs, update_block, Stat, Windows, LAST, METHODS};
+use crate::reproduction::{check_block, claims_over, claims_table, summarize_runs, update_block, Stat, Windows, LAST, METHODS};
 
 /// The benchmark's tasks and their episodes per run (the authors' README
 /// counts, NLBAC's on each task).
@@ -46,6 +47,7 @@ pub fn render(root: &Path) -> Result<String> {
             "\n### {task} ({episodes} episodes per seed)\n\n| method | seeds done (of {SEEDS}) | reward, last {LAST} | violations, last {LAST} | goal rate, last {LAST} | reward, all | violations, all | goal rate, all | wall time per seed (min) |\n|---|---|---|---|---|---|---|---|---|\n"
         ));
         let mut total = 0.0;
+        let mut rows = Vec::new();
         for m in METHODS {
             match summarize_runs(&results, m, &windows)? {
                 Some(r) => {
@@ -63,11 +65,16 @@ pub fn render(root: &Path) -> Result<String> {
                         r.goal_rate_all.show(2),
                         wall.show(1)
                     ));
+                    rows.push(r);
                 }
                 None => s.push_str(&format!("| {m} | 0 | - | - | - | - | - | - | - |\n")),
             }
         }
         s.push_str(&format!("\nTraining wall time of the {task} runs in the table: {:.1} h.\n", total / 3600.0));
+        s.push_str(&format!(
+            "\nFig. 1's four claims on car following, judged on the {task} seeds above (a verdict counts the seeds done so far; \"incomplete\" means a method it needs has none):\n\n"
+        ));
+        s.push_str(&claims_table(&claims_over(&rows, &windows)));
     }
     s.push('\n');
     s.push_str(END);

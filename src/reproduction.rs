@@ -199,6 +199,16 @@ pub struct Claim {
 
 /// The four claims of Fig. 1, judged on `rows` (missing methods absent).
 pub fn claims(rows: &[MethodSummary]) -> Vec<Claim> {
+    claims_over(rows, &Windows { episodes: EPISODES, last: LAST, early: EARLY })
+}
+
+/// [`claims`] on runs summarised with `windows` (the benchmark's tasks):
+/// the evidence names `windows`' episodes. The claims' texts say "last 50"
+/// and "episode 50 on", so `windows.last` and `windows.early` must be
+/// [`LAST`] and [`EARLY`].
+pub fn claims_over(rows: &[MethodSummary], windows: &Windows) -> Vec<Claim> {
+    debug_assert!(windows.last == LAST && windows.early == EARLY, "the claims' texts name LAST and EARLY");
+    let late = (windows.episodes - windows.last, windows.episodes - 1);
     let find = |m: &str| rows.iter().find(|r| r.method == m);
     let nlbac = find("nlbac");
     let others: Vec<&MethodSummary> = rows.iter().filter(|r| r.method != "nlbac").collect();
@@ -250,7 +260,7 @@ pub fn claims(rows: &[MethodSummary]) -> Vec<Claim> {
             id: 'b',
             text: "NLBAC's violations fall to almost 0 late in training: mean <= 1 per episode over the last 50",
             verdict: if n.violations_last.mean <= 1.0 { Verdict::Holds } else { Verdict::DoesNotHold },
-            evidence: format!("NLBAC {:.2} per episode over episodes {}-{}", n.violations_last.mean, EPISODES - LAST, EPISODES - 1),
+            evidence: format!("NLBAC {:.2} per episode over episodes {}-{}", n.violations_last.mean, late.0, late.1),
         },
     });
     // (c)
@@ -322,8 +332,16 @@ pub fn render(results: &Path) -> Result<String> {
     }
     let total: f64 = rows.iter().map(|r| r.wall_seconds.mean * r.seeds.len() as f64).sum();
     s.push_str(&format!("\nTotal training wall time of the runs in the table: {:.1} h (sum over every seed's `wall_seconds`).\n\n", total / 3600.0));
-    s.push_str("| claim | verdict | numbers |\n|---|---|---|\n");
-    for c in claims(&rows) {
+    s.push_str(&claims_table(&claims(&rows)));
+    s.push('\n');
+    s.push_str(END);
+    Ok(s)
+}
+
+/// `claims` as a markdown table (claim, verdict, numbers), one row each.
+pub fn claims_table(claims: &[Claim]) -> String {
+    let mut s = String::from("| claim | verdict | numbers |\n|---|---|---|\n");
+    for c in claims {
         let v = match c.verdict {
             Verdict::Holds => "holds",
             Verdict::DoesNotHold => "does not hold",
@@ -331,9 +349,7 @@ pub fn render(results: &Path) -> Result<String> {
         };
         s.push_str(&format!("| ({}) {} | {v} | {} |\n", c.id, c.text, c.evidence));
     }
-    s.push('\n');
-    s.push_str(END);
-    Ok(s)
+    s
 }
 
 /// The byte range of the generated block `begin ... end` in `text`.

@@ -1,6 +1,7 @@
 //! `paper/BENCHMARK.md` agrees with `experiments/results_<task>/`: its
 //! generated tables are recomputed from the committed CSVs
-//! (`nlbac::benchmark`), and a changed number or CSV is caught.
+//! (`nlbac::benchmark`), Fig. 1's claims are judged per task on its own
+//! windows, and a changed number or CSV is caught.
 
 mod common;
 use common::TempDir;
@@ -34,6 +35,23 @@ fn the_tables_count_complete_seeds_and_a_tampered_file_is_caught() {
     // Mean over seeds 0 and 1: reward 10.5, violations 0.5, goal rate 0.5; wall 600 s = 10 min.
     assert!(block.contains("| ppo-lag | 2 (0, 1) | 10.5 ± 0.7 | 0.50 ± 0.71 | 0.50 ± 0.71 | 10.5 ± 0.7 | 0.50 ± 0.71 | 0.50 ± 0.71 | 10.0 ± 0.0 |"), "{block}");
     assert!(block.contains("| nlbac | 0 | - |"), "{block}");
+    // Fig. 1's claims, judged per task; on PVTOL an NLBAC seed of 400 episodes
+    // with 2 violations in each of its last 50 fails (b), named by its own window.
+    let pvtol = root.join("results_pvtol/nlbac/s0");
+    std::fs::create_dir_all(&pvtol).unwrap();
+    let mut csv = String::from("episode,reward,violations,reached,wall_seconds\n");
+    for e in 0..400 {
+        csv.push_str(&format!("{e},1.0,{},1,{}\n", if e >= 350 { 2 } else { 0 }, e + 1));
+    }
+    std::fs::write(pvtol.join("progress.csv"), csv).unwrap();
+    let block = render(&root).unwrap();
+    assert_eq!(block.matches("| claim | verdict | numbers |").count(), 2, "{block}");
+    assert!(block.contains("| does not hold | NLBAC 2.00 per episode over episodes 350-399 |"), "{block}");
+    assert!(
+        block.contains("| (c) SAC-RCBF's violations stay at 0 (every episode of every seed) | not evaluated (incomplete) | no complete SAC-RCBF seed |"),
+        "{block}"
+    );
+    std::fs::remove_dir_all(&pvtol).unwrap();
     let report = dir.file("BENCHMARK.md", &format!("# Benchmark\n\nprose\n\n{BEGIN}\n{END}\n\nmore\n"));
     update_benchmark(&report, &root).unwrap();
     check_benchmark(&report, &root).unwrap();
