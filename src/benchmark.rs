@@ -17,7 +17,7 @@
 use std::path::Path;
 
 use crate::error::Result;
-use crate::reproduction::{check_block, claims_over, claims_table, summarize_runs, update_block, Stat, Windows, LAST, METHODS};
+use crate::reproduction::{check_block, claims_over, claims_table, summarize_runs, update_block, Stat, Windows, EARLY, LAST, METHODS};
 
 /// The benchmark's tasks and their episodes per run (the authors' README
 /// counts, NLBAC's on each task).
@@ -42,7 +42,7 @@ pub fn render(root: &Path) -> Result<String> {
     s.push('\n');
     for (task, episodes) in TASKS {
         let results = results_dir(root, task);
-        let windows = Windows { episodes, last: LAST, early: LAST };
+        let windows = Windows { episodes, last: LAST, early: EARLY };
         s.push_str(&format!(
             "\n### {task} ({episodes} episodes per seed)\n\n| method | seeds done (of {SEEDS}) | reward, last {LAST} | violations, last {LAST} | goal rate, last {LAST} | reward, all | violations, all | goal rate, all | wall time per seed (min) |\n|---|---|---|---|---|---|---|---|---|\n"
         ));
