@@ -10,24 +10,14 @@ per episode and the goal rate (episodes with reached > 0), each with the seeds' 
 [min, max]; then each method's wall time per seed (the last wall_seconds).
 """
 import argparse
-import csv
 import os
+
+from progress_csv import format_mean, progress_path, read_rows, window_mean, windows
 
 
 def load(results, method, seed):
-    path = os.path.join(results, method, f"s{seed}", "progress.csv")
-    if not os.path.exists(path):
-        return None
-    return list(csv.DictReader(open(path)))
-
-
-def value(row, key):
-    v = float(row[key])
-    return float(v > 0) if key == "reached" else v
-
-
-def fmt(m, key):
-    return f"{m:.2f}" if key == "reached" or abs(m) < 10 else f"{m:.1f}"
+    run_dir = os.path.join(results, method, f"s{seed}")
+    return read_rows(run_dir) if os.path.exists(progress_path(run_dir)) else None
 
 
 def main():
@@ -50,17 +40,15 @@ def main():
     print(f"First {n} episodes; seeds: " + "; ".join(f"{m} {sorted(used[m])}" for m in methods) + ".\n")
     print("| episodes | method | " + " | ".join(k[0] + " [seed range]" for k in keys) + " |")
     print("|---|---|" + "---|" * len(keys))
-    spans = [(s, min(s + a.window, n)) for s in range(0, n, a.window)] + [(0, n)]
-    for i, (lo, hi) in enumerate(spans):
-        label = f"all {n}" if i == len(spans) - 1 else f"{lo}-{hi - 1}"
+    for label, lo, hi in windows(n, a.window):
         for m in methods:
             if not used[m]:
                 continue
             cells = []
             for _, key in keys:
-                per_seed = [sum(value(r, key) for r in rows[lo:hi]) / (hi - lo) for rows in used[m].values()]
+                per_seed = [window_mean(rows[lo:hi], key) for rows in used[m].values()]
                 mean = sum(per_seed) / len(per_seed)
-                cells.append(f"{fmt(mean, key)} [{fmt(min(per_seed), key)}, {fmt(max(per_seed), key)}]")
+                cells.append(f"{format_mean(mean, key)} [{format_mean(min(per_seed), key)}, {format_mean(max(per_seed), key)}]")
             print(f"| {label} | {m} | " + " | ".join(cells) + " |")
     print()
     for m in methods:

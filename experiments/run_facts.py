@@ -14,17 +14,8 @@ Prints, for the run's first N episodes (all if N is not given):
 Cells that are empty or NaN (a column logged only on update episodes) are skipped.
 """
 import argparse
-import csv
-import math
-import os
 
-
-def number(cell):
-    try:
-        v = float(cell)
-    except ValueError:
-        return None
-    return None if math.isnan(v) else v
+from progress_csv import number, progress_path, read_rows
 
 
 def span_list(episodes):
@@ -50,8 +41,8 @@ def main():
     ap.add_argument("--columns", default="")
     ap.add_argument("--every", type=int)
     args = ap.parse_args()
-    path = os.path.join(args.run_dir, "progress.csv")
-    rows = list(csv.DictReader(open(path)))
+    path = progress_path(args.run_dir)
+    rows = read_rows(args.run_dir)
     if args.episodes is not None:
         if len(rows) < args.episodes:
             raise SystemExit(f"{path}: {len(rows)} episodes logged, fewer than --episodes {args.episodes}")

@@ -6,24 +6,20 @@ reward, violations per episode, goal rate (episodes with reached > 0: for
 Unicycle and PVTOL, those that end at the goal), steps per episode and backup
 steps per episode.
 """
-import csv, sys
+import sys
+
+from progress_csv import format_mean, read_rows, window_mean, windows
+
+COLUMNS = [("reward", "reward"), ("violations per episode", "violations"), ("goal rate", "reached"),
+           ("steps per episode", "steps"), ("backup steps per episode", "backup_steps")]
 
 
 def main(run_dir, window=50):
-    rows = list(csv.DictReader(open(f"{run_dir}/progress.csv")))
-    cols = [("reward", "reward", float), ("violations per episode", "violations", float),
-            ("goal rate", "reached", lambda v: float(float(v) > 0)), ("steps per episode", "steps", float),
-            ("backup steps per episode", "backup_steps", float)]
-    print("| episodes | " + " | ".join(c[0] for c in cols) + " |")
-    print("|---|" + "---|" * len(cols))
-    spans = [(a, min(a + window, len(rows))) for a in range(0, len(rows), window)] + [(0, len(rows))]
-    for i, (a, b) in enumerate(spans):
-        part = rows[a:b]
-        label = f"all {len(rows)}" if i == len(spans) - 1 else f"{a}-{b - 1}"
-        cells = []
-        for _, key, conv in cols:
-            m = sum(conv(r[key]) for r in part) / len(part)
-            cells.append(f"{m:.2f}" if key == "reached" or abs(m) < 10 else f"{m:.1f}")
+    rows = read_rows(run_dir)
+    print("| episodes | " + " | ".join(title for title, _ in COLUMNS) + " |")
+    print("|---|" + "---|" * len(COLUMNS))
+    for label, a, b in windows(len(rows), window):
+        cells = [format_mean(window_mean(rows[a:b], column), column) for _, column in COLUMNS]
         print(f"| {label} | " + " | ".join(cells) + " |")
 
 
