@@ -181,3 +181,43 @@ fn planar_tasks_train_and_resume_bit_for_bit() {
         assert!(column_f64(&csv, "loss_policy").iter().all(|v| v.is_finite()), "{task}");
     }
 }
+
+/// `stored_action: policy` (Mod-RL-RCBF's baseline) stores the nominal action
+/// and `filtered` (the default, the original's) the one the env received; the
+/// env gets the filtered one either way. With no update in the episode (the
+/// memory never exceeds the batch) both runs see the same states, and their
+/// stored actions differ exactly where the QP changed an action. `policy`
+/// with `mode: diff` is refused by name, and a run whose `config.json`
+/// predates the field resumes.
+#[test]
+fn the_stored_action_is_the_filtered_or_the_nominal_one() {
+    let dir = TempDir::new("stored_action");
+    let memory = |out: &Path| candle_core::safetensors::load(out.join("memory.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let rows = |m: &std::collections::HashMap<String, candle_core::Tensor>, name: &str| m[name].to_vec2::<f32>().unwrap();
+    let mut stored = Vec::new();
+    for kind in ["filtered", "policy"] {
+        let cfg = dir.file(&format!("{kind}.json"), &TINY.replacen(r#""batch_size": 64"#, &format!(r#""stored_action": "{kind}", "batch_size": 512"#), 1));
+        let out = dir.path().join(kind);
+        assert_eq!(run_train(&opts(&out, &cfg, 1, 1)).unwrap(), 1);
+        assert_eq!(column_f64(&out.join("progress.csv"), "updates"), vec![0.0], "{kind}: no update in the episode");
+        stored.push((memory(&out), column_f64(&out.join("progress.csv"), "qp_interventions")[0]));
+    }
+    let ((filtered, interventions), (policy, _)) = (&stored[0], &stored[1]);
+    assert_eq!(rows(filtered, "memory.next_obs"), rows(policy, "memory.next_obs"), "the env receives the filtered action either way");
+    let (a_filtered, a_policy) = (rows(filtered, "memory.action"), rows(policy, "memory.action"));
+    let changed = a_filtered.iter().zip(&a_policy).filter(|(f, p)| f != p).count();
+    assert!(changed > 0 && changed as f64 <= *interventions, "{changed} stored actions differ, {interventions} QP interventions");
+
+    let bad = dir.file("bad.json", r#"{"mode": "diff", "stored_action": "policy"}"#);
+    let err = resolve_config("sac-rcbf", "car-following", Some(&bad)).unwrap_err().to_string();
+    assert!(err.contains("stored_action") && err.contains("baseline"), "{err}");
+
+    let out = dir.path().join("filtered");
+    let path = out.join("config.json");
+    let mut saved: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert!(saved.as_object_mut().unwrap().remove("stored_action").is_some());
+    std::fs::write(&path, serde_json::to_string_pretty(&saved).unwrap()).unwrap();
+    let mut o = opts(&out, &dir.path().join("filtered.json"), 2, 1);
+    o.resume = true;
+    assert_eq!(run_train(&o).unwrap(), 2, "a config.json without `stored_action` resumes");
+}

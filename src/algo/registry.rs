@@ -6,14 +6,16 @@
 
 use std::path::Path;
 
+use serde::de::DeserializeOwned;
+use serde::Serialize;
 use serde_json::Value;
 
 use super::lac::{LacAgent, LAC};
-use super::mbppo_lag::{self, MBPPO_LAG};
+use super::mbppo_lag::{self, MbppoLagConfig, MBPPO_LAG};
 use super::nlbac::train::{build_agent, check_switch, task_setup, ALGO as NLBAC};
 use super::nlbac::{NlbacConfig, NlbacController, NlbacTrainer};
-use super::on_policy::{self, Cpo, PpoLag, TrpoLag, CPO, PPO_LAG, TRPO_LAG};
-use super::sac::run as off_policy;
+use super::on_policy::{self, ActorUpdate, Cpo, PpoLag, TrpoLag, CPO, PPO_LAG, TRPO_LAG};
+use super::sac::run::{self as off_policy, OffPolicyAgent};
 use super::sac_rcbf::{SacRcbfAgent, SAC_RCBF};
 use super::{Controller, TrainingRun};
 use crate::checkpoint;
@@ -80,18 +82,31 @@ pub fn resolve_config(algo: &str, env: &str, file: Option<&Path>) -> Result<Valu
 }
 
 /// A saved config of `algo` (a run's `config.json`) in today's layout, so
-/// that it compares equal to a freshly resolved one: NLBAC's is migrated
-/// ([`NlbacConfig::migrate_legacy`]) and completed with the defaults of
-/// fields added since it was written (a config that does not parse is
-/// returned as it is, and then differs).
+/// that it compares equal to a freshly resolved one: NLBAC's old layout is
+/// migrated ([`NlbacConfig::migrate_legacy`]), and every algorithm's config
+/// is completed with the defaults of fields added since it was written (a
+/// config that does not parse is returned as it is, and then differs).
 pub fn migrate_saved_config(algo: &str, mut config: Value) -> Value {
     if algo == NLBAC {
         NlbacConfig::migrate_legacy(&mut config);
-        if let Ok(completed) = serde_json::from_value::<NlbacConfig>(config.clone()).and_then(serde_json::to_value) {
-            return completed;
-        }
     }
-    config
+    let completed = match algo {
+        NLBAC => completed::<NlbacConfig>(&config),
+        PPO_LAG => completed::<<PpoLag as ActorUpdate>::Config>(&config),
+        TRPO_LAG => completed::<<TrpoLag as ActorUpdate>::Config>(&config),
+        CPO => completed::<<Cpo as ActorUpdate>::Config>(&config),
+        LAC => completed::<<LacAgent as OffPolicyAgent>::Config>(&config),
+        SAC_RCBF => completed::<<SacRcbfAgent as OffPolicyAgent>::Config>(&config),
+        MBPPO_LAG => completed::<MbppoLagConfig>(&config),
+        _ => None,
+    };
+    completed.unwrap_or(config)
+}
+
+/// `config` read as a `C` (missing fields at their defaults) and written
+/// back; `None` if it does not parse.
+fn completed<C: DeserializeOwned + Serialize>(config: &Value) -> Option<Value> {
+    serde_json::from_value::<C>(config.clone()).and_then(serde_json::to_value).ok()
 }
 
 /// A fresh run of `algo` on `env` with a resolved `config`.

@@ -4,8 +4,9 @@
 //!
 //! Acting: the nominal action `u_nom` (the policy's sample, uniform during
 //! the first `start_steps`) goes through the QP at the measured state; the
-//! env receives and the memory stores the filtered action (as the original
-//! SAC-RCBF repo stores the final, safe action). Every `label_every`-th
+//! env receives the filtered action, and the memory stores it (as the
+//! original SAC-RCBF repo stores the final, safe action) or, with
+//! `stored_action: policy`, the nominal one (Mod-RL-RCBF's baseline). Every `label_every`-th
 //! step of the first `label_episodes` episodes adds a GP label.
 //!
 //! One update on a batch `(s, a, r, s', m)`:
@@ -35,7 +36,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-use super::config::{RcbfMode, SacRcbfConfig};
+use super::config::{RcbfMode, SacRcbfConfig, StoredAction};
 use crate::algo::sac::controller::{ActionFilter, PolicyController};
 use crate::algo::sac::run::{ActContext, OffPolicyAgent, StepAction};
 use crate::algo::sac::{import_policy, SacActor, SacActorConfig, SacCritic};
@@ -225,7 +226,11 @@ impl OffPolicyAgent for SacRcbfAgent {
         };
         let (u, sol) = self.safety.filter(ctx.state, &u_nom)?;
         self.interventions += (sol.active != 0) as u64;
-        Ok(StepAction { stored: u.iter().map(|&v| v as f32).collect(), env: u })
+        let stored = match self.cfg.stored_action {
+            StoredAction::Filtered => &u,
+            StoredAction::Policy => &u_nom,
+        };
+        Ok(StepAction { stored: stored.iter().map(|&v| v as f32).collect(), env: u })
     }
 
     fn observe(&mut self, ctx: &ActContext, action: &StepAction, step: &Step) -> Result<()> {

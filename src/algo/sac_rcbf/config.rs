@@ -24,12 +24,32 @@ pub enum RcbfMode {
     Diff,
 }
 
+/// Which action of a step the replay memory stores (the critics learn `Q(s, a)` of it).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StoredAction {
+    /// The QP-filtered action the env received (the original SAC-RCBF repo,
+    /// spec `baselines.md` §3.5). In `baseline` mode the actor and the
+    /// critic target then query the critics at the policy's unfiltered
+    /// actions, which the memory holds only where the filter let them pass.
+    #[default]
+    Filtered,
+    /// The policy's own action before the filter (Mod-RL-RCBF's real buffer
+    /// in `cbf_mode=baseline`): the filter becomes part of the environment
+    /// the critics learn, and they are queried only at actions of the kind
+    /// they were fitted on. `baseline` mode only: `diff` mode evaluates the
+    /// critics at filtered actions.
+    Policy,
+}
+
 /// All SAC-RCBF hyperparameters; `deny_unknown_fields` turns a typo into an error.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SacRcbfConfig {
     /// Where the QP acts.
     pub mode: RcbfMode,
+    /// Which action the replay memory stores.
+    pub stored_action: StoredAction,
     /// Discount.
     pub gamma: f64,
     /// Polyak rate of the target critics (every update).
@@ -62,6 +82,7 @@ impl Default for SacRcbfConfig {
     fn default() -> Self {
         Self {
             mode: RcbfMode::Baseline,
+            stored_action: StoredAction::Filtered,
             gamma: 0.99,
             tau: 0.005,
             lr: 3e-4,
@@ -98,6 +119,9 @@ impl SacRcbfConfig {
         }
         if !self.target_entropy.is_finite() {
             return bad("target_entropy", "must be finite");
+        }
+        if self.stored_action == StoredAction::Policy && self.mode == RcbfMode::Diff {
+            return bad("stored_action", "`policy` needs `mode: baseline` (`diff` mode evaluates the critics at filtered actions)");
         }
         self.safety.validate()
     }

@@ -13,4 +13,4 @@ pub mod agent;
 pub mod config;
 
 pub use agent::{SacRcbfAgent, SAC_RCBF};
-pub use config::{RcbfMode, SacRcbfConfig};
+pub use config::{RcbfMode, SacRcbfConfig, StoredAction};
