@@ -5,7 +5,7 @@
 //! exact resumption with the PVTOL schedules.
 
 mod common;
-use common::{checkpoint_bits, column_f64, non_timing, read_csv, train_options_on, TempDir};
+use common::{checkpoint_bits, column_f64, f32_rows, non_timing, read_csv, tensor_of_rows, train_options_on, TempDir};
 
 use candle_core::{Device, Tensor};
 use nlbac::algo::nlbac::switch::{Acting, BackupSwitch};
@@ -20,10 +20,6 @@ use nlbac::task::pvtol::env::{observation, state_of_observation, HAZARDS};
 use nlbac::task::pvtol::nlbac::{PvtolParams, PvtolStateMap, PvtolSwitch, PvtolSwitchConfig};
 use nlbac::task::{BarrierSetParams, StateMap};
 
-fn rows(t: &Tensor) -> Vec<Vec<f32>> {
-    t.to_vec2::<f32>().unwrap()
-}
-
 /// Four states `[x, y, theta, vx, vy, F, x_op]`, the last two near hazards and the altitude bounds.
 fn states() -> Vec<[f64; 7]> {
     vec![
@@ -32,10 +28,6 @@ fn states() -> Vec<[f64; 7]> {
         [-2.3, 2.2, -3.05, -0.3, 2.0, 0.8, -1.4],
         [3.9, 88.5, 7.0, 0.2, 0.1, 1.0, 4.6],
     ]
-}
-
-fn tensor<const N: usize>(v: &[[f64; N]]) -> Tensor {
-    Tensor::from_vec(v.iter().flat_map(|r| r.iter().map(|&x| x as f32)).collect::<Vec<f32>>(), (v.len(), N), &Device::Cpu).unwrap()
 }
 
 /// The per-task defaults are the README command's and the spec's.
@@ -72,29 +64,29 @@ fn the_state_map_matches_the_env() {
     let x = states();
     let m = PvtolStateMap;
     assert_eq!((m.state_dim(), m.node_dim()), (7, 6));
-    let obs = rows(&m.state_to_obs(&tensor(&x)).unwrap());
+    let obs = f32_rows(&m.state_to_obs(&tensor_of_rows(&x)).unwrap());
     for (r, s) in x.iter().enumerate() {
         let want = observation(s);
         for j in 0..11 {
             assert!((obs[r][j] as f64 - want[j]).abs() < 1e-5, "row {r} entry {j}: {} vs {}", obs[r][j], want[j]);
         }
     }
-    let back = rows(&m.obs_to_state(&tensor(&x.iter().map(observation).collect::<Vec<_>>())).unwrap());
+    let back = f32_rows(&m.obs_to_state(&tensor_of_rows(&x.iter().map(observation).collect::<Vec<_>>())).unwrap());
     for (r, s) in x.iter().enumerate() {
         let want = state_of_observation(&observation(s));
         for j in 0..7 {
             assert!((back[r][j] as f64 - want[j]).abs() < 1e-5, "row {r} entry {j}: {} vs {}", back[r][j], want[j]);
         }
     }
-    let node = rows(&m.node_state(&tensor(&x)).unwrap());
+    let node = f32_rows(&m.node_state(&tensor_of_rows(&x)).unwrap());
     assert!(node.iter().zip(&x).all(|(n, s)| n.len() == 6 && n.iter().zip(s).all(|(a, b)| (*a as f64 - b).abs() < 1e-6)));
     let pred: Vec<[f64; 6]> = x.iter().map(|s| [s[0] + 0.3, s[1] - 0.1, s[2], s[3], s[4], s[5]]).collect();
-    let full = rows(&m.complete(&tensor(&x), &tensor(&pred)).unwrap());
+    let full = f32_rows(&m.complete(&tensor_of_rows(&x), &tensor_of_rows(&pred)).unwrap());
     for (r, s) in x.iter().enumerate() {
         let want = s[6] + 0.7 * (pred[r][0] - s[6]);
         assert!((full[r][6] as f64 - want).abs() < 1e-5 && (full[r][0] as f64 - pred[r][0]).abs() < 1e-6, "row {r}");
     }
-    assert!(m.obs_to_state(&tensor(&x)).unwrap_err().to_string().contains("11"));
+    assert!(m.obs_to_state(&tensor_of_rows(&x)).unwrap_err().to_string().contains("11"));
 }
 
 /// Nine discrete relative-degree-3 CBFs on hand-built 4-state trajectories
@@ -111,8 +103,14 @@ fn constraints_follow_the_spec() {
             states().iter().map(|s| [s[0] + 0.05 * k, s[1] - 0.04 * k * k, s[2], s[3], s[4], s[5], s[6] + 0.03 * k]).collect()
         })
         .collect();
-    let batch =
-        ConstraintBatch { states: traj.iter().map(|t| tensor(t)).collect(), actions: vec![], lyapunov_input: None, lyapunov: None, obs: None, state_map: None };
+    let batch = ConstraintBatch {
+        states: traj.iter().map(|t| tensor_of_rows(t)).collect(),
+        actions: vec![],
+        lyapunov_input: None,
+        lyapunov: None,
+        obs: None,
+        state_map: None,
+    };
     let r_c = 1.2 * 0.25;
     let h = |i: usize, s: &[f64; 7]| match i {
         0..=4 => 0.5 * ((s[0] - HAZARDS[i][0]).powi(2) + (s[1] - HAZARDS[i][1]).powi(2) - r_c * r_c),
@@ -141,7 +139,7 @@ fn constraints_follow_the_spec() {
     src.insert("l1.bias".to_string(), Tensor::new(&[0.1f32], &Device::Cpu).unwrap());
     nlbac::nn::Parameterized::import(&net, "v", &src).unwrap();
     let measured: Vec<[f64; 11]> = traj[0].iter().map(observation).collect();
-    let batch = ConstraintBatch { lyapunov: Some(&net), lyapunov_input: Some(tensor(&measured)), ..batch };
+    let batch = ConstraintBatch { lyapunov: Some(&net), lyapunov_input: Some(tensor_of_rows(&measured)), ..batch };
     let got = cs[9].violation(&batch).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let v = |o: &[f64; 11]| o.iter().zip(&w).map(|(a, b)| a * *b as f64).sum::<f64>() + 0.1;
     for r in 0..4 {
@@ -251,15 +249,15 @@ fn the_rollout_completes_with_the_pilot_law() {
     agent.set_episode(101);
     assert!(!agent.node_step_due());
     assert_eq!((agent.node.state_dim(), agent.node.act_dim()), (6, 2));
-    let x = tensor(&states());
+    let x = tensor_of_rows(&states());
     let a = Tensor::from_vec(vec![0.5f32, 2.0, -1.0, 10.0, 0.0, 0.0, 3.0, -7.0], (4, 2), &Device::Cpu).unwrap();
     let times: Vec<Tensor> = (0..3).map(|k| Tensor::full(0.02f32 * k as f32, (4, 1), &Device::Cpu).unwrap()).collect();
     let mut policy = |_j: usize, _x: &Tensor| -> nlbac::Result<Tensor> { Ok(a.clone()) };
     let (xs, acts) = agent.rollout(&x, &a, &times, &mut policy).unwrap();
     assert_eq!((xs.len(), acts.len()), (4, 3));
     for j in 0..3 {
-        let pred = rows(&agent.node.predict(&xs[j].narrow(1, 0, 6).unwrap(), &a, &times[j]).unwrap());
-        let (cur, next) = (rows(&xs[j]), rows(&xs[j + 1]));
+        let pred = f32_rows(&agent.node.predict(&xs[j].narrow(1, 0, 6).unwrap(), &a, &times[j]).unwrap());
+        let (cur, next) = (f32_rows(&xs[j]), f32_rows(&xs[j + 1]));
         for r in 0..4 {
             assert_eq!(next[r].len(), 7);
             assert_eq!(&next[r][..6], &pred[r][..], "step {j} row {r}: the NODE's prediction");

@@ -3,7 +3,7 @@
 //! training run through the common entry points.
 
 mod common;
-use common::{column_f64, read_csv, train_options_on, TempDir};
+use common::{column_f64, f32_rows, read_csv, tensor_of_rows, train_options_on, TempDir};
 
 use candle_core::{Device, Tensor};
 use nlbac::algo::nlbac::switch::{Acting, BackupSwitch};
@@ -17,16 +17,8 @@ use nlbac::task::unicycle::env::{look_ahead, observation, HAZARDS};
 use nlbac::task::unicycle::nlbac::{StuckSwitch, StuckSwitchConfig, UnicycleParams, UnicycleStateMap};
 use nlbac::task::{BarrierSetParams, StateMap};
 
-fn rows(t: &Tensor) -> Vec<Vec<f32>> {
-    t.to_vec2::<f32>().unwrap()
-}
-
 fn states() -> Vec<[f64; 3]> {
     vec![[-2.5, -2.5, 0.0], [0.4, -0.2, 2.9], [1.2, 1.7, -3.05], [-1.0, 0.3, 7.0]]
-}
-
-fn tensor(v: &[[f64; 3]]) -> Tensor {
-    Tensor::from_vec(v.iter().flat_map(|r| r.iter().map(|&x| x as f32)).collect::<Vec<f32>>(), (v.len(), 3), &Device::Cpu).unwrap()
 }
 
 /// The per-task defaults are the README command's and the spec's.
@@ -48,14 +40,14 @@ fn resolved_defaults_are_the_readme_command() {
 #[test]
 fn the_state_map_matches_the_env() {
     let x = states();
-    let obs = rows(&UnicycleStateMap.state_to_obs(&tensor(&x)).unwrap());
+    let obs = f32_rows(&UnicycleStateMap.state_to_obs(&tensor_of_rows(&x)).unwrap());
     for (r, s) in x.iter().enumerate() {
         let want = observation(s);
         for j in 0..7 {
             assert!((obs[r][j] as f64 - want[j]).abs() < 1e-5, "row {r} entry {j}: {} vs {}", obs[r][j], want[j]);
         }
     }
-    let back = rows(&UnicycleStateMap.obs_to_state(&UnicycleStateMap.state_to_obs(&tensor(&x)).unwrap()).unwrap());
+    let back = f32_rows(&UnicycleStateMap.obs_to_state(&UnicycleStateMap.state_to_obs(&tensor_of_rows(&x)).unwrap()).unwrap());
     for (r, s) in x.iter().enumerate() {
         let wrapped = s[2].sin().atan2(s[2].cos());
         assert!((back[r][0] as f64 - s[0]).abs() < 1e-6 && (back[r][1] as f64 - s[1]).abs() < 1e-6);
@@ -73,7 +65,14 @@ fn constraints_follow_the_spec() {
     assert!(cs[..7].iter().all(|c| c.kind() == ConstraintKind::Safety && c.horizon() == 1));
     assert_eq!(cs[7].kind(), ConstraintKind::Stability);
     let (x0, x1) = (states(), states().iter().map(|s| [s[0] + 0.01, s[1] - 0.02, s[2] + 0.05]).collect::<Vec<_>>());
-    let batch = ConstraintBatch { states: vec![tensor(&x0), tensor(&x1)], actions: vec![], lyapunov_input: None, lyapunov: None, obs: None, state_map: None };
+    let batch = ConstraintBatch {
+        states: vec![tensor_of_rows(&x0), tensor_of_rows(&x1)],
+        actions: vec![],
+        lyapunov_input: None,
+        lyapunov: None,
+        obs: None,
+        state_map: None,
+    };
     let r_c = 1.05 * 0.5;
     let h = |s: &[f64; 3], o: [f64; 2]| {
         let p = look_ahead(s);

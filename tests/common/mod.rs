@@ -94,6 +94,17 @@ pub fn tensor_bytes(t: &Tensor) -> Vec<u8> {
     }
 }
 
+/// A `(B, N)` f32 tensor on the CPU from `B` rows of `N` f64 values.
+pub fn tensor_of_rows<const N: usize>(rows: &[[f64; N]]) -> Tensor {
+    let flat: Vec<f32> = rows.iter().flat_map(|r| r.iter().map(|&x| x as f32)).collect();
+    Tensor::from_vec(flat, (rows.len(), N), &candle_core::Device::Cpu).unwrap()
+}
+
+/// The rows of a 2-d f32 tensor.
+pub fn f32_rows(t: &Tensor) -> Vec<Vec<f32>> {
+    t.to_vec2::<f32>().unwrap()
+}
+
 /// name -> (dtype, shape, bytes) of every tensor of a checkpoint.
 pub fn checkpoint_bits(path: &Path) -> BTreeMap<String, (DType, Vec<usize>, Vec<u8>)> {
     let ck = checkpoint::load(path).unwrap_or_else(|e| panic!("load {}: {e}", path.display()));
