@@ -231,6 +231,7 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
         ("lac", "pvtol", 1487.5528335607507, 0.0),
         ("lac", "unicycle", -761.789264515541, 0.0),
         ("mbppo-lag", "unicycle", -57.42903660414173, 0.0),
+        ("nlbac", "pvtol", 1498.0491069756254, 6.0),
         ("nlbac", "unicycle", 694.2985464598937, 5.0),
         ("ppo-lag", "pvtol", -550.660356995989, 950.0),
         ("ppo-lag", "unicycle", 658.3676990774801, 0.0),
