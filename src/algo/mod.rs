@@ -55,6 +55,33 @@ pub trait TrainingRun {
     fn save(&self, dir: &Path) -> Result<()>;
 }
 
+/// `impl TrainingRun for $run` by delegation: `run_episode` and `save` call
+/// the type's inherent methods of those names, `episodes_done` and `seed`
+/// read its `episode` and `seed` fields. A generic run names its parameter's
+/// bound after the type: `impl_training_run!(OnPolicyRun<A> where A: ActorUpdate)`.
+macro_rules! impl_training_run {
+    ($run:ty $(where $param:ident: $bound:path)?) => {
+        impl$(<$param: $bound>)? $crate::algo::TrainingRun for $run {
+            fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> $crate::error::Result<$crate::algo::EpisodeRecord> {
+                <$run>::run_episode(self, on_step)
+            }
+
+            fn episodes_done(&self) -> u64 {
+                self.episode
+            }
+
+            fn seed(&self) -> u64 {
+                self.seed
+            }
+
+            fn save(&self, dir: &std::path::Path) -> $crate::error::Result<()> {
+                <$run>::save(self, dir)
+            }
+        }
+    };
+}
+pub(crate) use impl_training_run;
+
 /// Trained controllers acting in an environment (evaluation, `nlbac act`).
 pub trait Controller {
     /// Start of an episode.

@@ -65,7 +65,7 @@ use crate::algo::on_policy::buffer::RolloutBuffer;
 use crate::algo::on_policy::nets::{OnPolicyNets, ValueFit};
 use crate::algo::on_policy::run::{collect_episode, CHECKPOINT_FILE};
 use crate::algo::on_policy::{ActorUpdate, PpoLag};
-use crate::algo::{EpisodeRecord, TrainingRun};
+use crate::algo::EpisodeRecord;
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::{make_env, make_signals, Env, TransitionSignals};
 use crate::error::{NlbacError, Result};
@@ -436,20 +436,4 @@ impl MbppoLagRun {
     }
 }
 
-impl TrainingRun for MbppoLagRun {
-    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
-        MbppoLagRun::run_episode(self, on_step)
-    }
-
-    fn episodes_done(&self) -> u64 {
-        self.episode
-    }
-
-    fn seed(&self) -> u64 {
-        self.seed
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        MbppoLagRun::save(self, dir)
-    }
-}
+crate::algo::impl_training_run!(MbppoLagRun);

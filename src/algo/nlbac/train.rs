@@ -36,7 +36,7 @@ use super::persist::AgentState;
 use super::switch::{Acting, BackupSwitch};
 use super::trace::{LoopPosition, LoopTrace, StepEvent};
 use crate::algo::episode::{run_env_episode, EpisodeSteps};
-use crate::algo::{EpisodeRecord, TrainingRun};
+use crate::algo::EpisodeRecord;
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::Env;
@@ -561,20 +561,4 @@ impl EpisodeSteps for NlbacEpisode<'_> {
     }
 }
 
-impl TrainingRun for NlbacTrainer {
-    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
-        NlbacTrainer::run_episode(self, on_step)
-    }
-
-    fn episodes_done(&self) -> u64 {
-        self.episode
-    }
-
-    fn seed(&self) -> u64 {
-        self.seed
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        NlbacTrainer::save(self, dir)
-    }
-}
+crate::algo::impl_training_run!(NlbacTrainer);

@@ -46,7 +46,7 @@ use super::buffer::RolloutBuffer;
 use super::config::CostSignal;
 use super::nets::{OnPolicyNets, ValueFit};
 use crate::algo::episode::{run_env_episode, EpisodeSteps};
-use crate::algo::{EpisodeRecord, EpisodeTotals, TrainingRun};
+use crate::algo::{EpisodeRecord, EpisodeTotals};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::{Env, Step};
 use crate::error::{NlbacError, Result};
@@ -389,20 +389,4 @@ pub fn clip_action(raw: &[f32], low: &[f64], high: &[f64]) -> Vec<f64> {
     raw.iter().zip(low.iter().zip(high)).map(|(&a, (&lo, &hi))| (a as f64).clamp(lo, hi)).collect()
 }
 
-impl<A: ActorUpdate> TrainingRun for OnPolicyRun<A> {
-    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
-        OnPolicyRun::run_episode(self, on_step)
-    }
-
-    fn episodes_done(&self) -> u64 {
-        self.episode
-    }
-
-    fn seed(&self) -> u64 {
-        self.seed
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        OnPolicyRun::save(self, dir)
-    }
-}
+crate::algo::impl_training_run!(OnPolicyRun<A> where A: ActorUpdate);

@@ -313,23 +313,7 @@ impl<A: OffPolicyAgent> EpisodeSteps for OffPolicyEpisode<'_, A> {
     }
 }
 
-impl<A: OffPolicyAgent> TrainingRun for OffPolicyRun<A> {
-    fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
-        OffPolicyRun::run_episode(self, on_step)
-    }
-
-    fn episodes_done(&self) -> u64 {
-        self.episode
-    }
-
-    fn seed(&self) -> u64 {
-        self.seed
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        OffPolicyRun::save(self, dir)
-    }
-}
+crate::algo::impl_training_run!(OffPolicyRun<A> where A: OffPolicyAgent);
 
 /// `A`'s config from a resolved JSON value (validated).
 pub fn parse_config<A: OffPolicyAgent>(config: &Value) -> Result<A::Config> {
