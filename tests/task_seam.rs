@@ -235,6 +235,7 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
         ("nlbac", "unicycle", 694.2985464598937, 5.0),
         ("ppo-lag", "pvtol", -550.660356995989, 950.0),
         ("ppo-lag", "unicycle", 658.3676990774801, 0.0),
+        ("sac-rcbf", "pvtol", 1493.5786914366236, 0.0),
         ("sac-rcbf", "unicycle", -676.6597542631246, 0.0),
         ("trpo-lag", "pvtol", -775.0430822875004, 1064.0),
         ("trpo-lag", "unicycle", 528.4208766564227, 0.0),
