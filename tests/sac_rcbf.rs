@@ -4,7 +4,7 @@
 //! checkpoint rebuilds the safety layer for `eval`/`act`; typos are named.
 
 mod common;
-use common::{checkpoint_bits, column_f64, non_timing, read_csv, train_options, TempDir};
+use common::{checkpoint_bits, column_f64, f32_rows, non_timing, read_csv, train_options, TempDir};
 use std::path::Path;
 
 use nlbac::algo::registry::{load_controller, resolve_config, ALGOS};
@@ -193,7 +193,6 @@ fn planar_tasks_train_and_resume_bit_for_bit() {
 fn the_stored_action_is_the_filtered_or_the_nominal_one() {
     let dir = TempDir::new("stored_action");
     let memory = |out: &Path| candle_core::safetensors::load(out.join("memory.safetensors"), &candle_core::Device::Cpu).unwrap();
-    let rows = |m: &std::collections::HashMap<String, candle_core::Tensor>, name: &str| m[name].to_vec2::<f32>().unwrap();
     let mut stored = Vec::new();
     for kind in ["filtered", "policy"] {
         let cfg = dir.file(&format!("{kind}.json"), &TINY.replacen(r#""batch_size": 64"#, &format!(r#""stored_action": "{kind}", "batch_size": 512"#), 1));
@@ -203,8 +202,8 @@ fn the_stored_action_is_the_filtered_or_the_nominal_one() {
         stored.push((memory(&out), column_f64(&out.join("progress.csv"), "qp_interventions")[0]));
     }
     let ((filtered, interventions), (policy, _)) = (&stored[0], &stored[1]);
-    assert_eq!(rows(filtered, "memory.next_obs"), rows(policy, "memory.next_obs"), "the env receives the filtered action either way");
-    let (a_filtered, a_policy) = (rows(filtered, "memory.action"), rows(policy, "memory.action"));
+    assert_eq!(f32_rows(&filtered["memory.next_obs"]), f32_rows(&policy["memory.next_obs"]), "the env receives the filtered action either way");
+    let (a_filtered, a_policy) = (f32_rows(&filtered["memory.action"]), f32_rows(&policy["memory.action"]));
     let changed = a_filtered.iter().zip(&a_policy).filter(|(f, p)| f != p).count();
     assert!(changed > 0 && changed as f64 <= *interventions, "{changed} stored actions differ, {interventions} QP interventions");
 
