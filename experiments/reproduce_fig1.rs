@@ -33,14 +33,16 @@
 //! Every (method, seed) is an independent single-threaded child process
 //! (`RAYON_NUM_THREADS=1`) writing `DIR/<method>/s<seed>/`; complete runs are
 //! skipped and partial ones resumed from their last checkpoint. Each run
-//! directory gets a `run.json` with the command, the commit and its wall time.
+//! directory gets a `run.json` with the command, the commit, its wall time and
+//! its training segments (`segments.json`: the commit and numerics of each
+//! session that trained it).
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::Instant;
 
 use nlbac::algo::registry::ALGOS;
-use nlbac::cli::train::{run_train, TrainOptions};
+use nlbac::cli::train::{read_segments, run_train, TrainOptions};
 use nlbac::report::{method_color, plot_learning_curves, read_csv_columns, window_means, Series};
 use nlbac::{NlbacError, Result};
 use plotters::style::RGBColor;
@@ -233,13 +235,16 @@ fn worker(WorkerCli { env, method, seed, episodes, out, .. }: WorkerCli) -> Resu
     let info = json!({
         "command": format!("nlbac train --algo {} --env {env} --seed {seed} --episodes {episodes} --out {}{config_flag} --resume", opts.algo, out.display()),
         "launched_by": "cargo run --release --example reproduce_fig1",
-        "commit": std::env::var("NLBAC_COMMIT").unwrap_or_else(|_| nlbac::provenance::commit()),
+        "commit": nlbac::provenance::recorded_commit(),
         "episodes": episodes,
         "wall_seconds_total": wall,
         "wall_seconds_this_session": started.elapsed().as_secs_f64(),
         "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
         "machine": nlbac::provenance::machine(),
         "numerics": nlbac::provenance::Numerics::current(),
+        // Which commit and numerics trained which episodes, when the run was
+        // resumed across sessions (the fields above describe the last one).
+        "segments": read_segments(&out)?,
     });
     let text = serde_json::to_string_pretty(&info).map_err(|e| NlbacError::json("run.json", e))?;
     nlbac::util::write_atomic(&out.join("run.json"), text.as_bytes())

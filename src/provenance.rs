@@ -41,6 +41,13 @@ pub fn commit() -> String {
     }
 }
 
+/// The commit to record for this process's results: `NLBAC_COMMIT` when a
+/// launcher set it (`reproduce_fig1` runs its workers from a private copy of
+/// its executable and passes the commit that built it), else [`commit`].
+pub fn recorded_commit() -> String {
+    std::env::var("NLBAC_COMMIT").unwrap_or_else(|_| commit())
+}
+
 /// The CPU model (from `/proc/cpuinfo` on Linux, else the architecture).
 pub fn cpu_model() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
@@ -159,5 +166,35 @@ impl Numerics {
             parts.push(format!("threads {} -> {}", self.threads, other.threads));
         }
         (!parts.is_empty()).then(|| parts.join(", "))
+    }
+}
+
+/// One stretch of a training run made by one process: the episodes from
+/// `first_episode` up to the next segment's `first_episode` (or the end)
+/// were trained at `commit` with `numerics`.
+///
+/// A run resumed on another CPU kind, with other threads or at another
+/// commit has several segments, and only a run with one segment (or with
+/// segments of equal commit and [`Numerics::bit_relevant_difference`]-free
+/// numerics) is bit-identical to an uninterrupted one. `nlbac train` keeps
+/// them, in order, in the run directory's `segments.json`.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrainingSegment {
+    /// The first episode (0-based) this segment trained.
+    pub first_episode: u64,
+    /// The commit that trained it ([`recorded_commit`]); `None` for a
+    /// segment reconstructed when a run that predates `segments.json` was
+    /// resumed (then `numerics` are those of the checkpoint it resumed from,
+    /// and the segment may stand for several earlier processes).
+    pub commit: Option<String>,
+    /// The numerics it trained with; `None` only for a reconstructed segment
+    /// whose checkpoint predates the numerics record.
+    pub numerics: Option<Numerics>,
+}
+
+impl TrainingSegment {
+    /// The segment this process starts at episode `first_episode`.
+    pub fn current(first_episode: u64) -> Self {
+        TrainingSegment { first_episode, commit: Some(recorded_commit()), numerics: Some(Numerics::current()) }
     }
 }

@@ -327,6 +327,67 @@ fn resume_with_other_numerics_says_so() {
     assert_eq!(meta.numerics.map(|n| n.threads), Some(2), "the checkpoint records the numerics of its last writer");
 }
 
+/// `segments.json` says which process trained which episodes: a fresh run
+/// has one segment, a resume adds one from the checkpoint's episode, and a
+/// resume of a run made before segments were recorded reconstructs the first
+/// from the checkpoint's numerics.
+#[test]
+fn segments_record_each_process_that_trained_the_run() {
+    use nlbac::cli::train::{read_segments, SEGMENTS_FILE};
+    let dir = TempDir::new("segments");
+    let ck = train_tiny(&dir);
+    let out = ck.parent().unwrap();
+    let cfg = dir.path().join("tiny.json");
+    let first = read_segments(out).unwrap();
+    assert_eq!(first.len(), 1, "{first:?}");
+    assert_eq!(first[0].first_episode, 0);
+    assert_eq!(first[0].numerics.as_ref().map(|n| n.threads), Some(1));
+    assert!(first[0].commit.is_some());
+
+    let resume = |threads: &str, episodes: &str| {
+        let o = Command::new(BIN)
+            .args(["train", "--config", s(&cfg), "--episodes", episodes, "--seed", "2", "--out", s(out), "--resume", "--quiet"])
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    resume("2", "2");
+    let two = read_segments(out).unwrap();
+    assert_eq!(two.iter().map(|g| g.first_episode).collect::<Vec<_>>(), [0, 1]);
+    assert_eq!(two[0], first[0], "the first segment is kept as it was");
+    assert_eq!(two[1].numerics.as_ref().map(|n| n.threads), Some(2));
+    // Nothing left to train: no segment is added.
+    resume("1", "2");
+    assert_eq!(read_segments(out).unwrap(), two);
+
+    // A run from before segments.json: its first segment is rebuilt from the
+    // checkpoint (saved by the 2-thread process), with no commit.
+    std::fs::remove_file(out.join(SEGMENTS_FILE)).unwrap();
+    resume("1", "3");
+    let rebuilt = read_segments(out).unwrap();
+    assert_eq!(rebuilt.iter().map(|g| g.first_episode).collect::<Vec<_>>(), [0, 2]);
+    assert_eq!(rebuilt[0].commit, None);
+    assert_eq!(rebuilt[0].numerics.as_ref().map(|n| n.threads), Some(2));
+    assert_eq!(rebuilt[1].numerics.as_ref().map(|n| n.threads), Some(1));
+
+    // A segment at or after the checkpoint's episode (3) belonged to a
+    // process killed before its next save: the resume replaces it.
+    let mut killed = rebuilt.clone();
+    killed.push(nlbac::provenance::TrainingSegment { first_episode: 3, commit: Some("killed".into()), numerics: None });
+    std::fs::write(out.join(SEGMENTS_FILE), serde_json::to_string(&killed).unwrap()).unwrap();
+    resume("1", "4");
+    let replaced = read_segments(out).unwrap();
+    assert_eq!(replaced[..2], rebuilt[..]);
+    assert_eq!(replaced.iter().map(|g| g.first_episode).collect::<Vec<_>>(), [0, 2, 3]);
+    assert_ne!(replaced[2].commit.as_deref(), Some("killed"));
+
+    // A corrupt record is an error naming the file, and is left as it was.
+    std::fs::write(out.join(SEGMENTS_FILE), "[{").unwrap();
+    fails(&["train", "--config", s(&cfg), "--episodes", "5", "--seed", "2", "--out", s(out), "--resume", "--quiet"], &[SEGMENTS_FILE]);
+    assert_eq!(std::fs::read_to_string(out.join(SEGMENTS_FILE)).unwrap(), "[{");
+}
+
 /// A copy of the checkpoint `ck` with the first value of its first float
 /// tensor replaced by `value`.
 fn with_first_float(ck: &Path, value: f32) -> Vec<u8> {

@@ -201,7 +201,7 @@ fn the_checkpoint_records_the_switching_rule() {
 /// seam, all with the RNG state in the hex form of before rand_chacha's serde)
 /// loads and evaluates to the numbers the code before the refactor printed
 /// (`nlbac eval --checkpoint F --episodes 2 --seed 5` at e5fc524, on an AVX2
-/// machine; another CPU kind may differ in the last digits). The list is
+/// machine; on other numerics the rewards are checked to 1e-5, see below). The list is
 /// every file of `checkpoints/` (the benchmark's files on the other tasks,
 /// written later, are checked against `checkpoints/README.md`'s table); run checkpoints under
 /// `experiments/results*/<algo>/s<seed>/` (none is committed) load and
@@ -244,21 +244,33 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
     listed.extend(other_tasks.iter().map(|(algo, task, ..)| format!("{algo}__{task}__s0.safetensors")));
     listed.sort();
     assert_eq!(shipped, listed, "every file of checkpoints/ is checked");
+    // The numbers were printed with gemm's AVX2+FMA kernels and faer's AVX2
+    // ones (an AVX2 CPU). With those numerics they hold to 1e-9; with others
+    // (an AVX-512 CPU rounds its products differently) the rewards of these
+    // closed-loop episodes move in the 8th-10th digit (at most 6e-7 relative,
+    // SAC-RCBF on Unicycle, seen on an AVX-512 AMD EPYC), so 1e-5 there. The
+    // violation counts hold exactly on both.
+    let numerics = nlbac::provenance::Numerics::current();
+    let recorded_numerics = numerics.gemm_kernels == "fma" && numerics.linalg_kernels == "avx2+fma";
+    let rel_tol = if recorded_numerics { 1e-9 } else { 1e-5 };
+    let mut off = Vec::new();
+    let mut check = |name: String, path: &Path, episodes: u64, reward_mean: f64, violations_mean: f64| {
+        let s = evaluate(path, episodes, 5, false, &mut std::io::sink()).unwrap()["summary"].clone();
+        let (r, v) = (s["reward_mean"].as_f64().unwrap(), s["violations_mean"].as_f64().unwrap());
+        if (r - reward_mean).abs() > rel_tol * reward_mean.abs().max(1.0) || v != violations_mean {
+            off.push(format!("{name}: reward {r} vs {reward_mean}, violations {v} vs {violations_mean}"));
+        }
+    };
     for (algo, task, reward_mean, violations_mean) in other_tasks {
         let path = root().join(format!("checkpoints/{algo}__{task}__s0.safetensors"));
-        let s = evaluate(&path, 1, 5, false, &mut std::io::sink()).unwrap()["summary"].clone();
-        let r = s["reward_mean"].as_f64().unwrap();
-        assert!((r - reward_mean).abs() <= 1e-9 * reward_mean.abs().max(1.0), "{algo} on {task}: reward {r} vs {reward_mean}");
-        assert_eq!(s["violations_mean"].as_f64().unwrap(), violations_mean, "{algo} on {task}");
+        check(format!("{algo} on {task}"), &path, 1, reward_mean, violations_mean);
     }
     for (algo, reward_mean, violations_mean) in expected {
         let path = root().join(format!("checkpoints/{algo}__car-following__s0.safetensors"));
         assert!(checkpoint::load(&path).unwrap().meta.state["rng"]["seed"].is_string(), "{algo}: the old RNG form");
-        let s = evaluate(&path, 2, 5, false, &mut std::io::sink()).unwrap()["summary"].clone();
-        let r = s["reward_mean"].as_f64().unwrap();
-        assert!((r - reward_mean).abs() <= 1e-9 * reward_mean.abs().max(1.0), "{algo}: reward {r} vs {reward_mean}");
-        assert_eq!(s["violations_mean"].as_f64().unwrap(), violations_mean, "{algo}");
+        check(algo.to_string(), &path, 2, reward_mean, violations_mean);
     }
+    assert!(off.is_empty(), "off by more than {rel_tol:e} (relative) with {numerics:?}: {off:#?}");
     for results in std::fs::read_dir(root().join("experiments")).unwrap().map(|e| e.unwrap().path()) {
         if !results.file_name().unwrap().to_string_lossy().starts_with("results") || !results.is_dir() {
             continue;

@@ -2,7 +2,9 @@
 //!
 //! The directory holds `config.json` (the resolved config), `progress.csv`
 //! (one row per episode), `checkpoint.safetensors` (every `checkpoint_every`
-//! episodes and at the end, atomically) and the two memory side files. An
+//! episodes and at the end, atomically), the two memory side files and
+//! `segments.json` (which commit and numerics trained which episodes,
+//! [`TrainingSegment`]; one entry per process that trained). An
 //! existing directory is refused unless `--resume` (continue from the last
 //! checkpoint; rows logged after it are dropped and re-run) or `--force`
 //! (start over) is given. `--resume` on a directory without a checkpoint
@@ -21,7 +23,7 @@ use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE};
 use crate::algo::registry::{migrate_saved_config, resolve_config, resume_run, start_run};
 use crate::env::make_env;
 use crate::error::{NlbacError, Result};
-use crate::provenance::Numerics;
+use crate::provenance::{Numerics, TrainingSegment};
 use crate::record::CsvLog;
 use crate::run_dir::RunDir;
 use crate::util::write_atomic;
@@ -61,8 +63,39 @@ pub fn load_config(env: &str, path: Option<&std::path::Path>) -> Result<crate::a
     crate::algo::nlbac::NlbacConfig::from_value(&value, "nlbac config")
 }
 
+/// The run directory's record of its training segments ([`TrainingSegment`],
+/// a JSON array in episode order).
+pub const SEGMENTS_FILE: &str = "segments.json";
+
 /// The files of a run directory (`--force` removes them).
-const RUN_FILES: [&str; 5] = ["config.json", "progress.csv", CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE];
+const RUN_FILES: [&str; 6] = ["config.json", "progress.csv", CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE, SEGMENTS_FILE];
+
+/// The training segments recorded in the run directory `out` (empty when it
+/// has no `segments.json`).
+pub fn read_segments(out: &std::path::Path) -> Result<Vec<TrainingSegment>> {
+    let path = out.join(SEGMENTS_FILE);
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| NlbacError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| NlbacError::json(path.display().to_string(), e))
+}
+
+/// Record in `out/segments.json` that this process trains from episode
+/// `first_episode` on. Segments at or after it belonged to processes whose
+/// episodes the resume dropped, and go. A run resumed before segments were
+/// recorded gets a reconstructed first segment from episode 0 with the
+/// numerics of the checkpoint it resumes from (`saved_numerics`).
+fn record_segment(out: &std::path::Path, first_episode: u64, saved_numerics: Option<Numerics>) -> Result<()> {
+    let mut segments = read_segments(out)?;
+    if segments.is_empty() && first_episode > 0 {
+        segments.push(TrainingSegment { first_episode: 0, commit: None, numerics: saved_numerics });
+    }
+    segments.retain(|s| s.first_episode < first_episode);
+    segments.push(TrainingSegment::current(first_episode));
+    let text = serde_json::to_string_pretty(&segments).map_err(|e| NlbacError::json(SEGMENTS_FILE, e))?;
+    write_atomic(&out.join(SEGMENTS_FILE), text.as_bytes())
+}
 
 /// Run (or continue) a training run; returns the number of episodes done.
 pub fn run_train(opts: &TrainOptions) -> Result<u64> {
@@ -76,8 +109,10 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
     let csv_path = out.join("progress.csv");
     let config_path = out.join("config.json");
 
+    let mut saved_numerics = None;
     let mut trainer = if has_run && opts.resume && out.join(CHECKPOINT_FILE).exists() {
         let meta = crate::checkpoint::read_metadata_only(&out.join(CHECKPOINT_FILE))?;
+        saved_numerics = meta.numerics.clone();
         if let Some(diff) = meta.numerics.as_ref().and_then(|saved| saved.bit_relevant_difference(&Numerics::current())) {
             eprintln!("note: {} was saved with other numerics ({diff}); the resumed run will not be bit-identical to an uninterrupted one", out.display());
         }
@@ -137,6 +172,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
         }
         return Ok(trainer.episodes_done());
     }
+    record_segment(out, trainer.episodes_done(), saved_numerics)?;
     let mut csv = CsvLog::open(&csv_path)?;
     let max_steps = make_env(&opts.env)?.spec().max_steps as u64;
     let bar = if opts.progress {
