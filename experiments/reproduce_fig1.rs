@@ -42,7 +42,8 @@ use std::process::{Child, Command};
 use std::time::Instant;
 
 use nlbac::algo::registry::ALGOS;
-use nlbac::cli::train::{read_segments, run_train, TrainOptions};
+use nlbac::cli::train::{run_train, TrainOptions};
+use nlbac::provenance::read_segments;
 use nlbac::report::{method_color, plot_learning_curves, read_csv_columns, window_means, Series};
 use nlbac::{NlbacError, Result};
 use plotters::style::RGBColor;

@@ -198,3 +198,18 @@ impl TrainingSegment {
         TrainingSegment { first_episode, commit: Some(recorded_commit()), numerics: Some(Numerics::current()) }
     }
 }
+
+/// The run directory's record of its training segments ([`TrainingSegment`],
+/// a JSON array in episode order), written by `nlbac train`.
+pub const SEGMENTS_FILE: &str = "segments.json";
+
+/// The training segments recorded in the run directory `run_dir` (empty
+/// when it has no [`SEGMENTS_FILE`]); a malformed file is an error naming it.
+pub fn read_segments(run_dir: &std::path::Path) -> crate::error::Result<Vec<TrainingSegment>> {
+    let path = run_dir.join(SEGMENTS_FILE);
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| crate::error::NlbacError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| crate::error::NlbacError::json(path.display().to_string(), e))
+}

@@ -65,3 +65,54 @@ fn the_tables_count_complete_seeds_and_a_tampered_file_is_caught() {
     std::fs::write(&csv, std::fs::read_to_string(&csv).unwrap().replacen(",1,1,", ",1,0,", 1)).unwrap();
     assert!(check_benchmark(&report, &root).is_err(), "a changed CSV went unnoticed");
 }
+
+/// The CPU kinds of a run come from its `segments.json` (in training order),
+/// else from `run.json`'s numerics or, in the oldest files, its `machine`;
+/// the table names them per seed, and a corrupt record is an error.
+#[test]
+fn cpu_kinds_follow_the_segments_then_run_json() {
+    use nlbac::benchmark::cpu_kinds;
+    let dir = TempDir::new("bench_cpu");
+    let run = |name: &str| {
+        let d = dir.path().join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    };
+    let numerics = |linalg: &str| format!(r#"{{"cpu":"AMD EPYC","gemm_kernels":"fma","linalg_kernels":"{linalg}","threads":1}}"#);
+    let resumed = run("resumed");
+    let segments = format!(
+        r#"[{{"first_episode":0,"commit":null,"numerics":{}}},{{"first_episode":30,"commit":"a","numerics":{}}},{{"first_episode":60,"commit":"b","numerics":{}}}]"#,
+        numerics("avx2+fma"),
+        numerics("avx512"),
+        numerics("avx512")
+    );
+    std::fs::write(resumed.join("segments.json"), segments).unwrap();
+    // segments.json wins over run.json, which describes only the last process.
+    std::fs::write(resumed.join("run.json"), format!(r#"{{"numerics":{}}}"#, numerics("avx512"))).unwrap();
+    assert_eq!(cpu_kinds(&resumed).unwrap(), "AVX2, then AVX-512");
+    let plain = run("plain");
+    std::fs::write(plain.join("run.json"), format!(r#"{{"numerics":{}}}"#, numerics("avx2+fma"))).unwrap();
+    assert_eq!(cpu_kinds(&plain).unwrap(), "AVX2");
+    let old = run("old");
+    std::fs::write(old.join("run.json"), r#"{"machine":"AMD EPYC (avx512f), 2 logical cores"}"#).unwrap();
+    assert_eq!(cpu_kinds(&old).unwrap(), "AVX-512");
+    assert_eq!(cpu_kinds(&run("none")).unwrap(), "unrecorded");
+    std::fs::write(run("corrupt").join("segments.json"), "[").unwrap();
+    let err = cpu_kinds(&dir.path().join("corrupt")).unwrap_err().to_string();
+    assert!(err.contains("segments.json") && !err.contains('\n'), "{err}");
+
+    // In the table: one line per task, seeds grouped by kind.
+    let root = dir.path().join("experiments");
+    for (seed, linalg) in [(0u64, "avx2+fma"), (1, "avx512")] {
+        let d = root.join("results_unicycle/lac").join(format!("s{seed}"));
+        std::fs::create_dir_all(&d).unwrap();
+        let mut csv = String::from("episode,reward,violations,reached,wall_seconds\n");
+        for e in 0..200 {
+            csv.push_str(&format!("{e},1.0,0,0,{}\n", e + 1));
+        }
+        std::fs::write(d.join("progress.csv"), csv).unwrap();
+        std::fs::write(d.join("run.json"), format!(r#"{{"numerics":{}}}"#, numerics(linalg))).unwrap();
+    }
+    let block = render(&root).unwrap();
+    assert!(block.contains("wall times compare only within one kind): AVX-512: lac 1. AVX2: lac 0.\n"), "{block}");
+}

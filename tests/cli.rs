@@ -333,7 +333,7 @@ fn resume_with_other_numerics_says_so() {
 /// from the checkpoint's numerics.
 #[test]
 fn segments_record_each_process_that_trained_the_run() {
-    use nlbac::cli::train::{read_segments, SEGMENTS_FILE};
+    use nlbac::provenance::{read_segments, SEGMENTS_FILE};
     let dir = TempDir::new("segments");
     let ck = train_tiny(&dir);
     let out = ck.parent().unwrap();

@@ -23,7 +23,7 @@ use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE};
 use crate::algo::registry::{migrate_saved_config, resolve_config, resume_run, start_run};
 use crate::env::make_env;
 use crate::error::{NlbacError, Result};
-use crate::provenance::{Numerics, TrainingSegment};
+use crate::provenance::{read_segments, Numerics, TrainingSegment, SEGMENTS_FILE};
 use crate::record::CsvLog;
 use crate::run_dir::RunDir;
 use crate::util::write_atomic;
@@ -63,23 +63,8 @@ pub fn load_config(env: &str, path: Option<&std::path::Path>) -> Result<crate::a
     crate::algo::nlbac::NlbacConfig::from_value(&value, "nlbac config")
 }
 
-/// The run directory's record of its training segments ([`TrainingSegment`],
-/// a JSON array in episode order).
-pub const SEGMENTS_FILE: &str = "segments.json";
-
 /// The files of a run directory (`--force` removes them).
 const RUN_FILES: [&str; 6] = ["config.json", "progress.csv", CHECKPOINT_FILE, MEMORY_FILE, NODE_MEMORY_FILE, SEGMENTS_FILE];
-
-/// The training segments recorded in the run directory `out` (empty when it
-/// has no `segments.json`).
-pub fn read_segments(out: &std::path::Path) -> Result<Vec<TrainingSegment>> {
-    let path = out.join(SEGMENTS_FILE);
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
-    let text = std::fs::read_to_string(&path).map_err(|e| NlbacError::io(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| NlbacError::json(path.display().to_string(), e))
-}
 
 /// Record in `out/segments.json` that this process trains from episode
 /// `first_episode` on. Segments at or after it belonged to processes whose
