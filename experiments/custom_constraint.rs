@@ -123,11 +123,13 @@ fn run(label: &str, v_max: Option<f64>, limit: f64, seed: u64, episodes: u64, ev
         eval_episodes,
         1000 + seed,
         false,
-        &mut |step| {
+        &mut |view| {
+            let step = view.step;
             c.eval_steps += 1;
             c.eval_over += (step.state[7] > limit) as u64;
             c.eval_max_v4 = c.eval_max_v4.max(step.state[7]);
             c.eval_reward += step.reward;
+            Ok(())
         },
         &mut |_| Ok(()),
     )?;

@@ -261,10 +261,11 @@ fn evaluate(checkpoint: &Path, episodes: u64) -> Result<(f64, f64, f64)> {
         episodes,
         7,
         false,
-        &mut |step| {
-            if step.done {
-                final_distance += (step.state[0] - TARGET).abs();
+        &mut |view| {
+            if view.step.done {
+                final_distance += (view.step.state[0] - TARGET).abs();
             }
+            Ok(())
         },
         &mut |_| Ok(()),
     )?;

@@ -445,3 +445,30 @@ fn eval_writes_each_episode_as_it_ends() {
     assert_eq!(summary["summary"]["episodes"], 3);
     assert_eq!(log.lines_at_flush, vec![1, 2, 3], "one line flushed per finished episode");
 }
+
+/// `eval --trace FILE` writes one JSON line per step whose sums are the
+/// episode lines' totals; an unwritable trace path is a one-line error.
+#[test]
+fn eval_trace_has_one_line_per_step_summing_to_the_episode_totals() {
+    let dir = TempDir::new("eval_trace");
+    let ck = "checkpoints/lac__car-following__s0.safetensors";
+    let trace = dir.path().join("trace.jsonl");
+    let o = run(&["eval", "--checkpoint", ck, "--episodes", "2", "--seed", "5", "--trace", s(&trace)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let episodes: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let steps: Vec<serde_json::Value> = std::fs::read_to_string(&trace).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    for e in 0..2u64 {
+        let mine: Vec<&serde_json::Value> = steps.iter().filter(|v| v["episode"] == e).collect();
+        assert!(!mine.is_empty());
+        assert!(mine.iter().enumerate().all(|(i, v)| v["step"] == i as u64), "steps counted from 0");
+        assert_eq!(mine.iter().filter(|v| v["done"] == true).count(), 1, "one done step, the last");
+        assert_eq!(mine.last().unwrap()["done"], true);
+        let reward: f64 = mine.iter().map(|v| v["reward"].as_f64().unwrap()).sum();
+        let violations: u64 = mine.iter().map(|v| v["violations"].as_u64().unwrap()).sum();
+        assert!((reward - episodes[e as usize]["reward"].as_f64().unwrap()).abs() < 1e-9, "episode {e}: {reward}");
+        assert_eq!(violations, episodes[e as usize]["violations"].as_u64().unwrap());
+        assert_eq!(mine[0]["action"].as_array().unwrap().len(), 1, "car following has one action");
+    }
+    assert!(steps.iter().any(|v| v["violations"].as_u64().unwrap() > 0), "LAC's car-following checkpoint violates (4 per 2 episodes)");
+    fails(&["eval", "--checkpoint", ck, "--episodes", "1", "--trace", s(dir.path())], &[s(dir.path())]);
+}

@@ -46,16 +46,45 @@ pub fn act(path: &Path, obs: &[f64]) -> Result<Vec<f64>> {
     controller.act(obs, false, &mut seeded(0))
 }
 
+/// One evaluation step as [`run_episodes`] shows it to its `on_step` hook.
+#[derive(Clone, Copy, Debug)]
+pub struct StepView<'a> {
+    /// Episode index.
+    pub episode: u64,
+    /// Step index within the episode (0-based).
+    pub index: usize,
+    /// The action applied (the backup's when it acted), in the env's units.
+    pub action: &'a [f64],
+    /// Whether the backup controller chose this action.
+    pub by_backup: bool,
+    /// What the environment returned.
+    pub step: &'a Step,
+}
+
+impl StepView<'_> {
+    /// The step as one JSON object: episode, step, action, the post-step
+    /// state, reward, violations, safety cost, reached, backup and done
+    /// (what `nlbac eval --trace` writes per line).
+    pub fn to_json(&self) -> serde_json::Value {
+        let s = self.step;
+        json!({
+            "episode": self.episode, "step": self.index, "action": self.action, "state": s.state,
+            "reward": s.reward, "violations": s.violations, "safety_cost": s.safety_cost,
+            "reached": s.reached, "backup": self.by_backup, "done": s.done || s.terminated,
+        })
+    }
+}
+
 /// Run `episodes` episodes of `controller` from env resets seeded by `seed`;
-/// `on_step` sees every step (for custom metrics), `on_episode` each
-/// episode's totals as soon as it ends (to stream a long evaluation).
+/// `on_step` sees every step (for custom metrics or a trace), `on_episode`
+/// each episode's totals as soon as it ends (to stream a long evaluation).
 pub fn run_episodes(
     controller: &mut dyn Controller,
     env: &mut dyn Env,
     episodes: u64,
     seed: u64,
     stochastic: bool,
-    on_step: &mut dyn FnMut(&Step),
+    on_step: &mut dyn FnMut(&StepView) -> Result<()>,
     on_episode: &mut dyn FnMut(&EpisodeTotals) -> Result<()>,
 ) -> Result<Vec<EpisodeTotals>> {
     let mut rng = seeded(seed);
@@ -64,15 +93,17 @@ pub fn run_episodes(
         controller.reset();
         let mut obs = env.reset(&mut rng)?;
         let mut tot = EpisodeTotals { episode, reward: 0.0, violations: 0, safety_cost: 0.0, reached: 0, backup_steps: 0 };
-        loop {
+        for index in 0.. {
+            let backup_before = controller.backup_steps();
             let a = controller.act(&obs, stochastic, &mut rng)?;
+            let by_backup = controller.backup_steps() > backup_before;
             let step = env.step(&a)?;
             tot.reward += step.reward;
             tot.violations += step.violations as u64;
             tot.safety_cost += step.safety_cost;
             tot.reached += step.reached as u64;
             controller.observe(&step);
-            on_step(&step);
+            on_step(&StepView { episode, index, action: &a, by_backup, step: &step })?;
             obs = step.obs;
             if step.done || step.terminated {
                 break;
@@ -88,12 +119,35 @@ pub fn run_episodes(
 /// Evaluate a checkpoint: one JSON line per episode to `out`, written and
 /// flushed as each episode ends, and the summary object returned.
 pub fn evaluate(path: &Path, episodes: u64, seed: u64, stochastic: bool, out: &mut dyn std::io::Write) -> Result<serde_json::Value> {
+    evaluate_traced(path, episodes, seed, stochastic, out, None)
+}
+
+/// [`evaluate`], with every step also written to `trace` as one JSON line
+/// ([`StepView::to_json`]) when given (`nlbac eval --trace FILE`: which step
+/// violated what, where the backup acted).
+pub fn evaluate_traced(
+    path: &Path,
+    episodes: u64,
+    seed: u64,
+    stochastic: bool,
+    out: &mut dyn std::io::Write,
+    mut trace: Option<(&Path, &mut dyn std::io::Write)>,
+) -> Result<serde_json::Value> {
     let (mut controller, mut env) = load_controller(path)?;
     let mut write_line = |t: &EpisodeTotals| -> Result<()> {
         let line = serde_json::to_string(t).map_err(|e| NlbacError::json("episode", e))?;
         writeln!(out, "{line}").and_then(|()| out.flush()).map_err(|e| NlbacError::io("<stdout>", e))
     };
-    let totals = run_episodes(controller.as_mut(), env.as_mut(), episodes, seed, stochastic, &mut |_| {}, &mut write_line)?;
+    let mut write_step = |view: &StepView| -> Result<()> {
+        match trace.as_mut() {
+            Some((name, w)) => writeln!(w, "{}", view.to_json()).map_err(|e| NlbacError::io(*name, e)),
+            None => Ok(()),
+        }
+    };
+    let totals = run_episodes(controller.as_mut(), env.as_mut(), episodes, seed, stochastic, &mut write_step, &mut write_line)?;
+    if let Some((name, w)) = trace {
+        w.flush().map_err(|e| NlbacError::io(name, e))?;
+    }
     let stats = |v: Vec<f64>| {
         let n = v.len().max(1) as f64;
         let m = v.iter().sum::<f64>() / n;

@@ -97,6 +97,11 @@ enum Command {
         /// Sample actions instead of using the deterministic mean action.
         #[arg(long)]
         stochastic: bool,
+        /// Also write every step as one JSON line to this file (episode,
+        /// step, action, state, reward, violations, safety cost, reached,
+        /// backup, done).
+        #[arg(long)]
+        trace: Option<PathBuf>,
     },
     /// Print the deterministic primary action for one observation.
     Act {
@@ -212,8 +217,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let done = train::run_train(&opts)?;
             eprintln!("{} episodes done in {}", done, dir.display());
         }
-        Command::Eval { checkpoint, episodes, seed, stochastic } => {
-            let summary = eval::evaluate(&checkpoint, episodes, seed, stochastic, &mut out)?;
+        Command::Eval { checkpoint, episodes, seed, stochastic, trace } => {
+            let summary = match &trace {
+                Some(path) => {
+                    let file = std::fs::File::create(path).map_err(|e| NlbacError::io(path, e))?;
+                    let mut writer = std::io::BufWriter::new(file);
+                    eval::evaluate_traced(&checkpoint, episodes, seed, stochastic, &mut out, Some((path, &mut writer)))?
+                }
+                None => eval::evaluate(&checkpoint, episodes, seed, stochastic, &mut out)?,
+            };
             writeln!(out, "{summary}").map_err(io)?;
         }
         Command::Act { checkpoint, obs } => {
