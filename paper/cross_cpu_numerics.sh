@@ -15,9 +15,15 @@
 # faer, which follows the CPU; products with an inner dimension above 512
 # are blocked by the L1 cache gemm detects).
 #
+# gemm also blocks products longer than 512 by the L1 data cache it reads
+# from /sys/devices/system/cpu/*/cache (src/provenance.rs). EMULATE_L1D=SIZE:WAYS
+# (e.g. 32K:8, an AVX2 EPYC's) runs both trainings in a private mount
+# namespace where that directory shows this L1d instead of the real one
+# (needs root, for unshare and mount).
+#
 # Usage: paper/cross_cpu_numerics.sh [DEFAULT_BIN PORTABLE_BIN]
 #   (default: builds both, into target/ and target/portable/)
-# Environment: RUNS="task:method:seed:K ..." (default below).
+# Environment: RUNS="task:method:seed:K ..." (default below), EMULATE_L1D.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -eq 2 ]; then
@@ -30,6 +36,24 @@ fi
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 export RAYON_NUM_THREADS=1
+launch=()
+if [ -n "${EMULATE_L1D:-}" ]; then
+  IFS=: read -r l1d_size l1d_ways <<< "$EMULATE_L1D"
+  [ -n "$l1d_size" ] && [ -n "$l1d_ways" ] || { echo "error: EMULATE_L1D must be SIZE:WAYS, e.g. 32K:8" >&2; exit 2; }
+  fake=$work/cpu
+  for cache in /sys/devices/system/cpu/cpu[0-9]*/cache/index*; do
+    copy=$fake/${cache#/sys/devices/system/cpu/}
+    mkdir -p "$copy"
+    for f in "$cache"/*; do [ -f "$f" ] && cat "$f" > "$copy/$(basename "$f")" 2>/dev/null || true; done
+    if [ "$(cat "$cache/level")" = 1 ] && [ "$(cat "$cache/type")" != Instruction ]; then
+      echo "$l1d_size" > "$copy/size"
+      echo "$l1d_ways" > "$copy/ways_of_associativity"
+    fi
+  done
+  unshare -m true 2>/dev/null || { echo "error: EMULATE_L1D needs unshare -m (root)" >&2; exit 2; }
+  launch=(unshare -m bash -c 'mount --bind "$0" /sys/devices/system/cpu && exec "$@"' "$fake")
+  echo "emulated L1d for gemm: $l1d_size, $l1d_ways-way"
+fi
 runs=${RUNS:-"unicycle:lac:0:30 unicycle:nlbac:3:20 unicycle:ppo-lag:0:20 pvtol:cpo:0:10 unicycle:mbppo-lag:0:20 unicycle:sac-rcbf:0:5"}
 echo "this machine: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(grep -o -m1 'avx512f' /proc/cpuinfo || echo 'no avx512f')"
 for spec in $runs; do
@@ -38,7 +62,7 @@ for spec in $runs; do
   env=$task
   for build in default portable; do
     bin_var=${build}_bin
-    "${!bin_var}" train --algo "$method" --env "$env" --seed "$seed" --episodes "$k" --config "$committed/config.json" \
+    "${launch[@]}" "${!bin_var}" train --algo "$method" --env "$env" --seed "$seed" --episodes "$k" --config "$committed/config.json" \
       --out "$work/$task.$method.$build" --quiet 2> "$work/$task.$method.$build.log"
   done
   python3 - "$committed" "$work/$task.$method.default" "$work/$task.$method.portable" "$k" <<'PY'
@@ -49,8 +73,10 @@ def rows(run):
     cols = [c for c in r[0] if "second" not in c]  # wall_seconds, updates_per_second: timing
     return cols, [[row[c] for c in cols] for row in r]
 def kind(numerics):
-    return {"avx512": "AVX-512", "avx2+fma": "AVX2"}.get((numerics or {}).get("linalg_kernels"), "unrecorded") + \
-        f" (gemm {(numerics or {}).get('gemm_kernels', '?')})"
+    n = numerics or {}
+    l1d = f", L1d {n['l1d_cache']}" if n.get("l1d_cache") else ""
+    return {"avx512": "AVX-512", "avx2+fma": "AVX2"}.get(n.get("linalg_kernels"), "unrecorded") + \
+        f" (gemm {n.get('gemm_kernels', '?')}{l1d})"
 def checkpoint_numerics(run):
     raw = open(f"{run}/checkpoint.safetensors", "rb").read()
     n = struct.unpack("<Q", raw[:8])[0]

@@ -18,11 +18,17 @@
 //!   has it, whatever the build; faer 0.22 offers no switch, so SAC-RCBF runs
 //!   stay tied to the vector width.
 //!
-//! Within one kernel family, products whose inner dimension is at most 512
-//! (gemm's smallest k-block) sum in the same order on every CPU; longer ones
-//! (the on-policy methods' full-batch gradients) are blocked by the L1-cache
-//! geometry gemm detects, so CPUs with other L1 caches may still round them
-//! differently.
+//! - **the L1 data cache** ([`l1d_cache`]): gemm sums a product's inner
+//!   dimension in blocks whose length it derives from the L1d size,
+//!   associativity and line length it reads from
+//!   `/sys/devices/system/cpu/*/cache`. Products whose inner dimension is at
+//!   most 512 (gemm's smallest block) sum in the same order everywhere; longer
+//!   ones do not. With the AVX2+FMA f32 kernels the block is 512 on a 32 KiB
+//!   8-way L1d and 1024 on a 48 KiB 12-way one. NLBAC's neural-ODE fits are
+//!   such products, so NLBAC runs follow the L1d as well as the kernels
+//!   (`paper/cross_cpu_numerics.md`: the portable build on a 48 KiB 12-way
+//!   AVX-512 EPYC reproduces an AVX2 machine's NLBAC rows only when the
+//!   32 KiB 8-way geometry is presented to gemm).
 
 use std::process::Command;
 
@@ -61,6 +67,23 @@ pub fn cpu_model() -> String {
 pub fn machine() -> String {
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     format!("{} ({}), {cores} logical cores", cpu_model(), vector_extension())
+}
+
+/// The level-1 data cache as gemm reads it (the first level-1 `Data` or
+/// `Unified` cache of `/sys/devices/system/cpu/cpu0/cache`), e.g.
+/// `"48K, 12-way, 64 B lines"`; `None` where that directory is missing or
+/// unreadable (other systems, sandboxes).
+pub fn l1d_cache() -> Option<String> {
+    let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
+    let mut indices: Vec<_> = std::fs::read_dir(dir).ok()?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    indices.sort();
+    indices.into_iter().find_map(|index| {
+        let read = |name: &str| std::fs::read_to_string(index.join(name)).ok().map(|v| v.trim().to_string());
+        if read("level")? != "1" || !matches!(read("type")?.as_str(), "Data" | "Unified") {
+            return None;
+        }
+        Some(format!("{}, {}-way, {} B lines", read("size")?, read("ways_of_associativity")?, read("coherency_line_size")?))
+    })
 }
 
 /// The x86 vector features the kernel choices below depend on.
@@ -138,6 +161,10 @@ pub struct Numerics {
     /// Threads of Candle's CPU ops (`RAYON_NUM_THREADS`, else the logical
     /// core count).
     pub threads: usize,
+    /// The L1 data cache gemm blocks long products by ([`l1d_cache`]);
+    /// `None` in records written before it was kept, or where it cannot be read.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub l1d_cache: Option<String>,
 }
 
 impl Numerics {
@@ -148,12 +175,14 @@ impl Numerics {
             gemm_kernels: gemm_kernels().to_string(),
             linalg_kernels: linalg_kernels().to_string(),
             threads: candle_core::utils::get_num_threads(),
+            l1d_cache: l1d_cache(),
         }
     }
 
     /// What differs from `other` that can change the bits (the kernel
-    /// families and the threads; the CPU name alone does not), as
-    /// `"gemm avx512f -> fma"` parts joined by `", "`; `None` when nothing does.
+    /// families, the threads and, where both records have it, the L1d; the
+    /// CPU name alone does not), as `"gemm avx512f -> fma"` parts joined by
+    /// `", "`; `None` when nothing does.
     pub fn bit_relevant_difference(&self, other: &Numerics) -> Option<String> {
         let mut parts = Vec::new();
         if self.gemm_kernels != other.gemm_kernels {
@@ -164,6 +193,11 @@ impl Numerics {
         }
         if self.threads != other.threads {
             parts.push(format!("threads {} -> {}", self.threads, other.threads));
+        }
+        if let (Some(a), Some(b)) = (&self.l1d_cache, &other.l1d_cache) {
+            if a != b {
+                parts.push(format!("L1d {a} -> {b}"));
+            }
         }
         (!parts.is_empty()).then(|| parts.join(", "))
     }

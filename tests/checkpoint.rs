@@ -760,3 +760,28 @@ fn every_supported_dtype_round_trips_and_others_are_refused() {
     let msg = checkpoint::load(&foreign).unwrap_err().to_string();
     assert_contains(&msg, &["bf16.safetensors", "`w`", "unsupported dtype BF16"]);
 }
+
+/// The numerics name what can change the bits: the kernel families, the
+/// threads and the L1d (where both records have it), not the CPU's name; a
+/// record written before the L1d was kept reads with none.
+#[test]
+fn numerics_differences_name_kernels_threads_and_the_l1d() {
+    use nlbac::provenance::Numerics;
+    let old: Numerics = serde_json::from_str(r#"{"cpu":"AMD EPYC","gemm_kernels":"fma","linalg_kernels":"avx2+fma","threads":1}"#).unwrap();
+    assert_eq!(old.l1d_cache, None);
+    let mut zen3 = old.clone();
+    zen3.l1d_cache = Some("32K, 8-way, 64 B lines".into());
+    assert_eq!(old.bit_relevant_difference(&zen3), None, "an old record has no L1d to compare");
+    let mut zen5 = zen3.clone();
+    zen5.l1d_cache = Some("48K, 12-way, 64 B lines".into());
+    zen5.cpu = "another name".into();
+    assert_eq!(zen3.bit_relevant_difference(&zen5).as_deref(), Some("L1d 32K, 8-way, 64 B lines -> 48K, 12-way, 64 B lines"));
+    zen5.gemm_kernels = "avx512f".into();
+    zen5.threads = 2;
+    assert_eq!(
+        zen3.bit_relevant_difference(&zen5).as_deref(),
+        Some("gemm fma -> avx512f, threads 1 -> 2, L1d 32K, 8-way, 64 B lines -> 48K, 12-way, 64 B lines")
+    );
+    let text = serde_json::to_string(&old).unwrap();
+    assert!(!text.contains("l1d_cache"), "no L1d key when there is none: {text}");
+}
