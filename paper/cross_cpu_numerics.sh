@@ -26,16 +26,7 @@
 # Environment: RUNS="task:method:seed:K ..." (default below), EMULATE_L1D.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ $# -eq 2 ]; then
-  default_bin=$1 portable_bin=$2
-else
-  cargo build --release -q --bin nlbac
-  cargo build --release -q --bin nlbac --no-default-features --features cli,report,mimalloc --target-dir target/portable
-  default_bin=target/release/nlbac portable_bin=target/portable/release/nlbac
-fi
-work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
-export RAYON_NUM_THREADS=1
+source paper/numerics_builds.sh "$@"
 launch=()
 if [ -n "${EMULATE_L1D:-}" ]; then
   IFS=: read -r l1d_size l1d_ways <<< "$EMULATE_L1D"

@@ -13,16 +13,7 @@
 # Environment: EPISODES=2, ALGOS="nlbac ppo-lag sac-rcbf"
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ $# -eq 2 ]; then
-  default_bin=$1 portable_bin=$2
-else
-  cargo build --release -q --bin nlbac
-  cargo build --release -q --bin nlbac --no-default-features --features cli,report,mimalloc --target-dir target/portable
-  default_bin=target/release/nlbac portable_bin=target/portable/release/nlbac
-fi
-work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
-export RAYON_NUM_THREADS=1
+source paper/numerics_builds.sh "$@"
 status=0
 same() { if cmp -s "$2" "$3"; then echo "identical: $1"; else echo "DIFFERENT: $1"; status=1; fi; }
 

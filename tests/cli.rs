@@ -48,7 +48,12 @@ impl Drop for TempDir {
 }
 
 fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).env("RAYON_NUM_THREADS", "1").output().unwrap_or_else(|e| panic!("cannot run {BIN}: {e}"))
+    run_with_threads(args, "1")
+}
+
+/// Run the binary with `RAYON_NUM_THREADS=threads` (other threads give other numerics).
+fn run_with_threads(args: &[&str], threads: &str) -> Output {
+    Command::new(BIN).args(args).env("RAYON_NUM_THREADS", threads).output().unwrap_or_else(|e| panic!("cannot run {BIN}: {e}"))
 }
 
 fn s(p: &Path) -> &str {
@@ -315,11 +320,7 @@ fn resume_with_other_numerics_says_so() {
     let ck = train_tiny(&dir);
     let out = ck.parent().unwrap();
     let cfg = dir.path().join("tiny.json");
-    let o = Command::new(BIN)
-        .args(["train", "--config", s(&cfg), "--episodes", "2", "--seed", "2", "--out", s(out), "--resume", "--quiet"])
-        .env("RAYON_NUM_THREADS", "2")
-        .output()
-        .unwrap();
+    let o = run_with_threads(&["train", "--config", s(&cfg), "--episodes", "2", "--seed", "2", "--out", s(out), "--resume", "--quiet"], "2");
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
     assert!(stderr.contains("other numerics (threads 1 -> 2)") && stderr.contains("not be bit-identical"), "{stderr}");
@@ -345,11 +346,7 @@ fn segments_record_each_process_that_trained_the_run() {
     assert!(first[0].commit.is_some());
 
     let resume = |threads: &str, episodes: &str| {
-        let o = Command::new(BIN)
-            .args(["train", "--config", s(&cfg), "--episodes", episodes, "--seed", "2", "--out", s(out), "--resume", "--quiet"])
-            .env("RAYON_NUM_THREADS", threads)
-            .output()
-            .unwrap();
+        let o = run_with_threads(&["train", "--config", s(&cfg), "--episodes", episodes, "--seed", "2", "--out", s(out), "--resume", "--quiet"], threads);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
     resume("2", "2");
