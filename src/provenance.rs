@@ -23,7 +23,7 @@
 //!   associativity and line length it reads from
 //!   `/sys/devices/system/cpu/*/cache`. Products whose inner dimension is at
 //!   most 512 (gemm's smallest block) sum in the same order everywhere; longer
-//!   ones do not. With the AVX2+FMA f32 kernels the block is 512 on a 32 KiB
+//!   ones are split at that length and may sum differently. With the AVX2+FMA f32 kernels the block is 512 on a 32 KiB
 //!   8-way L1d and 1024 on a 48 KiB 12-way one. NLBAC's neural-ODE fits are
 //!   such products, so NLBAC runs follow the L1d as well as the kernels
 //!   (`paper/cross_cpu_numerics.md`: the portable build on a 48 KiB 12-way
