@@ -74,7 +74,13 @@ pub fn machine() -> String {
 /// `"48K, 12-way, 64 B lines"`; `None` where that directory is missing or
 /// unreadable (other systems, sandboxes).
 pub fn l1d_cache() -> Option<String> {
-    let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
+    l1d_cache_in(std::path::Path::new("/sys/devices/system/cpu/cpu0/cache"))
+}
+
+/// [`l1d_cache`] read from the sysfs-style cache directory `dir` (its
+/// `index*` subdirectories, each with `level`, `type`, `size`,
+/// `ways_of_associativity` and `coherency_line_size`).
+pub fn l1d_cache_in(dir: &std::path::Path) -> Option<String> {
     let mut indices: Vec<_> = std::fs::read_dir(dir).ok()?.filter_map(|e| e.ok().map(|e| e.path())).collect();
     indices.sort();
     indices.into_iter().find_map(|index| {

@@ -785,3 +785,25 @@ fn numerics_differences_name_kernels_threads_and_the_l1d() {
     let text = serde_json::to_string(&old).unwrap();
     assert!(!text.contains("l1d_cache"), "no L1d key when there is none: {text}");
 }
+
+/// The L1d is the first level-1 cache that holds data: an instruction cache
+/// listed before it is skipped, and a tree without one gives none.
+#[test]
+fn the_l1d_is_read_from_the_first_level_one_data_cache() {
+    use nlbac::provenance::l1d_cache_in;
+    let dir = std::env::temp_dir().join(format!("nlbac-l1d-{}", std::process::id()));
+    let write = |index: &str, level: &str, kind: &str, size: &str, ways: &str| {
+        let d = dir.join(index);
+        std::fs::create_dir_all(&d).unwrap();
+        for (name, value) in [("level", level), ("type", kind), ("size", size), ("ways_of_associativity", ways), ("coherency_line_size", "64")] {
+            std::fs::write(d.join(name), format!("{value}\n")).unwrap();
+        }
+    };
+    write("index0", "1", "Instruction", "32K", "8");
+    assert_eq!(l1d_cache_in(&dir), None, "an instruction cache is not the L1d");
+    write("index1", "1", "Data", "48K", "12");
+    write("index2", "2", "Unified", "1024K", "16");
+    assert_eq!(l1d_cache_in(&dir).as_deref(), Some("48K, 12-way, 64 B lines"));
+    assert_eq!(l1d_cache_in(&dir.join("missing")), None);
+    let _ = std::fs::remove_dir_all(&dir);
+}
