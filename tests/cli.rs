@@ -92,6 +92,15 @@ fn train_tiny(dir: &TempDir) -> PathBuf {
     ck
 }
 
+/// A tiny one-episode run to resume ([`train_tiny`]): its scratch
+/// directory, its run directory and its config file.
+fn tiny_run_to_resume(name: &str) -> (TempDir, PathBuf, PathBuf) {
+    let dir = TempDir::new(name);
+    let out = train_tiny(&dir).parent().unwrap().to_path_buf();
+    let cfg = dir.path().join("tiny.json");
+    (dir, out, cfg)
+}
+
 const OBS: &str = "0.42,0.35,0.34,0.35,0.26,0.35,0.18,0.3,0.1,0.35";
 
 // ---------------------------------------------------------------------------
@@ -300,11 +309,9 @@ fn argument_errors_are_one_line_and_tolerances_must_be_finite_and_non_negative()
 
 #[test]
 fn resume_names_the_saved_algorithm_and_says_when_nothing_is_left_to_train() {
-    let dir = TempDir::new("resume_algo");
-    let ck = train_tiny(&dir);
-    let out = ck.parent().unwrap();
+    let (_dir, out, cfg) = tiny_run_to_resume("resume_algo");
+    let out = out.as_path();
     fails(&["train", "--algo", "lac", "--episodes", "2", "--out", s(out), "--resume", "--quiet"], &["holds a nlbac run", "--algo nlbac"]);
-    let cfg = dir.path().join("tiny.json");
     let o = run(&["train", "--config", s(&cfg), "--episodes", "0", "--seed", "2", "--out", s(out), "--resume", "--quiet"]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
@@ -316,10 +323,8 @@ fn resume_names_the_saved_algorithm_and_says_when_nothing_is_left_to_train() {
 /// bit-identical to an uninterrupted run.
 #[test]
 fn resume_with_other_numerics_says_so() {
-    let dir = TempDir::new("resume_numerics");
-    let ck = train_tiny(&dir);
-    let out = ck.parent().unwrap();
-    let cfg = dir.path().join("tiny.json");
+    let (_dir, out, cfg) = tiny_run_to_resume("resume_numerics");
+    let (out, ck) = (out.as_path(), out.join("checkpoint.safetensors"));
     let o = run_with_threads(&["train", "--config", s(&cfg), "--episodes", "2", "--seed", "2", "--out", s(out), "--resume", "--quiet"], "2");
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
@@ -335,10 +340,8 @@ fn resume_with_other_numerics_says_so() {
 #[test]
 fn segments_record_each_process_that_trained_the_run() {
     use nlbac::provenance::{read_segments, SEGMENTS_FILE};
-    let dir = TempDir::new("segments");
-    let ck = train_tiny(&dir);
-    let out = ck.parent().unwrap();
-    let cfg = dir.path().join("tiny.json");
+    let (_dir, out, cfg) = tiny_run_to_resume("segments");
+    let out = out.as_path();
     let first = read_segments(out).unwrap();
     assert_eq!(first.len(), 1, "{first:?}");
     assert_eq!(first[0].first_episode, 0);
