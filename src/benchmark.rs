@@ -18,7 +18,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::error::{NlbacError, Result};
+use crate::error::Result;
 use crate::provenance::{read_segments, SEGMENTS_FILE};
 use crate::reproduction::{check_block, claims_over, claims_table, summarize_runs, update_block, Stat, Windows, EARLY, LAST, METHODS};
 
@@ -68,8 +68,7 @@ pub fn cpu_kinds(run_dir: &Path) -> Result<String> {
     if !path.exists() {
         return Ok("unrecorded".into());
     }
-    let text = std::fs::read_to_string(&path).map_err(|e| NlbacError::io(&path, e))?;
-    let info: serde_json::Value = serde_json::from_str(&text).map_err(|e| NlbacError::json(path.display().to_string(), e))?;
+    let info = crate::env::replay::read_json(&path)?;
     if let Some(linalg) = info["numerics"]["linalg_kernels"].as_str() {
         return Ok(cpu_kind_of_linalg(linalg).into());
     }

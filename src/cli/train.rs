@@ -94,10 +94,8 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
     let csv_path = out.join("progress.csv");
     let config_path = out.join("config.json");
 
-    let mut saved_numerics = None;
-    let mut trainer = if has_run && opts.resume && out.join(CHECKPOINT_FILE).exists() {
+    let (mut trainer, saved_numerics) = if has_run && opts.resume && out.join(CHECKPOINT_FILE).exists() {
         let meta = crate::checkpoint::read_metadata_only(&out.join(CHECKPOINT_FILE))?;
-        saved_numerics = meta.numerics.clone();
         if let Some(diff) = meta.numerics.as_ref().and_then(|saved| saved.bit_relevant_difference(&Numerics::current())) {
             eprintln!("note: {} was saved with other numerics ({diff}); the resumed run will not be bit-identical to an uninterrupted one", out.display());
         }
@@ -122,7 +120,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
             return Err(NlbacError::Config(format!("{} was trained with seed {}, not {}", out.display(), t.seed(), opts.seed)));
         }
         CsvLog::truncate_rows(&csv_path, t.episodes_done() as usize)?;
-        t
+        (t, meta.numerics)
     } else {
         if has_run && !opts.resume && !opts.force {
             return Err(NlbacError::InvalidArgument(format!("{} already holds a run; pass --resume to continue it or --force to start over", out.display())));
@@ -143,7 +141,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<u64> {
         }
         let text = serde_json::to_string_pretty(&cfg).map_err(|e| NlbacError::json("config", e))?;
         write_atomic(&config_path, text.as_bytes())?;
-        t
+        (t, None)
     };
 
     if trainer.episodes_done() >= opts.episodes {
