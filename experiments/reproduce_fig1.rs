@@ -454,7 +454,8 @@ fn orchestrate(args: &Args, argv: &[String]) -> Result<()> {
     // band and gets no goal-rate panel (Fig. 1 has two).
     let goal_rate = args.env != "car-following";
     plot_learning_curves(&args.figure, &title, &series, args.episodes as usize, goal_rate)?;
-    let meta = json!({ "command": command, "commit": code_commit, "seeds": args.seeds, "episodes": args.episodes,
+    // The machine that drew it; the runs' own machines are in their `run.json`.
+    let meta = json!({ "command": command, "commit": code_commit, "machine": nlbac::provenance::machine(), "seeds": args.seeds, "episodes": args.episodes,
                        "methods": args.methods, "results": args.results.display().to_string(), "extra": extra });
     let text = serde_json::to_string_pretty(&meta).map_err(|e| NlbacError::json("figure meta", e))?;
     nlbac::util::write_atomic(&args.figure.with_extension("json"), text.as_bytes())?;
