@@ -32,7 +32,12 @@ impl Row {
 /// The records of the CSV file at `path` (the header first), as the csv
 /// crate reads them: quoted fields may hold commas, quotes and newlines.
 pub fn read_records(path: &Path) -> Result<Vec<csv::StringRecord>> {
-    let mut reader = csv::ReaderBuilder::new().has_headers(false).from_path(path).map_err(|e| csv_error(path, e))?;
+    parse_records(path, &std::fs::read(path).map_err(|e| NlbacError::io(path, e))?)
+}
+
+/// The records of `bytes`, the text of the CSV file `path` (named in errors).
+fn parse_records(path: &Path, bytes: &[u8]) -> Result<Vec<csv::StringRecord>> {
+    let mut reader = csv::ReaderBuilder::new().has_headers(false).from_reader(bytes);
     reader.records().map(|r| r.map_err(|e| csv_error(path, e))).collect()
 }
 
@@ -80,8 +85,14 @@ impl CsvLog {
         records.push(row.0.iter().map(|(_, v)| v.as_str()).collect());
         let text = to_csv(&self.path, records)?;
         let mut f = OpenOptions::new().create(true).append(true).open(&self.path).map_err(|e| NlbacError::io(&self.path, e))?;
-        f.write_all(&text).map_err(|e| NlbacError::io(&self.path, e))?;
-        f.flush().map_err(|e| NlbacError::io(&self.path, e))?;
+        let length_before = f.metadata().map_err(|e| NlbacError::io(&self.path, e))?.len();
+        if let Err(e) = f.write_all(&text).and_then(|()| f.flush()) {
+            // A full disk may take part of the row: cut it off again, so the
+            // file holds whole rows only (best effort; a resume also drops
+            // an unterminated last line, see `truncate_rows`).
+            let _ = f.set_len(length_before);
+            return Err(NlbacError::io(&self.path, e));
+        }
         if self.header.is_none() {
             self.header = Some(names);
         }
@@ -90,11 +101,18 @@ impl CsvLog {
 
     /// Keep the header and the first `rows` data rows (used on resume, to drop
     /// episodes logged after the checkpoint that is resumed from).
+    ///
+    /// An unterminated last line is dropped first: [`CsvLog::append`] ends
+    /// every row with `\n`, so such a line is a row cut short by a process
+    /// killed inside its write, and that row's episode came after the last
+    /// save (a row is appended before its episode's checkpoint).
     pub fn truncate_rows(path: &Path, rows: usize) -> Result<()> {
         if !path.exists() {
             return Ok(());
         }
-        let records = read_records(path)?;
+        let bytes = std::fs::read(path).map_err(|e| NlbacError::io(path, e))?;
+        let whole_lines = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |last| last + 1);
+        let records = parse_records(path, &bytes[..whole_lines])?;
         let kept = records.iter().take(rows + 1).map(|r| r.iter().collect());
         crate::util::write_atomic(path, &to_csv(path, kept)?)
     }

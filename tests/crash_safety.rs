@@ -1,6 +1,7 @@
 //! Runs that survive a crash (issue 19): a training killed with SIGKILL at
 //! random instants, inside saves included, always resumes and ends equal to
-//! an uninterrupted run; one writer per run directory.
+//! an uninterrupted run; one writer per run directory; a full disk stops a
+//! run with one line and loses nothing.
 
 mod common;
 
@@ -15,18 +16,25 @@ const TINY: &str = r#"{"batch_size": 32, "hidden": 16, "node_hidden": [16], "sta
 const EPISODES: u64 = 8;
 const RUN_FILES: [&str; 3] = ["checkpoint.safetensors", "memory.safetensors", "node_memory.safetensors"];
 
-fn train(out: &Path, config: &Path) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_nlbac"))
-        .args(["train", "--algo", "nlbac", "--env", "car-following", "--seed", "5", "--episodes", &EPISODES.to_string(), "--checkpoint-every", "1", "--resume"])
+/// `nlbac train --resume` of the tiny run in `out`, to `episodes` episodes,
+/// saving after each.
+fn train_command(out: &Path, config: &Path, episodes: u64) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_nlbac"));
+    command
+        .args(["train", "--algo", "nlbac", "--env", "car-following", "--seed", "5", "--episodes", &episodes.to_string(), "--checkpoint-every", "1", "--resume"])
         .arg("--out")
         .arg(out)
         .arg("--config")
         .arg(config)
         .env("RAYON_NUM_THREADS", "1")
         .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn nlbac train")
+        .stderr(Stdio::piped());
+    command
+}
+
+/// [`train_command`] to [`EPISODES`], started.
+fn train(out: &Path, config: &Path) -> Child {
+    train_command(out, config, EPISODES).spawn().expect("spawn nlbac train")
 }
 
 /// Wait for `child`; panic with its stderr unless it succeeded.
@@ -162,4 +170,86 @@ fn a_second_writer_is_refused_at_once_and_a_killed_writer_does_not_block() {
     let rows = non_timing(&out.join("progress.csv"));
     assert_eq!(rows.len() as u64, EPISODES);
     assert_eq!(rows.iter().map(|r| r["episode"].clone()).collect::<Vec<_>>(), (0..EPISODES).map(|e| e.to_string()).collect::<Vec<_>>());
+}
+
+/// [`train_command`] run to its end with every file it writes capped at
+/// `limit` bytes (`RLIMIT_FSIZE`, with `SIGXFSZ` ignored): a write past the
+/// cap fails with EFBIG ("File too large") where a full disk fails with
+/// ENOSPC, after taking what fits, as a full disk does.
+#[cfg(unix)]
+fn train_with_file_size_cap(out: &Path, config: &Path, limit: u64) -> std::process::Output {
+    use std::os::unix::process::CommandExt;
+    let mut command = train_command(out, config, EPISODES);
+    // SAFETY: between fork and exec the closure calls only `signal` and
+    // `setrlimit`, which are async-signal-safe, and allocates nothing.
+    unsafe {
+        command.pre_exec(move || {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            let cap = libc::rlimit { rlim_cur: limit as libc::rlim_t, rlim_max: limit as libc::rlim_t };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &cap) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    command.output().expect("run nlbac train")
+}
+
+/// The one `error: ...` line of a run that failed, checked to name `words`.
+fn one_error_line(out: &std::process::Output, words: &[&str]) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(1), "expected a clean failure, got {:?}: {stderr}", out.status);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let lines: Vec<&str> = stderr.trim_end().lines().collect();
+    assert!(lines.len() == 1 && lines[0].starts_with("error: "), "expected one error line, got: {stderr}");
+    for w in words {
+        assert!(lines[0].contains(w), "the error should name `{w}`: {}", lines[0]);
+    }
+    lines[0].to_string()
+}
+
+/// A disk that fills up while a run writes its log row, then while it saves,
+/// then a kill inside a log write: each stops the run with one error line,
+/// leaves the log whole (or, for the kill, with a cut-off last line) and
+/// the last save intact, and the resumed run ends equal to an
+/// uninterrupted one.
+#[test]
+#[cfg(unix)]
+fn a_full_disk_stops_the_run_with_one_line_and_the_resume_loses_nothing() {
+    let tmp = TempDir::new("full_disk");
+    let config = tmp.file("tiny.json", TINY);
+    let (reference, run) = (tmp.path().join("reference"), tmp.path().join("run"));
+    expect_success(train(&reference, &config), "the uninterrupted run");
+    // Bytes of each line of the finished log: the header, then one per episode.
+    let reference_text = std::fs::read_to_string(reference.join("progress.csv")).unwrap();
+    let line_bytes: Vec<u64> = reference_text.split_inclusive('\n').map(|l| l.len() as u64).collect();
+    let log_bytes_after = |episodes: usize| line_bytes[..=episodes].iter().sum::<u64>();
+
+    expect_success(train_command(&run, &config, 2).spawn().unwrap(), "the first two episodes");
+    let read = |name: &str| std::fs::read(run.join(name)).unwrap();
+    let (log_after_2, checkpoint_after_2) = (read("progress.csv"), checkpoint_bits(&run.join("checkpoint.safetensors")));
+    assert_eq!(log_after_2.len() as u64, log_bytes_after(2));
+
+    // Room for half of episode 2's row: the append fails inside the row.
+    let out = train_with_file_size_cap(&run, &config, log_bytes_after(2) + line_bytes[3] / 2);
+    one_error_line(&out, &["progress.csv", "File too large"]);
+    assert_eq!(read("progress.csv"), log_after_2, "the log must hold whole rows after a failed append");
+    assert_eq!(checkpoint_bits(&run.join("checkpoint.safetensors")), checkpoint_after_2);
+
+    // Room for the row but not the checkpoint: the save fails, the last one stays.
+    let out = train_with_file_size_cap(&run, &config, log_bytes_after(3) + 16);
+    one_error_line(&out, &["safetensors", "File too large"]);
+    assert_eq!(read("progress.csv").len() as u64, log_bytes_after(3), "episode 2's row is logged before its save");
+    assert_eq!(checkpoint_bits(&run.join("checkpoint.safetensors")), checkpoint_after_2, "a failed save must leave the last one");
+
+    // A kill inside a log write leaves a row cut short, with no line end.
+    let mut log = read("progress.csv");
+    log.extend_from_slice(&reference_text.as_bytes()[log.len()..][..(line_bytes[4] / 2) as usize]);
+    std::fs::write(run.join("progress.csv"), &log).unwrap();
+
+    expect_success(train(&run, &config), "the resume after the full disk");
+    assert_eq!(non_timing(&run.join("progress.csv")), non_timing(&reference.join("progress.csv")), "progress.csv after the full disk");
+    for f in RUN_FILES {
+        assert_eq!(checkpoint_bits(&run.join(f)), checkpoint_bits(&reference.join(f)), "{f} after the full disk");
+    }
 }
