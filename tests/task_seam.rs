@@ -230,6 +230,7 @@ fn shipped_checkpoints_evaluate_as_before_the_refactor() {
         ("cpo", "unicycle", -372.0278656352035, 0.0),
         ("lac", "pvtol", 1487.5528335607507, 0.0),
         ("lac", "unicycle", -761.789264515541, 0.0),
+        ("mbppo-lag", "pvtol", -230.14727684148775, 588.0),
         ("mbppo-lag", "unicycle", -57.42903660414173, 0.0),
         ("nlbac", "pvtol", 1498.0491069756254, 6.0),
         ("nlbac", "unicycle", 694.2985464598937, 5.0),
