@@ -416,8 +416,8 @@ fn main() -> std::process::ExitCode {
 /// the report or the reference table); `argv` is the command line, recorded
 /// with the figure.
 fn orchestrate(args: &Args, argv: &[String]) -> Result<()> {
-    // Taken before anything is written: the figure and report files are
-    // tracked, so asking git afterwards would always say `-dirty`.
+    // The commit of the code that draws the figure (changes to results,
+    // figures and reports do not count as changed code: `provenance::commit`).
     let code_commit = nlbac::provenance::commit();
     if !args.plot_only {
         train_all(args)?;

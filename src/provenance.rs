@@ -34,12 +34,25 @@ use std::process::Command;
 
 use serde::{Deserialize, Serialize};
 
+/// The tracked paths the code writes rather than reads (git pathspecs from
+/// the top of the checkout): results, figures and reports, shipped
+/// checkpoints. Changes there do not make [`commit`] `-dirty`.
+const OUTPUT_PATHSPECS: [&str; 3] = [":(top,exclude)paper", ":(top,exclude)checkpoints", ":(top,glob,exclude)experiments/results*/**"];
+
 /// `git rev-parse --short HEAD` of the working directory, with `-dirty` when
-/// tracked files have changes; `"unknown"` outside a git checkout.
+/// a tracked file outside [`OUTPUT_PATHSPECS`] has changes (so a figure
+/// drawn after another one rewrote its tracked files is still recorded as
+/// made by the commit's code); `"unknown"` outside a git checkout.
 pub fn commit() -> String {
-    let out = |args: &[&str]| Command::new("git").args(args).output().ok().filter(|o| o.status.success());
+    commit_in(std::path::Path::new("."))
+}
+
+/// [`commit`] of the checkout that holds `dir`.
+pub fn commit_in(dir: &std::path::Path) -> String {
+    let out = |args: &[&str]| Command::new("git").arg("-C").arg(dir).args(args).output().ok().filter(|o| o.status.success());
     let head = out(&["rev-parse", "--short", "HEAD"]).map_or("unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string());
-    let dirty = out(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|o| !o.stdout.is_empty());
+    let status = [&["status", "--porcelain", "--untracked-files=no", "--", ":(top)"][..], &OUTPUT_PATHSPECS[..]].concat();
+    let dirty = out(&status).is_some_and(|o| !o.stdout.is_empty());
     if dirty {
         format!("{head}-dirty")
     } else {

@@ -807,3 +807,39 @@ fn the_l1d_is_read_from_the_first_level_one_data_cache() {
     assert_eq!(l1d_cache_in(&dir.join("missing")), None);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A checkout's commit is `-dirty` when its code has changes, not when only
+/// what the code writes (results, figures and reports, shipped checkpoints)
+/// has.
+#[test]
+fn a_commit_is_dirty_when_its_code_changed_not_its_outputs() {
+    use nlbac::provenance::commit_in;
+    let dir = std::env::temp_dir().join(format!("nlbac-commit-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let files = ["src/lib.rs", "paper/fig.json", "checkpoints/a.safetensors", "experiments/results_pvtol/lac/s0/progress.csv", "experiments/run.rs"];
+    for f in files {
+        std::fs::create_dir_all(dir.join(f).parent().unwrap()).unwrap();
+        std::fs::write(dir.join(f), "0\n").unwrap();
+    }
+    let git = |args: &[&str]| {
+        let out = std::process::Command::new("git").arg("-C").arg(&dir).args(args).output().expect("run git");
+        assert!(out.status.success(), "git {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).trim().to_string()
+    };
+    git(&["init", "-q"]);
+    git(&["add", "."]);
+    git(&["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "files"]);
+    let head = git(&["rev-parse", "--short", "HEAD"]);
+    assert_eq!(commit_in(&dir), head);
+    for output in &files[1..4] {
+        std::fs::write(dir.join(output), "1\n").unwrap();
+    }
+    assert_eq!(commit_in(&dir), head, "outputs changed, code not");
+    assert_eq!(commit_in(&dir.join("experiments")), head, "from a subdirectory too");
+    for code in [files[0], files[4]] {
+        git(&["checkout", "-q", "--", "."]);
+        std::fs::write(dir.join(code), "1\n").unwrap();
+        assert_eq!(commit_in(&dir), format!("{head}-dirty"), "{code} changed");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
