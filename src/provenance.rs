@@ -40,7 +40,8 @@ use serde::{Deserialize, Serialize};
 const OUTPUT_PATHSPECS: [&str; 3] = [":(top,exclude)paper", ":(top,exclude)checkpoints", ":(top,glob,exclude)experiments/results*/**"];
 
 /// `git rev-parse --short HEAD` of the working directory, with `-dirty` when
-/// a tracked file outside [`OUTPUT_PATHSPECS`] has changes (so a figure
+/// a tracked file other than the outputs (`paper/`, `checkpoints/`,
+/// `experiments/results*/`) has changes (so a figure
 /// drawn after another one rewrote its tracked files is still recorded as
 /// made by the commit's code); `"unknown"` outside a git checkout.
 pub fn commit() -> String {
