@@ -45,7 +45,17 @@ pub const COMMIT_FILE: &str = ".commit";
 pub struct RunDir {
     path: PathBuf,
     /// Holds the OS lock until dropped.
-    _lock: File,
+    lock_file: File,
+}
+
+impl Drop for RunDir {
+    /// Releases the lock before the file closes. A child process that another
+    /// thread is starting shares this open file, and with it the lock, from
+    /// its fork to its exec; closing alone would leave the lock held until
+    /// then, and a writer that comes next at once would be refused.
+    fn drop(&mut self) {
+        let _ = self.lock_file.unlock();
+    }
 }
 
 impl RunDir {
@@ -66,7 +76,7 @@ impl RunDir {
             }
             Err(fs::TryLockError::Error(e)) => return Err(NlbacError::io(&lock_path, e)),
         }
-        let dir = RunDir { path: path.to_path_buf(), _lock: file };
+        let dir = RunDir { path: path.to_path_buf(), lock_file: file };
         dir.recover()?;
         Ok(dir)
     }

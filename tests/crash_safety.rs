@@ -253,3 +253,34 @@ fn a_full_disk_stops_the_run_with_one_line_and_the_resume_loses_nothing() {
         assert_eq!(checkpoint_bits(&run.join(f)), checkpoint_bits(&reference.join(f)), "{f} after the full disk");
     }
 }
+
+/// A run directory is free for the next writer as soon as its writer lets it
+/// go, even while other threads of the process start child processes (each
+/// shares the lock's open file from its fork to its exec; `nlbac train`
+/// starts `git` to record its commit, and tests train in parallel threads).
+#[test]
+fn a_released_run_directory_can_be_taken_at_once_while_threads_start_processes() {
+    use nlbac::run_dir::RunDir;
+    let tmp = TempDir::new("relock");
+    let run = tmp.path().join("run");
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|s| {
+        for _ in 0..2 {
+            s.spawn(|| {
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    Command::new("true").status().expect("run `true`");
+                }
+            });
+        }
+        let started = Instant::now();
+        let mut takes = 0;
+        while started.elapsed() < Duration::from_secs(2) {
+            let held = RunDir::lock(&run);
+            stop.store(held.is_err(), std::sync::atomic::Ordering::Relaxed);
+            held.unwrap_or_else(|e| panic!("take {takes}: {e}"));
+            takes += 1;
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        eprintln!("{takes} takes");
+    });
+}
