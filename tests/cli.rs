@@ -5,6 +5,8 @@
 //! Trainings use a tiny config for one episode, with `RAYON_NUM_THREADS=1`
 //! (candle's matmul threads only slow such tiny runs down on a busy machine).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -63,22 +65,12 @@ fn s(p: &Path) -> &str {
 /// Run `args`, expect failure with one `error: ...` line naming every word
 /// of `words` (case-insensitive); returns that line.
 fn fails(args: &[&str], words: &[&str]) -> String {
-    let out = run(args);
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(!out.status.success(), "{args:?} succeeded; stdout: {stdout}");
-    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
-    assert_eq!(out.status.code(), Some(1), "{args:?}: exit status {:?}, stderr: {stderr}", out.status);
-    let lines: Vec<&str> = stderr.trim_end().lines().collect();
-    assert_eq!(lines.len(), 1, "{args:?}: expected one stderr line, got: {stderr}");
-    let line = lines[0];
-    assert!(line.starts_with("error: "), "{args:?}: {line}");
+    let line = common::one_error_line(&run(args), 1, &format!("{args:?}"));
     let lower = line.to_lowercase();
     for w in words {
         assert!(lower.contains(&w.to_lowercase()), "{args:?}: error should mention `{w}`: {line}");
     }
-    assert!(stdout.is_empty(), "{args:?}: nothing may be printed on stdout: {stdout}");
-    line.to_string()
+    line
 }
 
 /// Train a tiny one-episode run with the binary; returns its checkpoint.
@@ -284,14 +276,9 @@ fn act_prints_the_action_and_rejects_bad_inputs() {
 /// Run `args`; expect a usage error: exit status 2 and one `error: ...` line
 /// naming every word of `words`.
 fn usage_error(args: &[&str], words: &[&str]) {
-    let out = run(args);
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert_eq!(out.status.code(), Some(2), "{args:?}: exit status {:?}, stderr: {stderr}", out.status);
-    let lines: Vec<&str> = stderr.trim_end().lines().collect();
-    assert_eq!(lines.len(), 1, "{args:?}: expected one stderr line, got: {stderr}");
-    assert!(lines[0].starts_with("error: "), "{args:?}: {}", lines[0]);
+    let line = common::one_error_line(&run(args), 2, &format!("{args:?}"));
     for w in words {
-        assert!(lines[0].contains(w), "{args:?}: error should mention `{w}`: {}", lines[0]);
+        assert!(line.contains(w), "{args:?}: error should mention `{w}`: {line}");
     }
 }
 

@@ -195,17 +195,13 @@ fn train_with_file_size_cap(out: &Path, config: &Path, limit: u64) -> std::proce
     command.output().expect("run nlbac train")
 }
 
-/// The one `error: ...` line of a run that failed, checked to name `words`.
+/// The one `error: ...` line of a run that failed ([`common::one_error_line`]), checked to name `words`.
 fn one_error_line(out: &std::process::Output, words: &[&str]) -> String {
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert_eq!(out.status.code(), Some(1), "expected a clean failure, got {:?}: {stderr}", out.status);
-    assert!(!stderr.contains("panicked"), "{stderr}");
-    let lines: Vec<&str> = stderr.trim_end().lines().collect();
-    assert!(lines.len() == 1 && lines[0].starts_with("error: "), "expected one error line, got: {stderr}");
+    let line = common::one_error_line(out, 1, "nlbac train");
     for w in words {
-        assert!(lines[0].contains(w), "the error should name `{w}`: {}", lines[0]);
+        assert!(line.contains(w), "the error should name `{w}`: {line}");
     }
-    lines[0].to_string()
+    line
 }
 
 /// A disk that fills up while a run writes its log row, then while it saves,
@@ -276,6 +272,7 @@ fn a_released_run_directory_can_be_taken_at_once_while_threads_start_processes()
         let mut takes = 0;
         while started.elapsed() < Duration::from_secs(2) {
             let held = RunDir::lock(&run);
+            // Stop the spawners before a failure panics, or the scope would wait on them forever.
             stop.store(held.is_err(), std::sync::atomic::Ordering::Relaxed);
             held.unwrap_or_else(|e| panic!("take {takes}: {e}"));
             takes += 1;

@@ -9,6 +9,21 @@ use candle_core::{DType, Tensor};
 use nlbac::checkpoint;
 use nlbac::cli::train::TrainOptions;
 
+/// The one `error: ...` line of a command that failed cleanly: exit status
+/// `code`, no panic, nothing on stdout and a single stderr line (`what`
+/// names the command in failure messages).
+pub fn one_error_line(out: &std::process::Output, code: i32, what: &str) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(code), "{what}: exit status {:?}, stderr: {stderr}", out.status);
+    assert!(!stderr.contains("panicked"), "{what} panicked: {stderr}");
+    let lines: Vec<&str> = stderr.trim_end().lines().collect();
+    assert_eq!(lines.len(), 1, "{what}: expected one stderr line, got: {stderr}");
+    assert!(lines[0].starts_with("error: "), "{what}: {}", lines[0]);
+    assert!(stdout.is_empty(), "{what}: nothing may be printed on stdout: {stdout}");
+    lines[0].to_string()
+}
+
 /// The `progress.csv` columns that hold wall-clock measurements.
 pub const TIMING: [&str; 2] = ["wall_seconds", "updates_per_second"];
 
