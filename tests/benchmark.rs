@@ -52,7 +52,7 @@ fn the_tables_count_complete_seeds_and_a_tampered_file_is_caught() {
         "{block}"
     );
     std::fs::remove_dir_all(&pvtol).unwrap();
-    let report = dir.file("BENCHMARK.md", &format!("# Benchmark\n\nprose\n\n{BEGIN}\n{END}\n\nmore\n"));
+    let report = dir.file("BENCHMARK.md", format!("# Benchmark\n\nprose\n\n{BEGIN}\n{END}\n\nmore\n"));
     update_benchmark(&report, &root).unwrap();
     check_benchmark(&report, &root).unwrap();
     let text = std::fs::read_to_string(&report).unwrap();

@@ -323,7 +323,7 @@ fn non_timing(path: &Path) -> Vec<BTreeMap<String, String>> {
 }
 
 fn train(dir: &TempDir, name: &str, real_steps: usize, episodes: u64) -> PathBuf {
-    let cfg = dir.file(&format!("{name}.json"), &tiny(real_steps));
+    let cfg = dir.file(&format!("{name}.json"), tiny(real_steps));
     let out = dir.path().join(name);
     assert_eq!(run_train(&opts(&out, &cfg, episodes, 100)).unwrap(), episodes);
     out
@@ -416,7 +416,7 @@ fn smoke_runs_are_deterministic_and_write_the_common_columns() {
 #[test]
 fn resume_mid_epoch_is_bit_identical_to_an_uninterrupted_run() {
     let dir = TempDir::new("resume");
-    let cfg = dir.file("cfg.json", &tiny(600));
+    let cfg = dir.file("cfg.json", tiny(600));
     let full = dir.path().join("full");
     assert_eq!(run_train(&opts(&full, &cfg, 3, 100)).unwrap(), 3);
     let part = dir.path().join("part");

@@ -317,7 +317,7 @@ fn trpo_natural_step_lies_on_the_kl_boundary_along_the_natural_gradient() {
 // ---------------------------------------------------------------------------
 
 fn train(dir: &TempDir, algo: &str, name: &str, cost_limit: f64, episodes: u64) -> PathBuf {
-    let cfg = dir.file(&format!("{name}.json"), &tiny(algo, cost_limit, 300));
+    let cfg = dir.file(&format!("{name}.json"), tiny(algo, cost_limit, 300));
     let out = dir.path().join(name);
     assert_eq!(run_train(&opts(algo, &out, &cfg, episodes, 100)).unwrap(), episodes);
     out.join("progress.csv")
@@ -422,7 +422,7 @@ fn resume_mid_epoch_is_bit_identical_to_an_uninterrupted_run() {
     let dir = TempDir::new("resume");
     for algo in METHODS {
         // Two-episode epochs: the checkpoint after episode 1 falls mid-epoch.
-        let cfg = dir.file(&format!("{algo}.json"), &tiny(algo, 2.0, 600));
+        let cfg = dir.file(&format!("{algo}.json"), tiny(algo, 2.0, 600));
         let full = dir.path().join(format!("{algo}_full"));
         assert_eq!(run_train(&opts(algo, &full, &cfg, 3, 100)).unwrap(), 3);
         let part = dir.path().join(format!("{algo}_part"));
@@ -514,7 +514,7 @@ fn controller_clips_actions_to_the_box() {
 /// `explained_vc` of every update of a default-config run of `algo` (seed 5,
 /// `episodes` episodes, `overrides` merged into the config's `core`).
 fn cost_critic_fits(dir: &TempDir, algo: &str, name: &str, core: &str, episodes: u64) -> Vec<f64> {
-    let cfg = dir.file(&format!("{name}.json"), &format!(r#"{{"core": {{{core}}}}}"#));
+    let cfg = dir.file(&format!("{name}.json"), format!(r#"{{"core": {{{core}}}}}"#));
     let out = dir.path().join(name);
     assert_eq!(run_train(&opts(algo, &out, &cfg, episodes, 100)).unwrap(), episodes);
     column(&out.join("progress.csv"), "explained_vc").into_iter().filter(|v| !v.is_nan()).collect()
@@ -552,7 +552,7 @@ fn a_penalty_of_100_ends_with_less_cost_than_none() {
     let dir = TempDir::new("penalty_100");
     let last_cost = |algo: &str, penalty: f64| -> f64 {
         let name = format!("{algo}_{penalty}");
-        let cfg = dir.file(&format!("{name}.json"), &format!(r#"{{"penalty": {{"init": {penalty}, "lr": 0.05}}}}"#));
+        let cfg = dir.file(&format!("{name}.json"), format!(r#"{{"penalty": {{"init": {penalty}, "lr": 0.05}}}}"#));
         let out = dir.path().join(&name);
         assert_eq!(run_train(&opts(algo, &out, &cfg, 80, 100)).unwrap(), 80);
         let cost = column(&out.join("progress.csv"), "safety_cost");

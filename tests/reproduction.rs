@@ -41,7 +41,7 @@ fn a_tampered_report_or_a_changed_csv_is_caught() {
     assert_eq!(claims[1].verdict, Verdict::Holds, "mean violations 1.0 <= 1");
     assert_eq!(claims[2].verdict, Verdict::NotEvaluated);
 
-    let report = dir.file("REPRODUCTION.md", &format!("# Report\n\nprose\n\n{block}\n\nmore prose\n"));
+    let report = dir.file("REPRODUCTION.md", format!("# Report\n\nprose\n\n{block}\n\nmore prose\n"));
     check_report(&report, &results).unwrap();
     // Editing a number in the file is caught.
     let tampered = std::fs::read_to_string(&report).unwrap().replace("175.0 ± 0.7", "195.0 ± 0.7");

@@ -26,7 +26,7 @@ fn opts(out: &Path, config: &Path, episodes: u64, checkpoint_every: u64) -> Trai
 fn both_modes_train_refit_the_gp_and_repeat_exactly() {
     let dir = TempDir::new("modes");
     for mode in ["baseline", "diff"] {
-        let cfg = dir.file(&format!("{mode}.json"), &TINY.replacen('{', &format!(r#"{{"mode": "{mode}", "#), 1));
+        let cfg = dir.file(&format!("{mode}.json"), TINY.replacen('{', &format!(r#"{{"mode": "{mode}", "#), 1));
         let out = dir.path().join(mode);
         assert_eq!(run_train(&opts(&out, &cfg, 2, 100)).unwrap(), 2);
         let csv = out.join("progress.csv");
@@ -171,7 +171,7 @@ fn planar_tasks_train_and_resume_bit_for_bit() {
         let summary = evaluate(&path, 1, 0, false, &mut Vec::new()).unwrap();
         assert!(summary["summary"]["reward_mean"].as_f64().unwrap().is_finite(), "{task}: {summary}");
         // `diff` mode: the QP's affine form in the actor loss and the critic target.
-        let diff = dir.file("diff.json", &TINY_PLANAR.replacen(r#""batch_size": 64"#, r#""mode": "diff", "batch_size": 32"#, 1));
+        let diff = dir.file("diff.json", TINY_PLANAR.replacen(r#""batch_size": 64"#, r#""mode": "diff", "batch_size": 32"#, 1));
         let mut o = opts(&dir.path().join(format!("{task}_diff")), &diff, 1, 1);
         o.env = task.into();
         assert_eq!(run_train(&o).unwrap_or_else(|e| panic!("{task} diff: {e}")), 1);
@@ -195,7 +195,7 @@ fn the_stored_action_is_the_filtered_or_the_nominal_one() {
     let memory = |out: &Path| candle_core::safetensors::load(out.join("memory.safetensors"), &candle_core::Device::Cpu).unwrap();
     let mut stored = Vec::new();
     for kind in ["filtered", "policy"] {
-        let cfg = dir.file(&format!("{kind}.json"), &TINY.replacen(r#""batch_size": 64"#, &format!(r#""stored_action": "{kind}", "batch_size": 512"#), 1));
+        let cfg = dir.file(&format!("{kind}.json"), TINY.replacen(r#""batch_size": 64"#, &format!(r#""stored_action": "{kind}", "batch_size": 512"#), 1));
         let out = dir.path().join(kind);
         assert_eq!(run_train(&opts(&out, &cfg, 1, 1)).unwrap(), 1);
         assert_eq!(column_f64(&out.join("progress.csv"), "updates"), vec![0.0], "{kind}: no update in the episode");

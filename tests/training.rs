@@ -240,7 +240,7 @@ fn existing_run_needs_resume_or_force() {
 fn resume_with_another_config_or_seed_is_refused() {
     let dir = TempDir::new("resume_mismatch");
     let cfg = dir.file("tiny.json", TINY);
-    let other = dir.file("other.json", &TINY.replace("\"hidden\": 16", "\"hidden\": 8"));
+    let other = dir.file("other.json", TINY.replace("\"hidden\": 16", "\"hidden\": 8"));
     let out = dir.path().join("run");
     assert_eq!(run_train(&opts(&out, &cfg, 5, 1, 1)).unwrap(), 1);
 
@@ -261,7 +261,7 @@ fn resume_with_another_config_or_seed_is_refused() {
     assert_eq!(checkpoint::load(&out.join("checkpoint.safetensors")).unwrap().meta.episode, 1);
 
     // A config file that spells out a default resolves to the same config: accepted.
-    let same = dir.file("same.json", &TINY.replace('}', r#", "gamma": 0.99}"#));
+    let same = dir.file("same.json", TINY.replace('}', r#", "gamma": 0.99}"#));
     let mut o = opts(&out, &same, 5, 2, 1);
     o.resume = true;
     assert_eq!(run_train(&o).unwrap(), 2);

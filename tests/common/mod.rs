@@ -56,10 +56,10 @@ impl TempDir {
         &self.0
     }
 
-    /// Write `text` to `name` inside the directory; returns its path.
-    pub fn file(&self, name: &str, text: &str) -> PathBuf {
+    /// Write `contents` (text or bytes) to `name` inside the directory; returns its path.
+    pub fn file(&self, name: &str, contents: impl AsRef<[u8]>) -> PathBuf {
         let p = self.0.join(name);
-        std::fs::write(&p, text).unwrap();
+        std::fs::write(&p, contents).unwrap();
         p
     }
 }
