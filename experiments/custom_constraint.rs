@@ -114,7 +114,7 @@ fn run(label: &str, v_max: Option<f64>, limit: f64, seed: u64, episodes: u64, ev
             c.train_over += (step.state[7] > limit) as u64;
             c.train_max_v4 = c.train_max_v4.max(step.state[7]);
         })?;
-        println!("  [{label}] episode {:>3}: reward {:8.2}, violations {:4}", trainer.episode - 1, rec.reward, rec.violations);
+        println!("  [{label}] episode {:>3}: reward {:8.2}, violations {:4}", trainer.progress().episode - 1, rec.reward, rec.violations);
     }
     let (mut env, parts) = task_setup("car-following", &cfg)?;
     run_episodes(

@@ -166,7 +166,13 @@ fn train_more(trainer: &mut NlbacTrainer, episodes: u64) -> Result<Totals> {
         t.reward += rec.reward;
         t.goals += rec.row.get("reached").and_then(|v| v.parse::<f64>().ok()).is_some_and(|r| r > 0.0) as u64;
         t.last_td_loss = rec.row.get(&loss_column).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
-        println!("  episode {:>3}: reward {:8.2}, hazard hits {:4}, {loss_column} {:.4}", trainer.episode - 1, rec.reward, rec.violations, t.last_td_loss);
+        println!(
+            "  episode {:>3}: reward {:8.2}, hazard hits {:4}, {loss_column} {:.4}",
+            trainer.progress().episode - 1,
+            rec.reward,
+            rec.violations,
+            t.last_td_loss
+        );
     }
     Ok(t)
 }

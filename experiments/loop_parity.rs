@@ -73,7 +73,7 @@ fn run(args: Args) -> Result<()> {
     run.set_loop_trace(LoopTrace::create(&args.out.join("tape.jsonl"), &args.out.join("ours.jsonl"))?);
     for _ in 0..args.episodes {
         let record = run.run_episode(&mut |_, _| {})?;
-        println!("episode {}: reward {:.3}, violations {}", run.episode - 1, record.reward, record.violations);
+        println!("episode {}: reward {:.3}, violations {}", run.progress().episode - 1, record.reward, record.violations);
     }
     let info = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),

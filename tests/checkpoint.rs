@@ -843,3 +843,50 @@ fn a_commit_is_dirty_when_its_code_changed_not_its_outputs() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A run's progress and its algorithm's own state share one `state` object:
+/// they round-trip through a saved file (the stream continues where it
+/// stopped), an own key that is a progress key is refused, and an error in
+/// either part names its field.
+#[test]
+fn run_state_keeps_the_progress_beside_the_algorithms_own_keys() {
+    use nlbac::algo::progress::{run_state, set_run_state, RunProgress};
+    use rand::Rng;
+
+    #[derive(serde::Serialize, serde::Deserialize, PartialEq, Debug)]
+    struct Own {
+        updates: u64,
+    }
+    let dir = test_dir("run_state");
+    let mut progress = RunProgress::new(5);
+    progress.episode = 3;
+    progress.total_steps = 900;
+    let _: u64 = progress.rng.random();
+    let mut meta = sample_meta();
+    set_run_state(&mut meta, &progress, &Own { updates: 7 }).unwrap();
+    let keys: BTreeSet<&str> = meta.state.as_object().unwrap().keys().map(String::as_str).collect();
+    assert_eq!(keys, BTreeSet::from(["episode", "rng", "total_steps", "updates", "wall_seconds"]));
+    let path = dir.join("ck.safetensors");
+    checkpoint::save(&path, &meta, &sample_tensors()).unwrap();
+    let (saved, own): (_, Own) = run_state(&checkpoint::load(&path).unwrap()).unwrap();
+    assert_eq!(own, Own { updates: 7 });
+    let mut resumed = RunProgress::resumed(saved);
+    assert_eq!((resumed.episode, resumed.total_steps), (3, 900));
+    assert_eq!(resumed.rng.random::<u64>(), progress.rng.random::<u64>());
+
+    #[derive(serde::Serialize)]
+    struct Clashing {
+        episode: u64,
+    }
+    let err = set_run_state(&mut meta, &progress, &Clashing { episode: 1 }).unwrap_err().to_string();
+    assert_contains(&err, &["`episode`", "progress"]);
+
+    for (key, bad, field) in [("rng", json!({"seed": 1}), "`rng`"), ("updates", json!("many"), "`updates`")] {
+        let mut edited = meta.clone();
+        set_run_state(&mut edited, &progress, &Own { updates: 7 }).unwrap();
+        edited.state[key] = bad;
+        checkpoint::save(&path, &edited, &sample_tensors()).unwrap();
+        let err = run_state::<Own>(&checkpoint::load(&path).unwrap()).unwrap_err().to_string();
+        assert_contains(&err, &[field, "ck.safetensors"]);
+    }
+}

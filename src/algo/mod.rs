@@ -17,6 +17,7 @@ pub mod lac;
 pub mod mbppo_lag;
 pub mod nlbac;
 pub mod on_policy;
+pub mod progress;
 pub mod registry;
 pub mod sac;
 pub mod sac_rcbf;
@@ -57,7 +58,7 @@ pub trait TrainingRun {
 
 /// `impl TrainingRun for $run` by delegation: `run_episode` and `save` call
 /// the type's inherent methods of those names, `episodes_done` and `seed`
-/// read its `episode` and `seed` fields. A generic run names its parameter's
+/// read its `progress.episode` and `seed` fields. A generic run names its parameter's
 /// bound after the type: `impl_training_run!(OnPolicyRun<A> where A: ActorUpdate)`.
 macro_rules! impl_training_run {
     ($run:ty $(where $param:ident: $bound:path)?) => {
@@ -67,7 +68,7 @@ macro_rules! impl_training_run {
             }
 
             fn episodes_done(&self) -> u64 {
-                self.episode
+                self.progress.episode
             }
 
             fn seed(&self) -> u64 {

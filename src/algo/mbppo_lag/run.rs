@@ -25,7 +25,7 @@
 //!    restored to their values before this megaiter (the penalty and the
 //!    Adam states are not) and the loop ends.
 //!
-//! Randomness: one [`SeedRng`] seeded by the run seed draws, in order, the
+//! Randomness: one [`SeedRng`](crate::rng::SeedRng) seeded by the run seed draws, in order, the
 //! policy/`V`/`V_c` weights, the ensemble weights, then everything else in
 //! the order it happens (resets and policy noise of real episodes; holdout
 //! split and row orders of fits; the validation seed, imagined rollouts).
@@ -65,13 +65,14 @@ use crate::algo::on_policy::buffer::RolloutBuffer;
 use crate::algo::on_policy::nets::{OnPolicyNets, ValueFit};
 use crate::algo::on_policy::run::{collect_episode, CHECKPOINT_FILE};
 use crate::algo::on_policy::{ActorUpdate, PpoLag};
+use crate::algo::progress::{expect_saved_config, run_state, set_run_state, RunProgress};
 use crate::algo::EpisodeRecord;
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::{make_env, make_signals, Env, TransitionSignals};
 use crate::error::{NlbacError, Result};
 use crate::model::{Ensemble, Members};
 use crate::nn::Parameterized;
-use crate::rng::{seeded, SeedRng};
+use crate::rng::seeded;
 
 const ROLLOUT: &str = "rollout";
 const POOL: &str = "pool";
@@ -96,18 +97,12 @@ struct EpochStats {
     update_seconds: f64,
 }
 
-/// The `state` metadata of an MBPPO-Lag checkpoint.
+/// The `state` metadata of an MBPPO-Lag checkpoint, beside the run's progress
+/// ([`crate::algo::progress`]).
 #[derive(Serialize, Deserialize)]
 struct RunState {
     updates: u64,
     outer_epochs: u64,
-    total_steps: u64,
-    episode: u64,
-    #[serde(with = "crate::rng::stored")]
-    rng: SeedRng,
-    /// Training seconds before this process (0 when absent).
-    #[serde(default)]
-    wall_seconds: f64,
     /// Steps of the unfinished epoch (`rollout.*` tensors).
     rollout_steps: usize,
     /// Real transitions in the model's pool (`pool.*` tensors).
@@ -132,14 +127,10 @@ pub struct MbppoLagRun {
     env_name: String,
     action_low: Vec<f64>,
     action_high: Vec<f64>,
-    rng: SeedRng,
+    progress: RunProgress,
     seed: u64,
-    total_steps: u64,
-    episode: u64,
     updates: u64,
     outer_epochs: u64,
-    wall_before: f64,
-    started: Instant,
 }
 
 /// `pi`, `V`, `V_c` parameter values (copies), in a fixed order.
@@ -177,11 +168,11 @@ impl MbppoLagRun {
         cfg.validate()?;
         let spec = env.spec().clone();
         cfg.validate_for_episode_length(spec.max_steps)?;
-        let mut rng = seeded(seed);
-        let nets = OnPolicyNets::new(spec.obs_dim, spec.act_dim, &cfg.agent.core, &mut rng)?;
+        let mut progress = RunProgress::new(seed);
+        let nets = OnPolicyNets::new(spec.obs_dim, spec.act_dim, &cfg.agent.core, &mut progress.rng)?;
         let actor = PpoLag::new(&cfg.agent, &nets.policy)?;
         let in_dim = spec.state_dim + spec.act_dim + cfg.time_input.width();
-        let model = Ensemble::new(&cfg.model, in_dim, spec.state_dim, &mut rng)?;
+        let model = Ensemble::new(&cfg.model, in_dim, spec.state_dim, &mut progress.rng)?;
         Ok(Self {
             nets,
             actor,
@@ -195,14 +186,10 @@ impl MbppoLagRun {
             action_low: spec.action_low,
             action_high: spec.action_high,
             cfg,
-            rng,
+            progress,
             seed,
-            total_steps: 0,
-            episode: 0,
             updates: 0,
             outer_epochs: 0,
-            wall_before: 0.0,
-            started: Instant::now(),
         })
     }
 
@@ -223,17 +210,17 @@ impl MbppoLagRun {
 
     /// Seconds of training so far, including earlier sessions of a resumed run.
     pub fn wall_seconds(&self) -> f64 {
-        self.wall_before + self.started.elapsed().as_secs_f64()
+        self.progress.wall_seconds()
     }
 
     /// One outer epoch's model fit and inner loop (see the module docs).
     fn outer_epoch(&mut self) -> Result<EpochStats> {
         let (x, y) = self.pool.model_data(self.cfg.time_input);
-        let fit = self.model.fit(&x, &y, &mut self.rng)?;
+        let fit = self.model.fit(&x, &y, &mut self.progress.rng)?;
         let core = self.cfg.agent.core.clone();
         let n = core.epoch_steps / self.cfg.horizon;
         let elites = self.model.elites().to_vec();
-        let validation_seed: u64 = self.rng.random();
+        let validation_seed: u64 = self.progress.rng.random();
         let mut imagination = Imagination {
             env: self.scratch.as_mut(),
             signals: self.signals.as_ref(),
@@ -252,7 +239,15 @@ impl MbppoLagRun {
             let t0 = Instant::now();
             let mut batch_buf =
                 if k == 0 && self.cfg.mix_real { self.buffer.clone() } else { RolloutBuffer::new(self.buffer.obs_dim(), self.buffer.act_dim()) };
-            let im = imagination.rollouts(&self.nets.policy, &self.nets.obs_norm, &self.model, n, Members::RandomElite, &mut self.rng, Some(&mut batch_buf))?;
+            let im = imagination.rollouts(
+                &self.nets.policy,
+                &self.nets.obs_norm,
+                &self.model,
+                n,
+                Members::RandomElite,
+                &mut self.progress.rng,
+                Some(&mut batch_buf),
+            )?;
             let (complete_cost, complete) = im.complete_sum(&im.costs);
             cost_sum += complete_cost;
             cost_count += complete;
@@ -331,15 +326,15 @@ impl MbppoLagRun {
             &self.nets.policy,
             &mut self.nets.obs_norm,
             self.env.as_mut(),
-            &mut self.rng,
+            &mut self.progress.rng,
             &mut self.buffer,
             self.cfg.agent.core.cost_signal,
             (&self.action_low, &self.action_high),
-            self.episode,
+            self.progress.episode,
             &mut |k| on_step(k, updates),
             &mut |t| pool.push(t),
         )?;
-        self.total_steps += totals.totals.steps as u64;
+        self.progress.total_steps += totals.totals.steps as u64;
         let updates_before = self.updates;
         let epoch = if self.buffer.len() >= self.cfg.real_steps_per_epoch {
             let stats = self.outer_epoch()?;
@@ -350,9 +345,9 @@ impl MbppoLagRun {
             None
         };
 
-        let episode = self.episode;
-        self.episode += 1;
-        let mut row = totals.leading_row(episode, self.total_steps, self.updates);
+        let episode = self.progress.episode;
+        self.progress.episode += 1;
+        let mut row = totals.leading_row(episode, self.progress.total_steps, self.updates);
         row.push("lambda", self.actor.state_values()[0]);
         let nan = f64::NAN;
         let e = epoch.as_ref();
@@ -386,19 +381,20 @@ impl MbppoLagRun {
 
     /// Write the checkpoint into `dir` (atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
-        let mut meta = CheckpointMeta::for_run(MBPPO_LAG, &self.env_name, self.seed, self.episode, self.total_steps, &self.cfg)?;
-        meta.set_state(&RunState {
-            updates: self.updates,
-            outer_epochs: self.outer_epochs,
-            total_steps: self.total_steps,
-            episode: self.episode,
-            rng: self.rng.clone(),
-            wall_seconds: self.wall_seconds(),
-            rollout_steps: self.buffer.len(),
-            pool_rows: self.pool.len(),
-            actor: self.actor.scalar_state()?,
-            model: self.model.state_json(),
-        })?;
+        let mut meta = CheckpointMeta::for_run(MBPPO_LAG, &self.env_name, self.seed, self.progress.episode, self.progress.total_steps, &self.cfg)?;
+        set_run_state(
+            &mut meta,
+            &self.progress,
+            &RunState {
+                updates: self.updates,
+                outer_epochs: self.outer_epochs,
+
+                rollout_steps: self.buffer.len(),
+                pool_rows: self.pool.len(),
+                actor: self.actor.scalar_state()?,
+                model: self.model.state_json(),
+            },
+        )?;
         let mut tensors = self.nets.export()?;
         tensors.extend(self.actor.export()?);
         tensors.extend(self.model.export(MODEL)?);
@@ -413,24 +409,22 @@ impl MbppoLagRun {
         let ck = checkpoint::load(&path)?;
         ck.expect_kind(MBPPO_LAG, env.spec().name)?;
         let saved: MbppoLagConfig = crate::algo::on_policy::saved_config(&ck, MBPPO_LAG, &["agent", "core"])?;
-        if saved != cfg {
-            return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
-        }
-        let state: RunState = ck.state()?;
+        expect_saved_config(&path, &saved, &cfg)?;
+        let (progress, state): (_, RunState) = run_state(&ck)?;
         let mut run = Self::new(cfg, env, ck.meta.seed)?;
         run.nets.import(&ck)?;
         run.actor.import(&ck, &state.actor)?;
         run.model.import(&ck, MODEL, &state.model)?;
-        run.rng = state.rng;
+        run.progress = RunProgress::resumed(progress);
         run.updates = state.updates;
         run.outer_epochs = state.outer_epochs;
-        run.total_steps = state.total_steps;
-        run.episode = state.episode;
-        run.wall_before = state.wall_seconds;
         run.buffer.import(&ck, ROLLOUT, state.rollout_steps)?;
         run.pool.import(&ck, POOL, state.pool_rows)?;
-        if run.pool.len() as u64 != run.total_steps {
-            return Err(NlbacError::checkpoint(&path, format!("the pool holds {} transitions but the run took {} steps", run.pool.len(), run.total_steps)));
+        if run.pool.len() as u64 != run.progress.total_steps {
+            return Err(NlbacError::checkpoint(
+                &path,
+                format!("the pool holds {} transitions but the run took {} steps", run.pool.len(), run.progress.total_steps),
+            ));
         }
         Ok(run)
     }

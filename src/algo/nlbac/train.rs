@@ -36,31 +36,25 @@ use super::persist::AgentState;
 use super::switch::{Acting, BackupSwitch};
 use super::trace::{LoopPosition, LoopTrace, StepEvent};
 use crate::algo::episode::{run_env_episode, EpisodeSteps};
+use crate::algo::progress::{expect_saved_config, run_state, set_run_state, RunProgress};
 use crate::algo::EpisodeRecord;
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::Env;
 use crate::error::{NlbacError, Result};
-use crate::rng::{seeded, standard_normal_f32, SeedRng};
+use crate::rng::{standard_normal_f32, SeedRng};
 use crate::task::{MaskConvention, NlbacTaskParts};
 
 /// The algorithm name written into checkpoints.
 pub const ALGO: &str = "nlbac";
 
 /// The `state` metadata of an NLBAC checkpoint (the keys every NLBAC
-/// checkpoint has had).
+/// checkpoint has had), beside the run's progress ([`crate::algo::progress`]).
 #[derive(Serialize, Deserialize)]
 struct RunState {
     /// The agent's scalars (multipliers, counters, ...), which
     /// [`NlbacAgent::import_all`] restores.
     agent: AgentState,
-    total_steps: u64,
-    episode: u64,
-    #[serde(with = "crate::rng::stored")]
-    rng: SeedRng,
-    /// Training seconds before this process (0 when absent).
-    #[serde(default)]
-    wall_seconds: f64,
     /// The switching rule's description ([`BackupSwitch::describe`]);
     /// absent in checkpoints from before it was recorded.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -152,14 +146,8 @@ pub struct NlbacTrainer {
     gym_warmup: Option<crate::task::gym_seeding::GymActionSampler>,
     memory: ReplayMemory,
     node_memory: ReplayMemory,
-    rng: SeedRng,
+    progress: RunProgress,
     seed: u64,
-    /// Environment steps so far (all episodes).
-    pub total_steps: u64,
-    /// Completed episodes.
-    pub episode: u64,
-    wall_before: f64,
-    started: Instant,
     /// The loop-level trace, when one is set ([`NlbacTrainer::set_loop_trace`]).
     trace: Option<LoopTrace>,
     /// The step within the current episode (for the trace's positions).
@@ -208,13 +196,13 @@ pub fn build_agent(cfg: NlbacConfig, env: &dyn Env, parts: NlbacTaskParts, rng: 
 impl NlbacTrainer {
     /// A fresh run of `env` with the task's `parts`, seeded by `seed`.
     pub fn new(cfg: NlbacConfig, env: Box<dyn Env>, parts: NlbacTaskParts, seed: u64) -> Result<Self> {
-        let mut rng = seeded(seed);
+        let mut progress = RunProgress::new(seed);
         let capacity = cfg.replay_capacity;
         let gym_warmup = match cfg.warmup_actions {
             WarmupActions::Uniform => None,
             WarmupActions::Gym => Some(crate::task::gym_seeding::GymActionSampler::for_spec(seed, env.spec())?),
         };
-        let (agent, switch, masks) = build_agent(cfg, env.as_ref(), parts, &mut rng)?;
+        let (agent, switch, masks) = build_agent(cfg, env.as_ref(), parts, &mut progress.rng)?;
         let spec = agent.spec();
         let dims = TransitionDims { obs: spec.obs_dim, act: spec.act_dim, lyapunov: spec.lyapunov_dim };
         Ok(Self {
@@ -226,12 +214,8 @@ impl NlbacTrainer {
             gym_warmup,
             memory: ReplayMemory::new(dims, capacity),
             node_memory: ReplayMemory::new(dims, capacity),
-            rng,
+            progress,
             seed,
-            total_steps: 0,
-            episode: 0,
-            wall_before: 0.0,
-            started: Instant::now(),
             trace: None,
             episode_step: 0,
         })
@@ -262,7 +246,7 @@ impl NlbacTrainer {
 
     /// Where the loop is, for the trace.
     fn position(&self) -> LoopPosition {
-        LoopPosition { episode: self.episode, step: self.episode_step, update: self.agent.updates }
+        LoopPosition { episode: self.progress.episode, step: self.episode_step, update: self.agent.updates }
     }
 
     /// Record a draw in the trace, if one is set.
@@ -279,22 +263,27 @@ impl NlbacTrainer {
         self.seed
     }
 
+    /// Completed episodes, environment steps so far and the run's random stream.
+    pub fn progress(&self) -> &RunProgress {
+        &self.progress
+    }
+
     /// Seconds of training so far, including earlier sessions of a resumed run.
     pub fn wall_seconds(&self) -> f64 {
-        self.wall_before + self.started.elapsed().as_secs_f64()
+        self.progress.wall_seconds()
     }
 
     fn do_update(&mut self) -> Result<UpdateRecord> {
         let cfg = self.agent.config();
         let (batch_size, node_cap, horizon) = (cfg.batch_size, cfg.node_batch_cap, cfg.node_horizon);
-        let idx = self.memory.sample_indices(&mut self.rng, batch_size)?;
+        let idx = self.memory.sample_indices(&mut self.progress.rng, batch_size)?;
         self.trace_draw("replay_indices", &[idx.len()], idx.iter().map(|&i| i as f64))?;
         let batch = self.memory.gather(&idx)?;
         let node_batch = if !self.agent.node_step_due() {
             None
         } else if horizon == 1 {
             let n = self.node_memory.len().min(node_cap);
-            let idx = self.node_memory.sample_indices(&mut self.rng, n)?;
+            let idx = self.node_memory.sample_indices(&mut self.progress.rng, n)?;
             self.trace_draw("node_indices", &[idx.len()], idx.iter().map(|&i| i as f64))?;
             Some(vec![self.node_memory.gather_dynamics(&idx)?])
         } else {
@@ -303,12 +292,12 @@ impl NlbacTrainer {
                 return Err(NlbacError::InvalidArgument(format!("node_horizon {horizon}: the NODE memory holds no run of {horizon} consecutive steps")));
             }
             let n = starts.len().min(node_cap);
-            let picks = rand::seq::index::sample(&mut self.rng, starts.len(), n).into_vec();
+            let picks = rand::seq::index::sample(&mut self.progress.rng, starts.len(), n).into_vec();
             let first: Vec<usize> = picks.iter().map(|&p| starts[p]).collect();
             Some(self.node_memory.gather_windows(&first, horizon)?)
         };
         let act_dim = self.agent.spec().act_dim;
-        let noise = UpdateNoise::draw(&mut self.rng, batch_size, act_dim, self.agent.rollout_draws())?;
+        let noise = UpdateNoise::draw(&mut self.progress.rng, batch_size, act_dim, self.agent.rollout_draws())?;
         if self.trace.is_some() {
             let tensors = [&noise.target, &noise.primary, &noise.backup].into_iter().chain(&noise.primary_rollout).chain(&noise.backup_rollout);
             for t in tensors {
@@ -326,17 +315,17 @@ impl NlbacTrainer {
 
     fn choose_action(&mut self, obs: &[f64], acting: Acting) -> Result<Vec<f32>> {
         let spec = self.agent.spec().clone();
-        if self.total_steps < self.agent.config().start_steps {
+        if self.progress.total_steps < self.agent.config().start_steps {
             let action = match self.gym_warmup.as_mut() {
                 Some(gym) => gym.sample(),
-                None => (0..spec.act_dim).map(|j| self.rng.random_range(spec.action_low[j]..spec.action_high[j]) as f32).collect(),
+                None => (0..spec.act_dim).map(|j| self.progress.rng.random_range(spec.action_low[j]..spec.action_high[j]) as f32).collect(),
             };
             self.trace_draw("warmup_action", &[spec.act_dim], action.iter().map(|&v| f64::from(v)))?;
             return Ok(action);
         }
         let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
         let obs_t = Tensor::from_vec(obs32, (1, spec.obs_dim), &crate::device::current())?;
-        let eps_values = standard_normal_f32(&mut self.rng, spec.act_dim);
+        let eps_values = standard_normal_f32(&mut self.progress.rng, spec.act_dim);
         self.trace_draw("acting_noise", &[1, spec.act_dim], eps_values.iter().map(|&v| f64::from(v)))?;
         let eps = Tensor::from_vec(eps_values, (1, spec.act_dim), &crate::device::current())?;
         let policy = match acting {
@@ -358,15 +347,15 @@ impl NlbacTrainer {
         let names: Vec<String> = self.agent.constraints().iter().map(|c| c.name().to_string()).collect();
         let backup_names: Vec<String> = self.agent.backup.constraint_ids.iter().map(|&i| names[i].clone()).collect();
         let learned_names = self.agent.learned_constraint_names();
-        self.switch.reset(Some(self.episode));
-        self.agent.set_episode(self.episode);
-        let obs = self.env.reset(&mut self.rng)?;
+        self.switch.reset(Some(self.progress.episode));
+        self.agent.set_episode(self.progress.episode);
+        let obs = self.env.reset(&mut self.progress.rng)?;
         self.episode_step = 0;
         let reset_state = self.env.state().to_vec();
         self.trace_draw("reset_state", &[reset_state.len()], reset_state)?;
         let updates_before = self.agent.updates;
         let episode_start = Instant::now();
-        let episode = self.episode;
+        let episode = self.progress.episode;
         let mut steps = NlbacEpisode {
             run: self,
             names: &names,
@@ -382,10 +371,10 @@ impl NlbacTrainer {
         if let Some(t) = self.trace.as_mut() {
             t.flush()?;
         }
-        let episode = self.episode;
-        self.episode += 1;
+        let episode = self.progress.episode;
+        self.progress.episode += 1;
         let updates = self.agent.updates - updates_before;
-        let mut row = totals.leading_row(episode, self.total_steps, self.agent.updates, self.switch.backup_steps());
+        let mut row = totals.leading_row(episode, self.progress.total_steps, self.agent.updates, self.switch.backup_steps());
         row.push("alpha", self.agent.primary.actor.alpha).push("backup_alpha", self.agent.backup.actor.alpha).push("penalty", self.agent.penalty.0);
         if self.agent.config().backup_own_penalty {
             row.push("backup_penalty", self.agent.backup_penalty.0);
@@ -415,7 +404,7 @@ impl NlbacTrainer {
     }
 
     fn meta(&self) -> Result<CheckpointMeta> {
-        CheckpointMeta::for_run(ALGO, &self.env_name, self.seed, self.episode, self.total_steps, self.agent.config())
+        CheckpointMeta::for_run(ALGO, &self.env_name, self.seed, self.progress.episode, self.progress.total_steps, self.agent.config())
     }
 
     /// Write the checkpoint and both memory side files into `dir` (each atomically).
@@ -424,14 +413,7 @@ impl NlbacTrainer {
         let mut meta = self.meta()?;
         self.memory.save(&dir.join(MEMORY_FILE), &meta)?;
         self.node_memory.save(&dir.join(NODE_MEMORY_FILE), &meta)?;
-        meta.set_state(&RunState {
-            agent: self.agent.scalar_state(),
-            total_steps: self.total_steps,
-            episode: self.episode,
-            rng: self.rng.clone(),
-            wall_seconds: self.wall_seconds(),
-            switch: Some(self.switch.describe()),
-        })?;
+        set_run_state(&mut meta, &self.progress, &RunState { agent: self.agent.scalar_state(), switch: Some(self.switch.describe()) })?;
         checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
     }
 
@@ -442,23 +424,18 @@ impl NlbacTrainer {
         let ck = checkpoint::load(&path)?;
         ck.expect_kind(ALGO, env.spec().name)?;
         let saved = NlbacConfig::from_value(&ck.meta.config, &format!("{}: its config", path.display()))?;
-        if saved != cfg {
-            return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
-        }
+        expect_saved_config(&path, &saved, &cfg)?;
         check_switch(&ck, parts.switch.as_ref())?;
-        let state: RunState = ck.state()?;
+        let (progress, state): (_, RunState) = run_state(&ck)?;
         let mut run = Self::new(cfg, env, parts, ck.meta.seed)?;
         run.agent.import_all(&ck, &state.agent)?;
-        run.rng = state.rng;
-        run.total_steps = state.total_steps;
-        run.episode = state.episode;
+        run.progress = RunProgress::resumed(progress);
         if let Some(gym) = run.gym_warmup.as_mut() {
             // The sampler is a function of the seed alone: replay the draws taken.
-            for _ in 0..run.total_steps.min(run.agent.config().start_steps) {
+            for _ in 0..run.progress.total_steps.min(run.agent.config().start_steps) {
                 gym.sample();
             }
         }
-        run.wall_before = state.wall_seconds;
         let dims = TransitionDims { obs: run.agent.spec().obs_dim, act: run.agent.spec().act_dim, lyapunov: run.agent.spec().lyapunov_dim };
         let capacity = run.agent.config().replay_capacity;
         for file in [MEMORY_FILE, NODE_MEMORY_FILE] {
@@ -552,7 +529,7 @@ impl EpisodeSteps for NlbacEpisode<'_> {
         run.episode_step = k + 1;
         run.switch.observe(step);
         (self.observe)(step);
-        run.total_steps += 1;
+        run.progress.total_steps += 1;
         Ok(())
     }
 

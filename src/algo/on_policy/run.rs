@@ -46,6 +46,7 @@ use super::buffer::RolloutBuffer;
 use super::config::CostSignal;
 use super::nets::{OnPolicyNets, ValueFit};
 use crate::algo::episode::{run_env_episode, EpisodeSteps};
+use crate::algo::progress::{expect_saved_config, run_state, set_run_state, RunProgress};
 use crate::algo::{EpisodeRecord, EpisodeTotals};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::env::{Env, Step};
@@ -53,7 +54,7 @@ use crate::error::{NlbacError, Result};
 use crate::nn::gaussian::DiagGaussianPolicy;
 use crate::nn::normalize::ObsNormalizer;
 use crate::record::Row;
-use crate::rng::{seeded, standard_normal_f32, SeedRng};
+use crate::rng::{standard_normal_f32, SeedRng};
 
 /// The checkpoint file inside a run directory (the name `nlbac train` looks for).
 pub use crate::algo::nlbac::train::CHECKPOINT_FILE;
@@ -61,17 +62,11 @@ pub use crate::algo::nlbac::train::CHECKPOINT_FILE;
 /// Checkpoint prefix of the epoch's stored experience.
 const ROLLOUT: &str = "rollout";
 
-/// The `state` metadata of an on-policy checkpoint.
+/// The `state` metadata of an on-policy checkpoint, beside the run's progress
+/// ([`crate::algo::progress`]).
 #[derive(Serialize, Deserialize)]
 struct RunState {
     updates: u64,
-    total_steps: u64,
-    episode: u64,
-    #[serde(with = "crate::rng::stored")]
-    rng: SeedRng,
-    /// Training seconds before this process (0 when absent).
-    #[serde(default)]
-    wall_seconds: f64,
     /// Steps of the unfinished epoch (`rollout.*` tensors).
     rollout_steps: usize,
     /// The actor's scalars ([`ActorUpdate::scalar_state`]).
@@ -88,13 +83,9 @@ pub struct OnPolicyRun<A: ActorUpdate> {
     env_name: String,
     action_low: Vec<f64>,
     action_high: Vec<f64>,
-    rng: SeedRng,
+    progress: RunProgress,
     seed: u64,
-    total_steps: u64,
-    episode: u64,
     updates: u64,
-    wall_before: f64,
-    started: Instant,
 }
 
 impl<A: ActorUpdate> OnPolicyRun<A> {
@@ -103,8 +94,8 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         A::validate(&cfg)?;
         let spec = env.spec().clone();
         A::core(&cfg).validate_for_episode_length(spec.max_steps)?;
-        let mut rng = seeded(seed);
-        let nets = OnPolicyNets::new(spec.obs_dim, spec.act_dim, A::core(&cfg), &mut rng)?;
+        let mut progress = RunProgress::new(seed);
+        let nets = OnPolicyNets::new(spec.obs_dim, spec.act_dim, A::core(&cfg), &mut progress.rng)?;
         let actor = A::new(&cfg, &nets.policy)?;
         Ok(Self {
             cfg,
@@ -115,13 +106,9 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
             env,
             action_low: spec.action_low,
             action_high: spec.action_high,
-            rng,
+            progress,
             seed,
-            total_steps: 0,
-            episode: 0,
             updates: 0,
-            wall_before: 0.0,
-            started: Instant::now(),
         })
     }
 
@@ -147,7 +134,7 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
 
     /// Seconds of training so far, including earlier sessions of a resumed run.
     pub fn wall_seconds(&self) -> f64 {
-        self.wall_before + self.started.elapsed().as_secs_f64()
+        self.progress.wall_seconds()
     }
 
     /// Run one training episode (and the epoch's update if it completes one).
@@ -159,15 +146,15 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
             &self.nets.policy,
             &mut self.nets.obs_norm,
             self.env.as_mut(),
-            &mut self.rng,
+            &mut self.progress.rng,
             &mut self.buffer,
             core.cost_signal,
             (&self.action_low, &self.action_high),
-            self.episode,
+            self.progress.episode,
             &mut |k| on_step(k, updates),
             &mut |_| Ok(()),
         )?;
-        self.total_steps += totals.totals.steps as u64;
+        self.progress.total_steps += totals.totals.steps as u64;
 
         let mut update: Option<(f64, Vec<f64>, ValueFit)> = None;
         if self.buffer.len() >= core.epoch_steps {
@@ -179,9 +166,9 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
             update = Some((batch.ep_cost_mean, stats, fit));
         }
 
-        let episode = self.episode;
-        self.episode += 1;
-        let mut row = totals.leading_row(episode, self.total_steps, self.updates);
+        let episode = self.progress.episode;
+        self.progress.episode += 1;
+        let mut row = totals.leading_row(episode, self.progress.total_steps, self.updates);
         for (name, v) in A::STATE_COLUMNS.iter().zip(self.actor.state_values()) {
             row.push(*name, v);
         }
@@ -207,16 +194,8 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
 
     /// Write the checkpoint into `dir` (atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
-        let mut meta = CheckpointMeta::for_run(A::ALGO, &self.env_name, self.seed, self.episode, self.total_steps, &self.cfg)?;
-        meta.set_state(&RunState {
-            updates: self.updates,
-            total_steps: self.total_steps,
-            episode: self.episode,
-            rng: self.rng.clone(),
-            wall_seconds: self.wall_seconds(),
-            rollout_steps: self.buffer.len(),
-            actor: self.actor.scalar_state()?,
-        })?;
+        let mut meta = CheckpointMeta::for_run(A::ALGO, &self.env_name, self.seed, self.progress.episode, self.progress.total_steps, &self.cfg)?;
+        set_run_state(&mut meta, &self.progress, &RunState { updates: self.updates, rollout_steps: self.buffer.len(), actor: self.actor.scalar_state()? })?;
         let mut tensors = self.nets.export()?;
         tensors.extend(self.actor.export()?);
         tensors.extend(self.buffer.export(ROLLOUT)?);
@@ -229,18 +208,13 @@ impl<A: ActorUpdate> OnPolicyRun<A> {
         let ck = checkpoint::load(&path)?;
         ck.expect_kind(A::ALGO, env.spec().name)?;
         let saved: A::Config = super::saved_config(&ck, A::ALGO, &["core"])?;
-        if saved != cfg {
-            return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
-        }
-        let state: RunState = ck.state()?;
+        expect_saved_config(&path, &saved, &cfg)?;
+        let (progress, state): (_, RunState) = run_state(&ck)?;
         let mut run = Self::new(cfg, env, ck.meta.seed)?;
         run.nets.import(&ck)?;
         run.actor.import(&ck, &state.actor)?;
-        run.rng = state.rng;
+        run.progress = RunProgress::resumed(progress);
         run.updates = state.updates;
-        run.total_steps = state.total_steps;
-        run.episode = state.episode;
-        run.wall_before = state.wall_seconds;
         run.buffer.import(&ck, ROLLOUT, state.rollout_steps)?;
         Ok(run)
     }

@@ -34,6 +34,7 @@ use serde_json::Value;
 
 use crate::algo::episode::{run_env_episode, EpisodeSteps};
 use crate::algo::nlbac::train::{CHECKPOINT_FILE, MEMORY_FILE};
+use crate::algo::progress::{expect_saved_config, run_state, set_run_state, RunProgress};
 use crate::algo::{Controller, EpisodeRecord, TrainingRun};
 use crate::buffer::{ReplayMemory, Transition, TransitionDims};
 use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
@@ -108,18 +109,12 @@ pub trait OffPolicyAgent: Sized {
     fn into_controller(self) -> Result<Box<dyn Controller>>;
 }
 
-/// The `state` metadata of an off-policy checkpoint.
+/// The `state` metadata of an off-policy checkpoint, beside the run's progress
+/// ([`crate::algo::progress`]).
 #[derive(Serialize, Deserialize)]
 struct RunState {
     /// The agent's scalars ([`OffPolicyAgent::scalar_state`]).
     agent: Value,
-    total_steps: u64,
-    episode: u64,
-    #[serde(with = "crate::rng::stored")]
-    rng: SeedRng,
-    /// Training seconds before this process (0 when absent).
-    #[serde(default)]
-    wall_seconds: f64,
 }
 
 /// A training run of one off-policy agent.
@@ -130,12 +125,8 @@ pub struct OffPolicyRun<A: OffPolicyAgent> {
     env_name: String,
     memory: ReplayMemory,
     dims: TransitionDims,
-    rng: SeedRng,
+    progress: RunProgress,
     seed: u64,
-    total_steps: u64,
-    episode: u64,
-    wall_before: f64,
-    started: Instant,
 }
 
 /// The replay widths for `env`.
@@ -148,33 +139,21 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
     /// A fresh run on `env`, seeded by `seed`.
     pub fn new(cfg: A::Config, env: Box<dyn Env>, seed: u64) -> Result<Self> {
         A::validate(&cfg)?;
-        let mut rng = seeded(seed);
+        let mut progress = RunProgress::new(seed);
         let capacity = A::replay_capacity(&cfg);
-        let agent = A::new(cfg, env.as_ref(), &mut rng)?;
+        let agent = A::new(cfg, env.as_ref(), &mut progress.rng)?;
         let dims = dims(env.as_ref());
-        Ok(Self {
-            agent,
-            env_name: env.spec().name.to_string(),
-            env,
-            memory: ReplayMemory::new(dims, capacity),
-            dims,
-            rng,
-            seed,
-            total_steps: 0,
-            episode: 0,
-            wall_before: 0.0,
-            started: Instant::now(),
-        })
+        Ok(Self { agent, env_name: env.spec().name.to_string(), env, memory: ReplayMemory::new(dims, capacity), dims, progress, seed })
     }
 
     /// Seconds of training so far, including earlier sessions of a resumed run.
     pub fn wall_seconds(&self) -> f64 {
-        self.wall_before + self.started.elapsed().as_secs_f64()
+        self.progress.wall_seconds()
     }
 
     /// Environment steps so far.
     pub fn total_steps(&self) -> u64 {
-        self.total_steps
+        self.progress.total_steps
     }
 
     /// The replay memory.
@@ -187,17 +166,17 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
     pub fn run_episode(&mut self, on_step: &mut dyn FnMut(usize, u64)) -> Result<EpisodeRecord> {
         let started = Instant::now();
         let updates_before = self.agent.updates();
-        let obs = self.env.reset(&mut self.rng)?;
+        let obs = self.env.reset(&mut self.progress.rng)?;
         let state = self.env.state().to_vec();
-        let episode = self.episode;
+        let episode = self.progress.episode;
         let mut steps = OffPolicyEpisode { run: self, sums: BTreeMap::new(), state, t: 0.0, action: None };
         let (totals, _) = run_env_episode(&mut steps, obs, episode, on_step)?;
         let sums = steps.sums;
-        let episode = self.episode;
-        self.episode += 1;
-        self.agent.end_episode(episode, self.total_steps)?;
+        let episode = self.progress.episode;
+        self.progress.episode += 1;
+        self.agent.end_episode(episode, self.progress.total_steps)?;
         let updates = self.agent.updates();
-        let mut row = totals.leading_row(episode, self.total_steps, updates, 0);
+        let mut row = totals.leading_row(episode, self.progress.total_steps, updates, 0);
         for (name, v) in self.agent.state_columns() {
             row.push(name, v);
         }
@@ -211,20 +190,14 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
     }
 
     fn meta(&self) -> Result<CheckpointMeta> {
-        CheckpointMeta::for_run(A::ALGO, &self.env_name, self.seed, self.episode, self.total_steps, self.agent.config())
+        CheckpointMeta::for_run(A::ALGO, &self.env_name, self.seed, self.progress.episode, self.progress.total_steps, self.agent.config())
     }
 
     /// Write the memory side file, then the checkpoint, into `dir` (each atomically).
     pub fn save(&self, dir: &Path) -> Result<()> {
         let mut meta = self.meta()?;
         self.memory.save(&dir.join(MEMORY_FILE), &meta)?;
-        meta.set_state(&RunState {
-            agent: self.agent.scalar_state(),
-            total_steps: self.total_steps,
-            episode: self.episode,
-            rng: self.rng.clone(),
-            wall_seconds: self.wall_seconds(),
-        })?;
+        set_run_state(&mut meta, &self.progress, &RunState { agent: self.agent.scalar_state() })?;
         checkpoint::save(&dir.join(CHECKPOINT_FILE), &meta, &self.agent.export_tensors()?)
     }
 
@@ -235,16 +208,11 @@ impl<A: OffPolicyAgent> OffPolicyRun<A> {
         ck.expect_kind(A::ALGO, env.spec().name)?;
         let saved: A::Config =
             serde_json::from_value(ck.meta.config.clone()).map_err(|e| NlbacError::checkpoint(&path, format!("its {} config does not parse: {e}", A::ALGO)))?;
-        if saved != cfg {
-            return Err(NlbacError::checkpoint(&path, "the run was started with another config; resume with the saved config.json"));
-        }
-        let state: RunState = ck.state()?;
+        expect_saved_config(&path, &saved, &cfg)?;
+        let (progress, state): (_, RunState) = run_state(&ck)?;
         let mut run = Self::new(cfg, env, ck.meta.seed)?;
         run.agent.import_all(&ck, &state.agent)?;
-        run.rng = state.rng;
-        run.total_steps = state.total_steps;
-        run.episode = state.episode;
-        run.wall_before = state.wall_seconds;
+        run.progress = RunProgress::resumed(progress);
         let side_path = dir.join(MEMORY_FILE);
         checkpoint::check_side_file(&side_path, &ck.meta)?;
         run.memory = ReplayMemory::load(&side_path, run.dims, A::replay_capacity(run.agent.config()))?;
@@ -272,8 +240,8 @@ impl<A: OffPolicyAgent> EpisodeSteps for OffPolicyEpisode<'_, A> {
 
     fn before_action(&mut self, _k: usize) -> Result<()> {
         let run = &mut *self.run;
-        for _ in 0..run.agent.updates_before_step(run.total_steps, run.memory.len()) {
-            let values = run.agent.update(&run.memory, &mut run.rng)?;
+        for _ in 0..run.agent.updates_before_step(run.progress.total_steps, run.memory.len()) {
+            let values = run.agent.update(&run.memory, &mut run.progress.rng)?;
             for (name, v) in A::METRICS.iter().zip(values) {
                 let e = self.sums.entry(name).or_insert((0.0, 0));
                 e.0 += v;
@@ -286,10 +254,10 @@ impl<A: OffPolicyAgent> EpisodeSteps for OffPolicyEpisode<'_, A> {
     fn act(&mut self, obs: &[f64]) -> Result<Vec<f64>> {
         let run = &mut *self.run;
         self.t = run.env.time();
-        let ctx = ActContext { obs, state: &self.state, t: self.t, total_steps: run.total_steps };
-        let action = run.agent.act(&ctx, &mut run.rng)?;
+        let ctx = ActContext { obs, state: &self.state, t: self.t, total_steps: run.progress.total_steps };
+        let action = run.agent.act(&ctx, &mut run.progress.rng)?;
         if let Some(bad) = action.stored.iter().find(|v| !v.is_finite()) {
-            return Err(NlbacError::NonFinite(format!("episode {}: the agent stored action {bad}", run.episode)));
+            return Err(NlbacError::NonFinite(format!("episode {}: the agent stored action {bad}", run.progress.episode)));
         }
         let env_action = action.env.clone();
         self.action = Some(action);
@@ -299,11 +267,11 @@ impl<A: OffPolicyAgent> EpisodeSteps for OffPolicyEpisode<'_, A> {
     fn after_step(&mut self, k: usize, obs: &[f64], step: &Step) -> Result<()> {
         let run = &mut *self.run;
         let action = self.action.take().ok_or_else(|| NlbacError::InvalidArgument("an environment step without an action".into()))?;
-        let ctx = ActContext { obs, state: &self.state, t: self.t, total_steps: run.total_steps };
+        let ctx = ActContext { obs, state: &self.state, t: self.t, total_steps: run.progress.total_steps };
         run.agent.observe(&ctx, &action, step)?;
         let transition = Transition::from_step(obs, &action.stored, step, k as f64, run.env.spec().dt, run.agent.mask(step));
         run.memory.push(&transition)?;
-        run.total_steps += 1;
+        run.progress.total_steps += 1;
         self.state.clone_from(&step.state);
         Ok(())
     }
