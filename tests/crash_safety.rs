@@ -216,31 +216,41 @@ fn a_full_disk_stops_the_run_with_one_line_and_the_resume_loses_nothing() {
     let config = tmp.file("tiny.json", TINY);
     let (reference, run) = (tmp.path().join("reference"), tmp.path().join("run"));
     expect_success(train(&reference, &config), "the uninterrupted run");
-    // Bytes of each line of the finished log: the header, then one per episode.
+    // Each line of the finished log: the header, then one per episode. A row's
+    // timing columns make its length vary by a few bytes from run to run, so
+    // the caps below take the run's own log as it is, plus a reference row's
+    // length with room to spare.
     let reference_text = std::fs::read_to_string(reference.join("progress.csv")).unwrap();
-    let line_bytes: Vec<u64> = reference_text.split_inclusive('\n').map(|l| l.len() as u64).collect();
-    let log_bytes_after = |episodes: usize| line_bytes[..=episodes].iter().sum::<u64>();
+    let reference_lines: Vec<&str> = reference_text.split_inclusive('\n').collect();
+    let row_bytes = |episode: usize| reference_lines[episode + 1].len() as u64;
+    // The log's lines, checked to be whole (each ends with a line end).
+    let whole_lines = |log: &[u8]| {
+        assert!(log.ends_with(b"\n"), "the log must end with a whole row");
+        log.iter().filter(|&&b| b == b'\n').count()
+    };
 
     expect_success(train_command(&run, &config, 2).spawn().unwrap(), "the first two episodes");
     let read = |name: &str| std::fs::read(run.join(name)).unwrap();
     let (log_after_2, checkpoint_after_2) = (read("progress.csv"), checkpoint_bits(&run.join("checkpoint.safetensors")));
-    assert_eq!(log_after_2.len() as u64, log_bytes_after(2));
+    assert_eq!(whole_lines(&log_after_2), 3, "the header and two rows");
+    let log_bytes_after_2 = log_after_2.len() as u64;
 
     // Room for half of episode 2's row: the append fails inside the row.
-    let out = train_with_file_size_cap(&run, &config, log_bytes_after(2) + line_bytes[3] / 2);
+    let out = train_with_file_size_cap(&run, &config, log_bytes_after_2 + row_bytes(2) / 2);
     one_error_line(&out, &["progress.csv", "File too large"]);
     assert_eq!(read("progress.csv"), log_after_2, "the log must hold whole rows after a failed append");
     assert_eq!(checkpoint_bits(&run.join("checkpoint.safetensors")), checkpoint_after_2);
 
     // Room for the row but not the checkpoint: the save fails, the last one stays.
-    let out = train_with_file_size_cap(&run, &config, log_bytes_after(3) + 16);
+    let out = train_with_file_size_cap(&run, &config, log_bytes_after_2 + row_bytes(2) + 64);
     one_error_line(&out, &["safetensors", "File too large"]);
-    assert_eq!(read("progress.csv").len() as u64, log_bytes_after(3), "episode 2's row is logged before its save");
+    assert_eq!(whole_lines(&read("progress.csv")), 4, "episode 2's row is logged before its save");
     assert_eq!(checkpoint_bits(&run.join("checkpoint.safetensors")), checkpoint_after_2, "a failed save must leave the last one");
 
     // A kill inside a log write leaves a row cut short, with no line end.
     let mut log = read("progress.csv");
-    log.extend_from_slice(&reference_text.as_bytes()[log.len()..][..(line_bytes[4] / 2) as usize]);
+    let next_row = reference_lines[4].as_bytes();
+    log.extend_from_slice(&next_row[..next_row.len() / 2]);
     std::fs::write(run.join("progress.csv"), &log).unwrap();
 
     expect_success(train(&run, &config), "the resume after the full disk");
