@@ -388,7 +388,6 @@ impl MbppoLagRun {
             &RunState {
                 updates: self.updates,
                 outer_epochs: self.outer_epochs,
-
                 rollout_steps: self.buffer.len(),
                 pool_rows: self.pool.len(),
                 actor: self.actor.scalar_state()?,
