@@ -30,7 +30,7 @@ use candle_core::Tensor;
 use nlbac::algo::nlbac::NeverSwitch;
 use nlbac::constraint::{Clf, HighOrderCbf};
 use nlbac::env::signals::check_vector;
-use nlbac::env::{Env, EnvSpec, Signals, Step, TransitionSignals};
+use nlbac::env::{Env, EnvSpec, EpisodeClock, Signals, Step, TransitionSignals};
 use nlbac::task::{MaskConvention, NlbacTaskParts, ScaleMap, Task};
 use nlbac::{NlbacError, Result};
 use rand::Rng;
@@ -74,8 +74,7 @@ fn lyapunov_input(x: &[f64]) -> Vec<f64> {
 struct DoubleIntegrator {
     spec: EnvSpec,
     state: Vec<f64>,
-    t: f64,
-    steps: usize,
+    clock: EpisodeClock,
 }
 
 impl DoubleIntegrator {
@@ -91,7 +90,7 @@ impl DoubleIntegrator {
             max_steps: MAX_STEPS,
             lyapunov_dim: 2,
         };
-        Self { spec, state: vec![-1.5, 0.0], t: 0.0, steps: 0 }
+        Self { spec, state: vec![-1.5, 0.0], clock: EpisodeClock::default() }
     }
 }
 
@@ -107,12 +106,8 @@ impl Env for DoubleIntegrator {
 
     fn reset_to(&mut self, state: &[f64], t: f64) -> Result<Vec<f64>> {
         check_vector("double-integrator state", state, 2)?;
-        if !t.is_finite() {
-            return Err(NlbacError::NonFinite(format!("reset time {t}")));
-        }
+        self.clock = EpisodeClock::starting_at("double-integrator reset time", t)?;
         self.state = state.to_vec();
-        self.t = t;
-        self.steps = 0;
         Ok(self.state.clone())
     }
 
@@ -121,8 +116,7 @@ impl Env for DoubleIntegrator {
         let before = lyapunov_input(&self.state);
         let (p, v) = (self.state[0], self.state[1]);
         self.state = vec![p + DT * v, v + DT * action[0]];
-        self.t += DT;
-        self.steps += 1;
+        self.clock.tick(DT);
         let s = signals_of(action[0], &self.state);
         Ok(Step {
             obs: self.state.clone(),
@@ -132,7 +126,7 @@ impl Env for DoubleIntegrator {
             safety_cost: s.safety_cost,
             violations: s.violations,
             reached: s.reached,
-            done: self.steps >= MAX_STEPS,
+            done: self.clock.time_limit_reached(MAX_STEPS),
             terminated: false,
             barrier_signal: 0.0,
             lyapunov_input_before: before,
@@ -144,12 +138,8 @@ impl Env for DoubleIntegrator {
         &self.state
     }
 
-    fn time(&self) -> f64 {
-        self.t
-    }
-
-    fn steps(&self) -> usize {
-        self.steps
+    fn clock(&self) -> &EpisodeClock {
+        &self.clock
     }
 
     fn state_to_obs(&self, state: &[f64]) -> Vec<f64> {

@@ -10,7 +10,7 @@ use nlbac::algo::nlbac::{NlbacConfig, NlbacTrainer};
 use nlbac::algo::registry::{load_controller, resolve_config, resume_run};
 use nlbac::checkpoint;
 use nlbac::cli::eval::evaluate;
-use nlbac::env::{make_env, Step};
+use nlbac::env::{make_env, EpisodeClock, Step};
 use nlbac::rng::SeedRng;
 use nlbac::task::car_following::{CarFollowingSwitch, CarFollowingSwitchConfig};
 use nlbac::task::MaskConvention;
@@ -88,6 +88,40 @@ fn the_registry_names_its_tasks() {
     let err = nlbac::task::register(std::sync::Arc::new(nlbac::task::car_following::CarFollowingTask)).unwrap_err().to_string();
     assert!(err.contains("already registered"), "{err}");
     assert!(nlbac::task::names().contains(&"car-following".to_string()));
+}
+
+/// Every task keeps time and steps through the shared [`EpisodeClock`]:
+/// `reset_to` starts it at the given time, each step adds `dt` by repeated
+/// float addition, `done` comes exactly at `max_steps`, and a rejected
+/// `reset_to` (a non-finite time) names the time and leaves the clock alone.
+#[test]
+fn every_task_keeps_the_shared_episode_clock() {
+    let err = EpisodeClock::starting_at("probe time", f64::NAN).unwrap_err().to_string();
+    assert!(err.contains("probe time is NaN"), "{err}");
+    let mut clock = EpisodeClock::starting_at("probe time", 0.25).unwrap();
+    clock.tick(0.1);
+    clock.tick(0.1);
+    assert_eq!((clock.time(), clock.steps()), (0.25 + 0.1 + 0.1, 2));
+    assert!(clock.time_limit_reached(2) && !clock.time_limit_reached(3));
+    assert_eq!(EpisodeClock::default(), EpisodeClock::starting_at("probe time", 0.0).unwrap());
+
+    for name in ["car-following", "unicycle", "pvtol"] {
+        let mut env = make_env(name).unwrap();
+        let spec = env.spec().clone();
+        let start = env.state().to_vec();
+        let mid: Vec<f64> = spec.action_low.iter().zip(&spec.action_high).map(|(lo, hi)| 0.5 * (lo + hi)).collect();
+        env.reset_to(&start, 1.5).unwrap();
+        let mut want_time = 1.5;
+        for k in 1..=spec.max_steps {
+            let step = env.step(&mid).unwrap();
+            want_time += spec.dt;
+            assert_eq!((env.steps(), env.time()), (k, want_time), "{name} after {k} steps");
+            assert_eq!(step.done, k == spec.max_steps, "{name}: done after {k} of {} steps", spec.max_steps);
+        }
+        let err = env.reset_to(&start, f64::INFINITY).unwrap_err().to_string();
+        assert!(err.contains("reset_to time is inf"), "{name}: {err}");
+        assert_eq!((env.steps(), env.time()), (spec.max_steps, want_time), "{name}: a rejected reset_to keeps the clock");
+    }
 }
 
 /// The resolved NLBAC config holds the task's section and an explicit

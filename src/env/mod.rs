@@ -19,6 +19,10 @@
 //! - time `t` is in seconds and grows by `dt` (repeated float addition) per step;
 //! - `done` is a time-limit truncation (`steps >= max_steps`), `terminated`
 //!   a true terminal state; stepping past `max_steps` is allowed.
+//!
+//! The time and step counter live in an [`EpisodeClock`], which every
+//! environment keeps and exposes through [`Env::clock`], so that these
+//! conventions are written once rather than per task.
 
 pub mod replay;
 pub mod signals;
@@ -82,6 +86,50 @@ pub struct Step {
     pub lyapunov_input_after: Vec<f64>,
 }
 
+/// An episode's clock: the time in seconds and the number of steps since the
+/// last reset.
+///
+/// [`EpisodeClock::default`] is time 0, step 0 (a fresh episode).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EpisodeClock {
+    t: f64,
+    steps: usize,
+}
+
+impl EpisodeClock {
+    /// A clock at time `t` (seconds), step 0: the clock of [`Env::reset_to`].
+    /// Errors with [`crate::NlbacError::NonFinite`] ("`what` is `t`") if `t`
+    /// is not finite.
+    pub fn starting_at(what: &str, t: f64) -> Result<Self> {
+        if !t.is_finite() {
+            return Err(crate::NlbacError::NonFinite(format!("{what} is {t}")));
+        }
+        Ok(EpisodeClock { t, steps: 0 })
+    }
+
+    /// One step of `dt` seconds: `t += dt` (repeated float addition, as the
+    /// reference environments do) and one more step.
+    pub fn tick(&mut self, dt: f64) {
+        self.t += dt;
+        self.steps += 1;
+    }
+
+    /// The time in seconds.
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+
+    /// Steps taken since the last reset.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// The time-limit truncation [`Step::done`]: `steps >= max_steps`.
+    pub fn time_limit_reached(&self, max_steps: usize) -> bool {
+        self.steps >= max_steps
+    }
+}
+
 /// A simulated environment. Object safe: use it as `Box<dyn Env>`.
 pub trait Env: Send {
     /// Static facts (dimensions, action bounds, `dt`, episode length).
@@ -102,11 +150,18 @@ pub trait Env: Send {
     /// The current unscaled state.
     fn state(&self) -> &[f64];
 
+    /// The episode's clock (time and step counter).
+    fn clock(&self) -> &EpisodeClock;
+
     /// The current time in seconds.
-    fn time(&self) -> f64;
+    fn time(&self) -> f64 {
+        self.clock().time()
+    }
 
     /// Steps taken since the last reset.
-    fn steps(&self) -> usize;
+    fn steps(&self) -> usize {
+        self.clock().steps()
+    }
 
     /// Unscaled state -> observation, in `f64`.
     fn state_to_obs(&self, state: &[f64]) -> Vec<f64>;

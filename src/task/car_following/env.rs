@@ -34,7 +34,7 @@
 use rand_distr::{Distribution, Normal};
 
 use crate::env::signals::{check_vector, Signals, TransitionSignals};
-use crate::env::{Env, EnvSpec, Step};
+use crate::env::{Env, EnvSpec, EpisodeClock, Step};
 use crate::{NlbacError, Result};
 
 /// CLI name of this environment.
@@ -199,8 +199,7 @@ impl TransitionSignals for CarFollowing {
 pub struct CarFollowing {
     spec: EnvSpec,
     state: [f64; STATE_DIM],
-    t: f64,
-    steps: usize,
+    clock: EpisodeClock,
 }
 
 impl Default for CarFollowing {
@@ -225,8 +224,7 @@ impl CarFollowing {
                 lyapunov_dim: LYAPUNOV_DIM,
             },
             state: reset_state(0.0),
-            t: 0.0,
-            steps: 0,
+            clock: EpisodeClock::default(),
         }
     }
 
@@ -237,8 +235,7 @@ impl CarFollowing {
             return Err(NlbacError::NonFinite(format!("car-following reset velocity noise is {eps}")));
         }
         self.state = reset_state(eps);
-        self.t = 0.0;
-        self.steps = 0;
+        self.clock = EpisodeClock::default();
         Ok(self.state_to_obs(&self.state))
     }
 
@@ -266,12 +263,9 @@ impl Env for CarFollowing {
         if let Some(i) = state.iter().position(|x| !x.is_finite()) {
             return Err(NlbacError::NonFinite(format!("car-following reset_to state[{i}] is {}", state[i])));
         }
-        if !t.is_finite() {
-            return Err(NlbacError::NonFinite(format!("car-following reset_to time is {t}")));
-        }
+        let clock = EpisodeClock::starting_at("car-following reset_to time", t)?;
         self.state.copy_from_slice(state);
-        self.t = t;
-        self.steps = 0;
+        self.clock = clock;
         Ok(self.state_to_obs(&self.state))
     }
 
@@ -284,13 +278,12 @@ impl Env for CarFollowing {
             return Err(NlbacError::NonFinite(format!("car-following action[0] is {u}")));
         }
         let before = lyapunov_input(&self.state);
-        let f = drift(&self.state, self.t);
+        let f = drift(&self.state, self.clock.time());
         for (x, fx) in self.state.iter_mut().zip(f.iter()) {
             *x += DT * fx;
         }
         self.state[INPUT_INDEX] += DT * u;
-        self.t += DT;
-        self.steps += 1;
+        self.clock.tick(DT);
 
         let s = signals(&self.state, u);
         Ok(Step {
@@ -301,7 +294,7 @@ impl Env for CarFollowing {
             safety_cost: s.safety_cost,
             violations: s.violations,
             reached: s.reached,
-            done: self.steps >= MAX_STEPS,
+            done: self.clock.time_limit_reached(MAX_STEPS),
             terminated: false,
             barrier_signal: 0.0,
             lyapunov_input_before: before.to_vec(),
@@ -313,12 +306,8 @@ impl Env for CarFollowing {
         &self.state
     }
 
-    fn time(&self) -> f64 {
-        self.t
-    }
-
-    fn steps(&self) -> usize {
-        self.steps
+    fn clock(&self) -> &EpisodeClock {
+        &self.clock
     }
 
     /// Even entries (positions) / 100, odd entries (velocities) / 30.

@@ -74,8 +74,8 @@
 //! pilot's position already advanced by the known law ([`operator_follow`]).
 
 use crate::env::signals::{check_vector, Signals, TransitionSignals};
-use crate::env::{Env, EnvSpec, Step};
-use crate::{NlbacError, Result};
+use crate::env::{Env, EnvSpec, EpisodeClock, Step};
+use crate::Result;
 
 /// CLI name of this environment.
 pub const NAME: &str = "pvtol";
@@ -299,8 +299,7 @@ impl TransitionSignals for Pvtol {
 pub struct Pvtol {
     spec: EnvSpec,
     state: [f64; STATE_DIM],
-    t: f64,
-    steps: usize,
+    clock: EpisodeClock,
 }
 
 impl Default for Pvtol {
@@ -325,8 +324,7 @@ impl Pvtol {
                 lyapunov_dim: LYAPUNOV_DIM,
             },
             state: RESET_STATE,
-            t: 0.0,
-            steps: 0,
+            clock: EpisodeClock::default(),
         }
     }
 
@@ -350,12 +348,9 @@ impl Env for Pvtol {
     /// `state` is the full 7-d state; the pilot starts at `state[6]`.
     fn reset_to(&mut self, state: &[f64], t: f64) -> Result<Vec<f64>> {
         check_vector("pvtol reset_to state", state, STATE_DIM)?;
-        if !t.is_finite() {
-            return Err(NlbacError::NonFinite(format!("pvtol reset_to time is {t}")));
-        }
+        let clock = EpisodeClock::starting_at("pvtol reset_to time", t)?;
         self.state.copy_from_slice(state);
-        self.t = t;
-        self.steps = 0;
+        self.clock = clock;
         Ok(observation(&self.state).to_vec())
     }
 
@@ -363,8 +358,7 @@ impl Env for Pvtol {
         check_vector("pvtol action", action, ACT_DIM)?;
         let before = observation(&self.state);
         self.state = transition(&self.state, &[action[0], action[1]]);
-        self.t += DT;
-        self.steps += 1;
+        self.clock.tick(DT);
         let terms = safety_terms(&self.state);
         let s = signals(&self.state, &terms);
         let obs = observation(&self.state);
@@ -376,7 +370,7 @@ impl Env for Pvtol {
             safety_cost: s.safety_cost,
             violations: s.violations,
             reached: s.reached,
-            done: self.steps >= MAX_STEPS,
+            done: self.clock.time_limit_reached(MAX_STEPS),
             terminated: s.terminated,
             barrier_signal: terms.barrier_signal(),
             lyapunov_input_before: before.to_vec(),
@@ -388,12 +382,8 @@ impl Env for Pvtol {
         &self.state
     }
 
-    fn time(&self) -> f64 {
-        self.t
-    }
-
-    fn steps(&self) -> usize {
-        self.steps
+    fn clock(&self) -> &EpisodeClock {
+        &self.clock
     }
 
     /// [`observation`] of a 7-d state (missing entries read as NaN, extra ones are ignored).

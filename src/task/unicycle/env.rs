@@ -47,8 +47,8 @@
 //! action as `u as f32 as f64`: the env's own arithmetic is always `f64`.
 
 use crate::env::signals::{check_vector, Signals, TransitionSignals};
-use crate::env::{Env, EnvSpec, Step};
-use crate::{NlbacError, Result};
+use crate::env::{Env, EnvSpec, EpisodeClock, Step};
+use crate::Result;
 
 /// CLI name of this environment.
 pub const NAME: &str = "unicycle";
@@ -205,8 +205,7 @@ pub struct Unicycle {
     state: [f64; STATE_DIM],
     next_center: [f64; 2],
     last_goal_dist: f64,
-    t: f64,
-    steps: usize,
+    clock: EpisodeClock,
 }
 
 impl Default for Unicycle {
@@ -233,8 +232,7 @@ impl Unicycle {
             state: RESET_STATE,
             next_center: RESET_CENTER,
             last_goal_dist: 0.0,
-            t: 0.0,
-            steps: 0,
+            clock: EpisodeClock::default(),
         };
         env.reset_deterministic();
         env
@@ -247,8 +245,7 @@ impl Unicycle {
         self.state = RESET_STATE;
         self.next_center = RESET_CENTER;
         self.last_goal_dist = goal_distance(RESET_CENTER);
-        self.t = 0.0;
-        self.steps = 0;
+        self.clock = EpisodeClock::default();
         observation(&self.state).to_vec()
     }
 
@@ -284,14 +281,11 @@ impl Env for Unicycle {
     /// ||GOAL - p(state)||`, the time `t` and step counter 0.
     fn reset_to(&mut self, state: &[f64], t: f64) -> Result<Vec<f64>> {
         check_vector("unicycle reset_to state", state, STATE_DIM)?;
-        if !t.is_finite() {
-            return Err(NlbacError::NonFinite(format!("unicycle reset_to time is {t}")));
-        }
+        let clock = EpisodeClock::starting_at("unicycle reset_to time", t)?;
         self.state = state_array(state);
         self.next_center = look_ahead(&self.state);
         self.last_goal_dist = goal_distance(self.next_center);
-        self.t = t;
-        self.steps = 0;
+        self.clock = clock;
         Ok(observation(&self.state).to_vec())
     }
 
@@ -304,8 +298,7 @@ impl Env for Unicycle {
         self.state = next;
         self.next_center = next_center;
         self.last_goal_dist = s.lyapunov_cost;
-        self.t += DT;
-        self.steps += 1;
+        self.clock.tick(DT);
         Ok(Step {
             obs: observation(&self.state).to_vec(),
             state: self.state.to_vec(),
@@ -314,7 +307,7 @@ impl Env for Unicycle {
             safety_cost: s.safety_cost,
             violations: s.violations,
             reached: s.reached,
-            done: self.steps >= MAX_STEPS,
+            done: self.clock.time_limit_reached(MAX_STEPS),
             terminated: s.terminated,
             barrier_signal: barrier_signal(s.violations),
             lyapunov_input_before: center.to_vec(),
@@ -326,12 +319,8 @@ impl Env for Unicycle {
         &self.state
     }
 
-    fn time(&self) -> f64 {
-        self.t
-    }
-
-    fn steps(&self) -> usize {
-        self.steps
+    fn clock(&self) -> &EpisodeClock {
+        &self.clock
     }
 
     /// [`observation`]; a slice that is not 3 long gives 7 NaNs (the trait's
