@@ -257,12 +257,7 @@ impl Env for CarFollowing {
     }
 
     fn reset_to(&mut self, state: &[f64], t: f64) -> Result<Vec<f64>> {
-        if state.len() != STATE_DIM {
-            return Err(NlbacError::shape("car-following reset_to state", STATE_DIM, state.len()));
-        }
-        if let Some(i) = state.iter().position(|x| !x.is_finite()) {
-            return Err(NlbacError::NonFinite(format!("car-following reset_to state[{i}] is {}", state[i])));
-        }
+        check_vector("car-following reset_to state", state, STATE_DIM)?;
         let clock = EpisodeClock::starting_at("car-following reset_to time", t)?;
         self.state.copy_from_slice(state);
         self.clock = clock;
@@ -270,13 +265,8 @@ impl Env for CarFollowing {
     }
 
     fn step(&mut self, action: &[f64]) -> Result<Step> {
-        if action.len() != ACT_DIM {
-            return Err(NlbacError::shape("car-following action", ACT_DIM, action.len()));
-        }
+        check_vector("car-following action", action, ACT_DIM)?;
         let u = action[0];
-        if !u.is_finite() {
-            return Err(NlbacError::NonFinite(format!("car-following action[0] is {u}")));
-        }
         let before = lyapunov_input(&self.state);
         let f = drift(&self.state, self.clock.time());
         for (x, fx) in self.state.iter_mut().zip(f.iter()) {
